@@ -1,0 +1,490 @@
+//! The run configuration: one TOML file drives every process of a run
+//! (actors, replay server, learner) and the single-process lockstep mode.
+//!
+//! Every section has defaults (the `configs/cpu.toml` profile, sized for two
+//! cores); `configs/paper.toml` sets the values of the paper's section 7.5.
+//! Unknown keys are rejected, and errors name the file and the key.
+
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Errors while reading a configuration file.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read config file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("invalid config file {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("invalid config file {path}: field `{field}` = {value}: {reason}")]
+    Invalid {
+        path: PathBuf,
+        field: &'static str,
+        value: String,
+        reason: &'static str,
+    },
+}
+
+/// The whole run configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub run: RunConfig,
+    pub env: EnvConfig,
+    pub network: NetworkConfig,
+    pub d4pg: D4pgConfig,
+    pub imitation: ImitationConfig,
+    pub replay: ReplayConfig,
+    pub actor: ActorConfig,
+    pub learner: LearnerConfig,
+    pub eval: EvalConfig,
+}
+
+/// Run-wide settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Master seed; every process derives its own stream from it.
+    pub seed: u64,
+    /// Expert demonstrations (MCAP, frames only are used by the agent).
+    /// Relative paths are resolved against the current directory.
+    pub demos: PathBuf,
+    /// Number of actor processes `launch/local.sh` starts by default.
+    pub actors: usize,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            demos: PathBuf::from("runs/demos/train.mcap"),
+            actors: 2,
+        }
+    }
+}
+
+/// Which scene an actor steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Task {
+    /// Kinova Jaco, orange block onto pink block.
+    Stack,
+    /// Planar walker running at a target velocity.
+    Walker,
+}
+
+/// The environment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    pub task: Task,
+    /// Square frame side in pixels (the paper: 128 for Jaco, 64 for walker).
+    pub image_size: u32,
+    /// Control steps per training episode (before early termination).
+    pub episode_steps: u32,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            task: Task::Stack,
+            image_size: 64,
+            episode_steps: 500,
+        }
+    }
+}
+
+/// The shared residual encoder and the policy/critic heads.
+///
+/// The encoder has one block per entry of `encoder_channels`; each block is
+/// `convs_per_block` 3x3 convolutions with instance norm and ELU (the first
+/// one strided by 2, the others in residual pairs), then a fully connected
+/// layer to `feature_dim` with layer norm.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NetworkConfig {
+    pub encoder_channels: Vec<usize>,
+    pub convs_per_block: usize,
+    pub feature_dim: usize,
+    /// Hidden widths of the policy and critic MLPs (the output layer is added).
+    pub head_hidden: Vec<usize>,
+}
+
+impl Default for NetworkConfig {
+    fn default() -> Self {
+        Self {
+            encoder_channels: vec![16, 32, 32],
+            convs_per_block: 3,
+            feature_dim: 256,
+            head_hidden: vec![256, 256],
+        }
+    }
+}
+
+/// D4PG (paper section 7.5 / 7.6).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct D4pgConfig {
+    pub v_min: f32,
+    pub v_max: f32,
+    pub atoms: usize,
+    pub n_step: usize,
+    pub discount: f32,
+    pub actor_lr: f32,
+    pub critic_lr: f32,
+    pub batch_size: usize,
+    /// Learner steps between target network updates.
+    pub target_update_period: u64,
+    /// Global-norm clip of the critic gradient (the paper's 40).
+    pub critic_clip_norm: f32,
+    /// Std of the Gaussian exploration noise added to actions by actors.
+    pub exploration_sigma: f32,
+}
+
+impl Default for D4pgConfig {
+    fn default() -> Self {
+        Self {
+            v_min: 0.0,
+            v_max: 100.0,
+            atoms: 101,
+            n_step: 5,
+            discount: 0.99,
+            actor_lr: 1e-4,
+            critic_lr: 1e-4,
+            batch_size: 64,
+            target_update_period: 100,
+            critic_clip_norm: 40.0,
+            exploration_sigma: 0.3,
+        }
+    }
+}
+
+/// The reward the learner optimises.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardKind {
+    /// Hand-crafted staged reward (section 7.4).
+    Dense,
+    /// 1 when stacked, else 0.
+    Sparse,
+    /// Eq. 5: alpha * sparse + (1 - alpha) * D(s').
+    SparseImitation,
+    /// Eq. 6: alpha * D_goal(s') + (1 - alpha) * D(s'), no task reward.
+    GoalImitation,
+    /// D(s') alone.
+    Imitation,
+}
+
+/// What the discriminator sees (figure 2 of the paper).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FeatureKind {
+    /// The critic's torso (a).
+    Value,
+    /// A full encoder trained by D's loss: "GAIL pixels" (b).
+    Pixels,
+    /// A frozen randomly initialised encoder (c).
+    Random,
+    /// Contrastive predictive coding features trained on the expert (d).
+    Cpc,
+}
+
+/// The minimal adversary.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImitationConfig {
+    pub reward: RewardKind,
+    pub features: FeatureKind,
+    /// Mixing weight of Eq. 5 / Eq. 6.
+    pub alpha: f32,
+    pub discriminator_lr: f32,
+    /// Linear layers in D (1 = the paper's single layer; more for the ablation).
+    pub discriminator_layers: usize,
+    /// Hidden width when `discriminator_layers > 1`.
+    pub discriminator_hidden: usize,
+    /// With value features: let D's gradient reach the critic torso.
+    pub discriminator_grad_to_torso: bool,
+    /// Global-norm clip of D's gradient (0 = off; "GAIL pixels + clip" uses 40).
+    pub discriminator_clip_norm: f32,
+    /// Actors end an episode when D(s') falls below this (Algorithm 1).
+    pub early_termination_beta: f32,
+    pub early_termination: bool,
+    /// D_goal positives come from the last 1/M of each demonstration.
+    pub goal_fraction_m: u32,
+}
+
+impl Default for ImitationConfig {
+    fn default() -> Self {
+        Self {
+            reward: RewardKind::SparseImitation,
+            features: FeatureKind::Value,
+            alpha: 0.5,
+            discriminator_lr: 1e-3,
+            discriminator_layers: 1,
+            discriminator_hidden: 128,
+            discriminator_grad_to_torso: false,
+            discriminator_clip_norm: 0.0,
+            early_termination_beta: 0.1,
+            early_termination: true,
+            goal_fraction_m: 3,
+        }
+    }
+}
+
+/// Prioritized replay and its rate limiter.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Stored transitions (the paper: 1e6).
+    pub capacity: usize,
+    /// Priority exponent (alpha of Schaul et al.).
+    pub priority_exponent: f32,
+    /// Importance-sampling exponent (beta of Schaul et al.).
+    pub importance_exponent: f32,
+    /// No batch is served until this many transitions are stored.
+    pub min_size: usize,
+    /// Target ratio of sampled to inserted transitions.
+    pub samples_per_insert: f32,
+    /// Allowed deviation from `samples_per_insert`, in sampled transitions.
+    pub samples_per_insert_tolerance: f32,
+    /// Frame compression in the store: "lz4" or "none".
+    pub frame_codec: String,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        Self {
+            capacity: 100_000,
+            priority_exponent: 0.6,
+            importance_exponent: 0.4,
+            min_size: 1_000,
+            samples_per_insert: 8.0,
+            samples_per_insert_tolerance: 2_000.0,
+            frame_codec: "lz4".into(),
+        }
+    }
+}
+
+/// Actor processes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// Acting steps between parameter pulls (the paper: 100).
+    pub param_pull_interval: u64,
+    /// Stop after this many steps (0 = run until stopped).
+    pub max_steps: u64,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self {
+            param_pull_interval: 100,
+            max_steps: 0,
+        }
+    }
+}
+
+/// The learner process.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnerConfig {
+    /// Learner steps between parameter broadcasts.
+    pub param_publish_interval: u64,
+    /// Learner steps between checkpoints (0 = only at exit).
+    pub checkpoint_interval: u64,
+    /// Stop after this many learner steps (0 = run until stopped).
+    pub max_steps: u64,
+    /// Threads for the math (faer / rayon).
+    pub threads: usize,
+}
+
+impl Default for LearnerConfig {
+    fn default() -> Self {
+        Self {
+            param_publish_interval: 10,
+            checkpoint_interval: 1_000,
+            max_steps: 0,
+            threads: 1,
+        }
+    }
+}
+
+/// Evaluation episodes (no exploration noise, no early termination).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    pub episode_steps: u32,
+    /// Episodes between parameter refreshes of the evaluation actor.
+    pub episodes: u32,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            episode_steps: 500,
+            episodes: 10,
+        }
+    }
+}
+
+impl Config {
+    /// Reads and validates a TOML file.
+    pub fn from_file(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_toml_str(&text, path)
+    }
+
+    /// Parses and validates TOML text; `path` is only used in messages.
+    pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, ConfigError> {
+        let config: Config = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: path.to_owned(),
+            message: e.to_string().trim_end().replace('\n', " "),
+        })?;
+        config.validate(path)?;
+        Ok(config)
+    }
+
+    fn validate(&self, path: &Path) -> Result<(), ConfigError> {
+        let invalid = |field, value: String, reason| ConfigError::Invalid {
+            path: path.to_owned(),
+            field,
+            value,
+            reason,
+        };
+        let d = &self.d4pg;
+        if d.atoms < 2 {
+            return Err(invalid(
+                "d4pg.atoms",
+                d.atoms.to_string(),
+                "needs at least 2 atoms",
+            ));
+        }
+        if d.v_max <= d.v_min {
+            return Err(invalid(
+                "d4pg.v_max",
+                d.v_max.to_string(),
+                "must exceed d4pg.v_min",
+            ));
+        }
+        if d.n_step == 0 {
+            return Err(invalid("d4pg.n_step", "0".into(), "must be at least 1"));
+        }
+        if !(0.0..=1.0).contains(&d.discount) {
+            return Err(invalid(
+                "d4pg.discount",
+                d.discount.to_string(),
+                "must be in [0, 1]",
+            ));
+        }
+        if d.batch_size == 0 {
+            return Err(invalid("d4pg.batch_size", "0".into(), "must be at least 1"));
+        }
+        let n = &self.network;
+        if n.encoder_channels.is_empty() {
+            return Err(invalid(
+                "network.encoder_channels",
+                "[]".into(),
+                "needs at least one block",
+            ));
+        }
+        if n.convs_per_block == 0 {
+            return Err(invalid(
+                "network.convs_per_block",
+                "0".into(),
+                "must be at least 1",
+            ));
+        }
+        let downsample = 1u32 << n.encoder_channels.len();
+        if self.env.image_size == 0 || self.env.image_size % downsample != 0 {
+            return Err(invalid(
+                "env.image_size",
+                self.env.image_size.to_string(),
+                "must be a positive multiple of 2^(number of encoder blocks)",
+            ));
+        }
+        let i = &self.imitation;
+        if !(0.0..=1.0).contains(&i.alpha) {
+            return Err(invalid(
+                "imitation.alpha",
+                i.alpha.to_string(),
+                "must be in [0, 1]",
+            ));
+        }
+        if i.discriminator_layers == 0 {
+            return Err(invalid(
+                "imitation.discriminator_layers",
+                "0".into(),
+                "must be at least 1",
+            ));
+        }
+        if i.goal_fraction_m == 0 {
+            return Err(invalid(
+                "imitation.goal_fraction_m",
+                "0".into(),
+                "must be at least 1",
+            ));
+        }
+        let r = &self.replay;
+        if r.capacity == 0 {
+            return Err(invalid("replay.capacity", "0".into(), "must be at least 1"));
+        }
+        if r.frame_codec != "lz4" && r.frame_codec != "none" {
+            return Err(invalid(
+                "replay.frame_codec",
+                r.frame_codec.clone(),
+                "must be \"lz4\" or \"none\"",
+            ));
+        }
+        if self.actor.param_pull_interval == 0 {
+            return Err(invalid(
+                "actor.param_pull_interval",
+                "0".into(),
+                "must be at least 1",
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unknown_key_is_named_with_the_file() {
+        let err =
+            Config::from_toml_str("[d4pg]\nbatch_sise = 3\n", Path::new("x.toml")).unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("x.toml") && msg.contains("batch_sise"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn invalid_value_is_named() {
+        let err = Config::from_toml_str("[d4pg]\natoms = 1\n", Path::new("y.toml")).unwrap_err();
+        assert!(err.to_string().contains("d4pg.atoms"), "{err}");
+    }
+
+    #[test]
+    fn empty_file_gives_the_cpu_defaults() {
+        let c = Config::from_toml_str("", Path::new("e.toml")).unwrap();
+        assert_eq!(c, Config::default());
+        assert_eq!(c.d4pg.atoms, 101);
+    }
+
+    #[test]
+    fn image_size_must_fit_the_encoder() {
+        let err =
+            Config::from_toml_str("[env]\nimage_size = 36\n", Path::new("z.toml")).unwrap_err();
+        assert!(err.to_string().contains("env.image_size"), "{err}");
+    }
+}

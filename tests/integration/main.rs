@@ -1,0 +1,1 @@
+//! Cross-process integration tests (real binaries, real shared memory).
