@@ -307,7 +307,7 @@ impl Default for LearnerConfig {
             param_publish_interval: 10,
             checkpoint_interval: 1_000,
             max_steps: 0,
-            threads: 1,
+            threads: 2,
         }
     }
 }
@@ -486,5 +486,53 @@ mod tests {
         let err =
             Config::from_toml_str("[env]\nimage_size = 36\n", Path::new("z.toml")).unwrap_err();
         assert!(err.to_string().contains("env.image_size"), "{err}");
+    }
+}
+
+#[cfg(test)]
+mod profile_tests {
+    use super::*;
+
+    fn load(name: &str) -> Config {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../configs")
+            .join(name);
+        Config::from_file(&path).unwrap_or_else(|e| panic!("{e}"))
+    }
+
+    #[test]
+    fn cpu_profile_is_the_default() {
+        assert_eq!(load("cpu.toml"), Config::default());
+    }
+
+    #[test]
+    fn paper_profile_has_section_7_5() {
+        let c = load("paper.toml");
+        assert_eq!(c.env.image_size, 128);
+        assert_eq!(c.network.encoder_channels, vec![64, 128, 256, 512]);
+        assert_eq!(
+            c.network.convs_per_block * c.network.encoder_channels.len(),
+            20
+        );
+        assert_eq!(
+            (c.d4pg.v_min, c.d4pg.v_max, c.d4pg.atoms),
+            (0.0, 100.0, 101)
+        );
+        assert_eq!((c.d4pg.n_step, c.d4pg.batch_size), (5, 256));
+        assert_eq!((c.d4pg.actor_lr, c.d4pg.critic_lr), (1e-4, 1e-4));
+        assert_eq!(c.d4pg.target_update_period, 100);
+        assert_eq!(c.d4pg.discount, 0.99);
+        assert_eq!(c.replay.capacity, 1_000_000);
+        assert_eq!(c.run.actors, 128);
+        assert_eq!(c.imitation.discriminator_lr, 1e-3);
+        assert_eq!(c.imitation.early_termination_beta, 0.1);
+        assert_eq!(c.imitation.goal_fraction_m, 3);
+        assert_eq!(c.actor.param_pull_interval, 100);
+    }
+
+    #[test]
+    fn smoke_profile_loads() {
+        let c = load("smoke.toml");
+        assert_eq!(c.env.image_size, 32);
     }
 }

@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Installs what a fresh machine (Debian 12, root, registries reachable) lacks
+# to build, run and test the project. Idempotent: a second run does nothing.
+set -euo pipefail
+
+debian_packages=(
+    libmujoco-dev       # MuJoCo 2.2.2 headers and libmujoco.so (FFI in sim/)
+    libmujoco-samples   # mujoco-testspeed, the baseline of `actor bench`
+    mesa-vulkan-drivers # lavapipe: software Vulkan for the wgpu renderer
+    libvulkan1          # the Vulkan loader
+    libegl1             # GL fallback (llvmpipe) for wgpu
+    python3-venv        # the PyTorch reference benchmark's virtual environment
+)
+python_packages=(
+    mcap                  # official MCAP reader: demos are checked against it
+    mcap-protobuf-support # decodes the foxglove.RawImage frames
+    protobuf
+    safetensors           # checkpoints and parameter files read back from Python
+    numpy
+)
+
+missing=()
+for p in "${debian_packages[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+    echo "setup: installing Debian packages: ${missing[*]}" >&2
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq
+    apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+if ! python3 -c "import mcap, mcap_protobuf, google.protobuf, safetensors, numpy" 2>/dev/null; then
+    echo "setup: installing Python packages: ${python_packages[*]}" >&2
+    python3 -m pip install -q "${python_packages[@]}"
+fi
+
+if ! command -v cargo >/dev/null; then
+    echo "setup: cargo not found; install the Rust toolchain (rustup) first" >&2
+    exit 1
+fi
