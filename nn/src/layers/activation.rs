@@ -1,0 +1,149 @@
+use crate::{Module, Param, Tensor};
+
+/// Shared body of the elementwise layers: output cached, input gradient from it.
+#[derive(Default)]
+struct Elementwise {
+    out: Tensor,
+    grad_in: Tensor,
+}
+
+impl Elementwise {
+    fn forward(&mut self, input: &Tensor, f: impl Fn(f32) -> f32) -> &Tensor {
+        self.out.resize(&input.shape);
+        for (y, &x) in self.out.data.iter_mut().zip(&input.data) {
+            *y = f(x);
+        }
+        &self.out
+    }
+
+    /// `dx = g * d(y)`, the derivative written in terms of the output.
+    fn backward(&mut self, grad_output: &Tensor, d: impl Fn(f32) -> f32, layer: &str) -> &Tensor {
+        assert_eq!(
+            grad_output.shape, self.out.shape,
+            "{layer}: grad_output shape"
+        );
+        self.grad_in.resize(&grad_output.shape);
+        for ((dx, &g), &y) in self
+            .grad_in
+            .data
+            .iter_mut()
+            .zip(&grad_output.data)
+            .zip(&self.out.data)
+        {
+            *dx = g * d(y);
+        }
+        &self.grad_in
+    }
+}
+
+/// `x` for `x > 0`, else `alpha * (exp(x) - 1)` (alpha 1 by default).
+pub struct Elu {
+    alpha: f32,
+    body: Elementwise,
+}
+
+impl Elu {
+    /// ELU with alpha 1 (PyTorch's default).
+    pub fn new() -> Self {
+        Self::with_alpha(1.0)
+    }
+
+    /// ELU with another alpha (> 0).
+    pub fn with_alpha(alpha: f32) -> Self {
+        assert!(alpha > 0.0, "Elu: alpha must be positive");
+        Elu {
+            alpha,
+            body: Elementwise::default(),
+        }
+    }
+}
+
+impl Default for Elu {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Module for Elu {
+    fn forward(&mut self, input: &Tensor) -> &Tensor {
+        let a = self.alpha;
+        self.body
+            .forward(input, |x| if x > 0.0 { x } else { a * x.exp_m1() })
+    }
+
+    fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
+        let a = self.alpha;
+        self.body
+            .backward(grad_output, |y| if y > 0.0 { 1.0 } else { y + a }, "Elu")
+    }
+
+    fn visit_params(&self, _: &mut dyn FnMut(&Param)) {}
+
+    fn visit_params_mut(&mut self, _: &mut dyn FnMut(&mut Param)) {}
+}
+
+/// Hyperbolic tangent.
+#[derive(Default)]
+pub struct Tanh {
+    body: Elementwise,
+}
+
+impl Tanh {
+    /// A tanh layer.
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+impl Module for Tanh {
+    fn forward(&mut self, input: &Tensor) -> &Tensor {
+        self.body.forward(input, f32::tanh)
+    }
+
+    fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
+        self.body.backward(grad_output, |y| 1.0 - y * y, "Tanh")
+    }
+
+    fn visit_params(&self, _: &mut dyn FnMut(&Param)) {}
+
+    fn visit_params_mut(&mut self, _: &mut dyn FnMut(&mut Param)) {}
+}
+
+/// The logistic function `1 / (1 + exp(-x))`.
+#[derive(Default)]
+pub struct Sigmoid {
+    body: Elementwise,
+}
+
+impl Sigmoid {
+    /// A sigmoid layer.
+    pub fn new() -> Self {
+        Self::default()
+    }
+}
+
+/// Numerically stable logistic function.
+#[inline]
+pub(crate) fn sigmoid(x: f32) -> f32 {
+    if x >= 0.0 {
+        1.0 / (1.0 + (-x).exp())
+    } else {
+        let e = x.exp();
+        e / (1.0 + e)
+    }
+}
+
+impl Module for Sigmoid {
+    fn forward(&mut self, input: &Tensor) -> &Tensor {
+        self.body.forward(input, sigmoid)
+    }
+
+    fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
+        self.body
+            .backward(grad_output, |y| y * (1.0 - y), "Sigmoid")
+    }
+
+    fn visit_params(&self, _: &mut dyn FnMut(&Param)) {}
+
+    fn visit_params_mut(&mut self, _: &mut dyn FnMut(&mut Param)) {}
+}

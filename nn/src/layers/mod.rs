@@ -1,0 +1,14 @@
+//! The layers.
+
+mod activation;
+mod container;
+mod conv;
+mod linear;
+mod norm;
+
+pub(crate) use activation::sigmoid;
+pub use activation::{Elu, Sigmoid, Tanh};
+pub use container::{Flatten, Residual, Sequential};
+pub use conv::Conv2d;
+pub use linear::Linear;
+pub use norm::{InstanceNorm2d, LayerNorm};

@@ -1,0 +1,211 @@
+use crate::{Module, Param, Tensor};
+
+/// PyTorch's default epsilon for both norms.
+const EPS: f32 = 1e-5;
+
+/// Normalises `x` into `xhat` (mean 0, biased variance 1); returns 1/std.
+#[inline]
+fn normalise(x: &[f32], xhat: &mut [f32]) -> f32 {
+    let n = x.len() as f32;
+    let mean = x.iter().sum::<f32>() / n;
+    let var = x.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let rstd = 1.0 / (var + EPS).sqrt();
+    for (h, &v) in xhat.iter_mut().zip(x) {
+        *h = (v - mean) * rstd;
+    }
+    rstd
+}
+
+/// Instance normalisation over each (sample, channel) plane of NCHW input,
+/// with a learnt per-channel scale and shift (PyTorch `InstanceNorm2d(ch,
+/// affine=True)`, no running statistics, eps 1e-5).
+pub struct InstanceNorm2d {
+    /// Scale `[ch]`, initialised to 1.
+    pub weight: Param,
+    /// Shift `[ch]`, initialised to 0.
+    pub bias: Param,
+    xhat: Vec<f32>,
+    rstd: Vec<f32>,
+    out: Tensor,
+    grad_in: Tensor,
+}
+
+impl InstanceNorm2d {
+    /// Parameters are named `{name}.weight` and `{name}.bias`.
+    pub fn new(name: impl Into<String>, ch: usize) -> Self {
+        let name = name.into();
+        InstanceNorm2d {
+            weight: Param::new(format!("{name}.weight"), [ch], vec![1.0; ch]),
+            bias: Param::new(format!("{name}.bias"), [ch], vec![0.0; ch]),
+            xhat: Vec::new(),
+            rstd: Vec::new(),
+            out: Tensor::default(),
+            grad_in: Tensor::default(),
+        }
+    }
+}
+
+impl Module for InstanceNorm2d {
+    fn forward(&mut self, input: &Tensor) -> &Tensor {
+        let &[n, c, h, w] = input.shape.as_slice() else {
+            panic!(
+                "{}: InstanceNorm2d expects NCHW input, got {:?}",
+                self.weight.name, input.shape
+            );
+        };
+        assert_eq!(c, self.weight.len(), "{}: channel count", self.weight.name);
+        let p = h * w;
+        self.xhat.resize(input.len(), 0.0);
+        self.rstd.resize(n * c, 0.0);
+        self.out.resize(&input.shape);
+        for plane in 0..n * c {
+            let ci = plane % c;
+            let range = plane * p..(plane + 1) * p;
+            self.rstd[plane] = normalise(&input.data[range.clone()], &mut self.xhat[range.clone()]);
+            let (gamma, beta) = (self.weight.value[ci], self.bias.value[ci]);
+            for (o, &x) in self.out.data[range.clone()]
+                .iter_mut()
+                .zip(&self.xhat[range])
+            {
+                *o = gamma * x + beta;
+            }
+        }
+        &self.out
+    }
+
+    fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
+        assert_eq!(
+            grad_output.shape, self.out.shape,
+            "{}: grad_output shape",
+            self.weight.name
+        );
+        let c = self.weight.len();
+        let p = grad_output.shape[2] * grad_output.shape[3];
+        self.grad_in.resize(&grad_output.shape);
+        for plane in 0..self.rstd.len() {
+            let ci = plane % c;
+            let range = plane * p..(plane + 1) * p;
+            let g = &grad_output.data[range.clone()];
+            let xhat = &self.xhat[range.clone()];
+            let gsum: f32 = g.iter().sum();
+            let gxsum: f32 = g.iter().zip(xhat).map(|(&g, &x)| g * x).sum();
+            self.weight.grad[ci] += gxsum;
+            self.bias.grad[ci] += gsum;
+            let scale = self.weight.value[ci] * self.rstd[plane];
+            let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
+            for ((d, &g), &x) in self.grad_in.data[range].iter_mut().zip(g).zip(xhat) {
+                *d = scale * (g - mg - x * mgx);
+            }
+        }
+        &self.grad_in
+    }
+
+    fn visit_params(&self, f: &mut dyn FnMut(&Param)) {
+        f(&self.weight);
+        f(&self.bias);
+    }
+
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param)) {
+        f(&mut self.weight);
+        f(&mut self.bias);
+    }
+}
+
+/// Layer normalisation over the last dimension with a learnt elementwise
+/// scale and shift (PyTorch `LayerNorm(dim)`, eps 1e-5).
+pub struct LayerNorm {
+    /// Scale `[dim]`, initialised to 1.
+    pub weight: Param,
+    /// Shift `[dim]`, initialised to 0.
+    pub bias: Param,
+    xhat: Vec<f32>,
+    rstd: Vec<f32>,
+    out: Tensor,
+    grad_in: Tensor,
+}
+
+impl LayerNorm {
+    /// Parameters are named `{name}.weight` and `{name}.bias`.
+    pub fn new(name: impl Into<String>, dim: usize) -> Self {
+        let name = name.into();
+        LayerNorm {
+            weight: Param::new(format!("{name}.weight"), [dim], vec![1.0; dim]),
+            bias: Param::new(format!("{name}.bias"), [dim], vec![0.0; dim]),
+            xhat: Vec::new(),
+            rstd: Vec::new(),
+            out: Tensor::default(),
+            grad_in: Tensor::default(),
+        }
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&mut self, input: &Tensor) -> &Tensor {
+        let d = self.weight.len();
+        assert_eq!(
+            input.cols(),
+            d,
+            "{}: last dimension of {:?}",
+            self.weight.name,
+            input.shape
+        );
+        let rows = input.rows();
+        self.xhat.resize(input.len(), 0.0);
+        self.rstd.resize(rows, 0.0);
+        self.out.resize(&input.shape);
+        for r in 0..rows {
+            let range = r * d..(r + 1) * d;
+            self.rstd[r] = normalise(&input.data[range.clone()], &mut self.xhat[range.clone()]);
+            for (((o, &x), &g), &b) in self.out.data[range.clone()]
+                .iter_mut()
+                .zip(&self.xhat[range])
+                .zip(&self.weight.value)
+                .zip(&self.bias.value)
+            {
+                *o = g * x + b;
+            }
+        }
+        &self.out
+    }
+
+    fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
+        assert_eq!(
+            grad_output.shape, self.out.shape,
+            "{}: grad_output shape",
+            self.weight.name
+        );
+        let d = self.weight.len();
+        self.grad_in.resize(&grad_output.shape);
+        for r in 0..self.rstd.len() {
+            let range = r * d..(r + 1) * d;
+            let g = &grad_output.data[range.clone()];
+            let xhat = &self.xhat[range.clone()];
+            let mut s1 = 0.0f32;
+            let mut s2 = 0.0f32;
+            for i in 0..d {
+                self.weight.grad[i] += g[i] * xhat[i];
+                self.bias.grad[i] += g[i];
+                let gh = g[i] * self.weight.value[i];
+                s1 += gh;
+                s2 += gh * xhat[i];
+            }
+            let (m1, m2) = (s1 / d as f32, s2 / d as f32);
+            let rstd = self.rstd[r];
+            let dst = &mut self.grad_in.data[range];
+            for i in 0..d {
+                dst[i] = rstd * (g[i] * self.weight.value[i] - m1 - xhat[i] * m2);
+            }
+        }
+        &self.grad_in
+    }
+
+    fn visit_params(&self, f: &mut dyn FnMut(&Param)) {
+        f(&self.weight);
+        f(&self.bias);
+    }
+
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param)) {
+        f(&mut self.weight);
+        f(&mut self.bias);
+    }
+}

@@ -1,0 +1,73 @@
+use crate::Tensor;
+use crate::layers::sigmoid;
+
+/// Cross-entropy of `softmax(logits)` against target distributions, row by
+/// row, for `[B, A]` tensors (any leading dimensions are rows).
+///
+/// Writes `per_row_loss[b] = -sum_a target[b, a] * log_softmax(logits)[b, a]`
+/// and `grad[b, :]` = the gradient of `per_row_loss[b]` (NOT of a mean) with
+/// respect to `logits[b, :]`, i.e. `softmax * sum(target) - target`. The
+/// caller weights and averages rows (importance weights, 1/B) itself. `grad`
+/// is resized to the logits' shape.
+pub fn softmax_cross_entropy(
+    logits: &Tensor,
+    target_probs: &Tensor,
+    grad: &mut Tensor,
+    per_row_loss: &mut [f32],
+) {
+    assert_eq!(
+        logits.shape, target_probs.shape,
+        "softmax_cross_entropy: logits and targets differ in shape"
+    );
+    let a = logits.cols();
+    let rows = logits.rows();
+    assert_eq!(
+        per_row_loss.len(),
+        rows,
+        "softmax_cross_entropy: per_row_loss length"
+    );
+    grad.resize(&logits.shape);
+    for r in 0..rows {
+        let z = &logits.data[r * a..(r + 1) * a];
+        let t = &target_probs.data[r * a..(r + 1) * a];
+        let g = &mut grad.data[r * a..(r + 1) * a];
+        let max = z.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let mut sum = 0.0f32;
+        for (gi, &zi) in g.iter_mut().zip(z) {
+            *gi = (zi - max).exp();
+            sum += *gi;
+        }
+        let log_sum = sum.ln();
+        let inv = 1.0 / sum;
+        let total: f32 = t.iter().sum();
+        let mut loss = 0.0f32;
+        for ((gi, &zi), &ti) in g.iter_mut().zip(z).zip(t) {
+            loss -= ti * (zi - max - log_sum);
+            *gi = *gi * inv * total - ti;
+        }
+        per_row_loss[r] = loss;
+    }
+}
+
+/// Mean binary cross-entropy of `sigmoid(logits)` against `labels` (in
+/// [0, 1]), computed stably from the logits. Writes into `grad` the gradient
+/// of that mean, `(sigmoid(z) - y) / n`, and returns the mean.
+pub fn sigmoid_bce_with_logits(logits: &[f32], labels: &[f32], grad: &mut [f32]) -> f32 {
+    assert_eq!(
+        logits.len(),
+        labels.len(),
+        "sigmoid_bce_with_logits: logits and labels differ in length"
+    );
+    assert_eq!(
+        logits.len(),
+        grad.len(),
+        "sigmoid_bce_with_logits: grad length"
+    );
+    let n = logits.len() as f32;
+    let mut total = 0.0f64;
+    for ((g, &z), &y) in grad.iter_mut().zip(logits).zip(labels) {
+        total += f64::from(z.max(0.0) - z * y + (-z.abs()).exp().ln_1p());
+        *g = (sigmoid(z) - y) / n;
+    }
+    (total / f64::from(n)) as f32
+}

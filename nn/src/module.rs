@@ -1,0 +1,83 @@
+use crate::Tensor;
+
+/// A named, trainable array with its gradient.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Param {
+    /// Hierarchical name, e.g. `encoder.block0.conv1.weight`; the key in
+    /// safetensors files and optimiser state.
+    pub name: String,
+    /// The dimensions (PyTorch's layout: conv `[out, in, 3, 3]`, linear `[out, in]`).
+    pub shape: Vec<usize>,
+    /// The values, row-major.
+    pub value: Vec<f32>,
+    /// The accumulated gradient, same length as `value`.
+    pub grad: Vec<f32>,
+    /// Whether optimisers, clipping and `zero_grad` touch it (false for a
+    /// frozen network such as a random projection).
+    pub trainable: bool,
+}
+
+impl Param {
+    /// A trainable parameter with a zero gradient.
+    pub fn new(name: impl Into<String>, shape: impl Into<Vec<usize>>, value: Vec<f32>) -> Self {
+        let shape = shape.into();
+        let name = name.into();
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            value.len(),
+            "Param {name}: shape {shape:?} does not match {} values",
+            value.len()
+        );
+        let grad = vec![0.0; value.len()];
+        Param {
+            name,
+            shape,
+            value,
+            grad,
+            trainable: true,
+        }
+    }
+
+    /// The number of elements.
+    pub fn len(&self) -> usize {
+        self.value.len()
+    }
+
+    /// Whether it has no elements.
+    pub fn is_empty(&self) -> bool {
+        self.value.is_empty()
+    }
+}
+
+/// A differentiable layer or network.
+///
+/// `forward` keeps what `backward` needs; `backward` may be called more than
+/// once after one `forward` (gradients from two losses through one torso),
+/// each call adding to the parameter gradients.
+pub trait Module: Send {
+    /// Computes the output for `input`. The output lives in a buffer owned by
+    /// the module, reused while the input shape is unchanged.
+    fn forward(&mut self, input: &Tensor) -> &Tensor;
+
+    /// For the last `forward`: ACCUMULATES (`+=`) dL/dparam into each
+    /// parameter's `grad` and returns dL/dinput (`grad_output` is dL/doutput).
+    fn backward(&mut self, grad_output: &Tensor) -> &Tensor;
+
+    /// Visits every parameter, in a fixed order.
+    fn visit_params(&self, f: &mut dyn FnMut(&Param));
+
+    /// Visits every parameter mutably, in the same order as `visit_params`.
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param));
+
+    /// Marks every parameter trainable or frozen.
+    fn set_trainable(&mut self, trainable: bool) {
+        self.visit_params_mut(&mut |p| p.trainable = trainable);
+    }
+
+    /// The total number of parameter elements.
+    fn num_params(&self) -> usize {
+        let mut n = 0;
+        self.visit_params(&mut |p| n += p.len());
+        n
+    }
+}
