@@ -297,9 +297,9 @@ fn shifted_copy(dst: &mut [f32], src: &[f32], kx: usize) {
 fn shifted_add(dst: &mut [f32], src: &[f32], kx: usize) {
     let w = dst.len();
     let (d, s) = match kx {
-        0 => (&mut dst[1..], &src[..w - 1]),
+        0 => (&mut dst[..w - 1], &src[1..]),
         1 => (&mut dst[..], src),
-        _ => (&mut dst[..w - 1], &src[1..]),
+        _ => (&mut dst[1..], &src[..w - 1]),
     };
     for (d, &s) in d.iter_mut().zip(s) {
         *d += s;

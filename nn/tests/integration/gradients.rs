@@ -1,0 +1,302 @@
+use nn::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn rng(seed: u64) -> ChaCha8Rng {
+    ChaCha8Rng::seed_from_u64(seed)
+}
+
+fn random(shape: &[usize], seed: u64) -> Tensor {
+    let mut r = rng(seed);
+    let len = shape.iter().product();
+    Tensor::from_vec(
+        shape,
+        (0..len).map(|_| r.random_range(-1.0f32..1.0)).collect(),
+    )
+}
+
+const TOL: f32 = 2e-2;
+
+fn check(name: &str, module: &mut dyn Module, input: &Tensor) {
+    let err = grad_check(module, input, 1e-2);
+    assert!(err < TOL, "{name}: max relative gradient error {err}");
+}
+
+#[test]
+fn conv_stride_1_gradients() {
+    let mut m = Conv2d::new("c", 3, 4, 1, &mut rng(1));
+    check("conv s1", &mut m, &random(&[2, 3, 5, 6], 2));
+}
+
+#[test]
+fn conv_stride_2_gradients() {
+    let mut m = Conv2d::new("c", 2, 3, 2, &mut rng(3));
+    check("conv s2 even", &mut m, &random(&[2, 2, 6, 6], 4));
+    check("conv s2 odd", &mut m, &random(&[1, 2, 7, 5], 5));
+}
+
+#[test]
+fn conv_matches_direct_convolution() {
+    let mut m = Conv2d::new("c", 2, 3, 2, &mut rng(6));
+    let x = random(&[2, 2, 7, 6], 7);
+    let y = m.forward(&x).clone();
+    let (ho, wo) = (4, 3);
+    assert_eq!(y.shape, [2, 3, ho, wo]);
+    for n in 0..2 {
+        for o in 0..3 {
+            for oy in 0..ho {
+                for ox in 0..wo {
+                    let mut s = m.bias.value[o];
+                    for c in 0..2 {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let iy = (oy * 2 + ky) as isize - 1;
+                                let ix = (ox * 2 + kx) as isize - 1;
+                                if iy < 0 || ix < 0 || iy >= 7 || ix >= 6 {
+                                    continue;
+                                }
+                                s += m.weight.value[((o * 2 + c) * 3 + ky) * 3 + kx]
+                                    * x.data[((n * 2 + c) * 7 + iy as usize) * 6 + ix as usize];
+                            }
+                        }
+                    }
+                    let got = y.data[((n * 3 + o) * ho + oy) * wo + ox];
+                    assert!((got - s).abs() < 1e-5, "({n},{o},{oy},{ox}): {got} vs {s}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn conv_without_input_grad_keeps_weight_grads() {
+    let x = random(&[2, 3, 4, 4], 8);
+    let g = random(&[2, 4, 4, 4], 9);
+    let mut a = Conv2d::new("c", 3, 4, 1, &mut rng(10));
+    let mut b = Conv2d::new("c", 3, 4, 1, &mut rng(10)).with_input_grad(false);
+    a.forward(&x);
+    a.backward(&g);
+    b.forward(&x);
+    let dx = b.backward(&g);
+    assert!(dx.data.iter().all(|&v| v == 0.0));
+    assert_eq!(dx.shape, x.shape);
+    assert_eq!(a.weight.grad, b.weight.grad);
+    assert_eq!(a.bias.grad, b.bias.grad);
+}
+
+#[test]
+fn instance_norm_gradients() {
+    let mut m = InstanceNorm2d::new("n", 3);
+    m.weight.value = vec![0.5, 1.5, -1.0];
+    m.bias.value = vec![0.1, -0.2, 0.3];
+    check("instance norm", &mut m, &random(&[2, 3, 4, 3], 11));
+}
+
+#[test]
+fn instance_norm_normalises_each_plane() {
+    let mut m = InstanceNorm2d::new("n", 2);
+    let x = random(&[3, 2, 5, 5], 12);
+    let y = m.forward(&x);
+    for plane in y.data.chunks(25) {
+        let mean: f32 = plane.iter().sum::<f32>() / 25.0;
+        let var: f32 = plane.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / 25.0;
+        assert!(
+            mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-3,
+            "mean {mean} var {var}"
+        );
+    }
+}
+
+#[test]
+fn layer_norm_gradients() {
+    let mut m = LayerNorm::new("ln", 7);
+    let mut r = rng(13);
+    m.weight
+        .value
+        .iter_mut()
+        .for_each(|w| *w = r.random_range(0.5..1.5));
+    m.bias
+        .value
+        .iter_mut()
+        .for_each(|b| *b = r.random_range(-0.5..0.5));
+    check("layer norm", &mut m, &random(&[4, 7], 14));
+}
+
+#[test]
+fn linear_gradients() {
+    let mut m = Linear::new("fc", 6, 5, &mut rng(15));
+    check("linear", &mut m, &random(&[4, 6], 16));
+    check("linear 3-D", &mut m, &random(&[2, 3, 6], 17));
+}
+
+#[test]
+fn activation_gradients() {
+    check("elu", &mut Elu::new(), &random(&[3, 8], 18));
+    // Away from 0, where ELU's derivative jumps unless alpha is 1.
+    let mut x = random(&[3, 8], 19);
+    x.data.iter_mut().for_each(|v| *v += 0.1f32.copysign(*v));
+    check("elu alpha", &mut Elu::with_alpha(0.5), &x);
+    check("tanh", &mut Tanh::new(), &random(&[3, 8], 20));
+    check("sigmoid", &mut Sigmoid::new(), &random(&[3, 8], 21));
+}
+
+#[test]
+fn activation_values() {
+    let x = Tensor::from_vec([4], vec![-2.0, -0.5, 0.0, 1.5]);
+    let y = Elu::new().forward(&x).clone();
+    let want = [(-2.0f32).exp() - 1.0, (-0.5f32).exp() - 1.0, 0.0, 1.5];
+    for (a, b) in y.data.iter().zip(want) {
+        assert!((a - b).abs() < 1e-6);
+    }
+    let s = Sigmoid::new()
+        .forward(&Tensor::from_vec([3], vec![-100.0, 0.0, 100.0]))
+        .clone();
+    assert!(
+        s.data[0] < 1e-40 && s.data[1] == 0.5 && s.data[2] == 1.0,
+        "{:?}",
+        s.data
+    );
+}
+
+#[test]
+fn residual_and_sequential_gradients() {
+    let mut r = rng(22);
+    let block = Sequential::new(vec![
+        Box::new(Conv2d::new("b.c1", 2, 2, 1, &mut r)),
+        Box::new(InstanceNorm2d::new("b.n1", 2)),
+        Box::new(Elu::new()),
+        Box::new(Conv2d::new("b.c2", 2, 2, 1, &mut r)),
+    ]);
+    let mut net = Sequential::new(vec![
+        Box::new(Conv2d::new("stem", 1, 2, 2, &mut r)),
+        Box::new(Residual::new(Box::new(block))),
+        Box::new(Flatten::new()),
+        Box::new(Linear::new("fc", 2 * 3 * 3, 4, &mut r)),
+        Box::new(LayerNorm::new("ln", 4)),
+        Box::new(Tanh::new()),
+    ]);
+    // Norms over 9 and 4 elements curve sharply: a smaller step keeps the
+    // finite-difference truncation error (not the gradient) in bounds.
+    let err = grad_check(&mut net, &random(&[2, 1, 6, 6], 23), 3e-3);
+    assert!(err < TOL, "network: max relative gradient error {err}");
+    let mut names = Vec::new();
+    net.visit_params(&mut |p| names.push(p.name.clone()));
+    assert_eq!(names[0], "stem.weight");
+    assert_eq!(names[2], "b.c1.weight");
+    assert_eq!(names.last().unwrap(), "ln.bias");
+}
+
+#[test]
+fn frozen_params_are_not_checked_or_cleared() {
+    let mut m = Linear::new("fc", 3, 2, &mut rng(24));
+    m.set_trainable(false);
+    m.weight.grad.fill(5.0);
+    zero_grad(&mut m);
+    assert!(m.weight.grad.iter().all(|&g| g == 5.0));
+    let before = m.weight.value.clone();
+    m.weight.grad.fill(1.0);
+    Adam::new(0.1, 0.9, 0.999, 1e-8).step(&mut m);
+    assert_eq!(before, m.weight.value);
+}
+
+#[test]
+fn backward_twice_accumulates() {
+    let mut m = Linear::new("fc", 3, 2, &mut rng(25));
+    let x = random(&[4, 3], 26);
+    let g = random(&[4, 2], 27);
+    m.forward(&x);
+    m.backward(&g);
+    let once = m.weight.grad.clone();
+    m.backward(&g);
+    for (a, b) in m.weight.grad.iter().zip(&once) {
+        assert!((a - 2.0 * b).abs() < 1e-6);
+    }
+}
+
+/// Central differences of a scalar function of a slice, in f64.
+fn numeric_grad(x: &[f32], eps: f32, mut f: impl FnMut(&[f32]) -> f64) -> Vec<f64> {
+    let mut x = x.to_vec();
+    (0..x.len())
+        .map(|i| {
+            let orig = x[i];
+            x[i] = orig + eps;
+            let p = f(&x);
+            x[i] = orig - eps;
+            let m = f(&x);
+            x[i] = orig;
+            (p - m) / (2.0 * f64::from(eps))
+        })
+        .collect()
+}
+
+#[test]
+fn softmax_cross_entropy_gradient_and_values() {
+    let logits = random(&[3, 5], 28);
+    let mut r = rng(29);
+    let mut t: Vec<f32> = (0..15).map(|_| r.random_range(0.0f32..1.0)).collect();
+    for row in t.chunks_mut(5) {
+        let s: f32 = row.iter().sum();
+        row.iter_mut().for_each(|v| *v /= s);
+    }
+    let target = Tensor::from_vec([3, 5], t);
+    let mut grad = Tensor::default();
+    let mut loss = [0.0f32; 3];
+    softmax_cross_entropy(&logits, &target, &mut grad, &mut loss);
+    // Row 0 by hand.
+    let z = &logits.data[..5];
+    let lse = z.iter().map(|v| v.exp()).sum::<f32>().ln();
+    let want: f32 = -(0..5).map(|a| target.data[a] * (z[a] - lse)).sum::<f32>();
+    assert!((loss[0] - want).abs() < 1e-5);
+    // Gradient of the weighted sum of row losses.
+    let w = [0.3f32, -1.2, 2.0];
+    let numeric = numeric_grad(&logits.data, 1e-2, |x| {
+        let mut g = Tensor::default();
+        let mut l = [0.0f32; 3];
+        softmax_cross_entropy(
+            &Tensor::from_vec([3, 5], x.to_vec()),
+            &target,
+            &mut g,
+            &mut l,
+        );
+        l.iter().zip(w).map(|(&l, w)| f64::from(l * w)).sum()
+    });
+    for (i, n) in numeric.iter().enumerate() {
+        let a = f64::from(grad.data[i] * w[i / 5]);
+        assert!((a - n).abs() < 1e-3, "element {i}: {a} vs {n}");
+    }
+}
+
+#[test]
+fn softmax_cross_entropy_is_stable_for_large_logits() {
+    let logits = Tensor::from_vec([1, 3], vec![1000.0, 0.0, -1000.0]);
+    let target = Tensor::from_vec([1, 3], vec![1.0, 0.0, 0.0]);
+    let mut g = Tensor::default();
+    let mut l = [0.0];
+    softmax_cross_entropy(&logits, &target, &mut g, &mut l);
+    assert!(l[0].abs() < 1e-6);
+    assert!(g.data.iter().all(|v| v.abs() < 1e-6));
+}
+
+#[test]
+fn bce_with_logits_gradient_and_values() {
+    let z = [-30.0f32, -1.0, 0.0, 0.7, 30.0];
+    let y = [0.0f32, 1.0, 0.5, 0.0, 1.0];
+    let mut g = [0.0f32; 5];
+    let loss = sigmoid_bce_with_logits(&z, &y, &mut g);
+    let want: f64 = z
+        .iter()
+        .zip(y)
+        .map(|(&z, y)| {
+            let p = 1.0 / (1.0 + (-f64::from(z)).exp());
+            -(f64::from(y) * p.ln() + (1.0 - f64::from(y)) * (1.0 - p).ln())
+        })
+        .sum::<f64>()
+        / 5.0;
+    assert!((f64::from(loss) - want).abs() < 1e-5, "{loss} vs {want}");
+    let numeric = numeric_grad(&z, 1e-2, |x| {
+        f64::from(sigmoid_bce_with_logits(x, &y, &mut [0.0; 5]))
+    });
+    for (a, n) in g.iter().zip(numeric) {
+        assert!((f64::from(*a) - n).abs() < 1e-4, "{a} vs {n}");
+    }
+}
