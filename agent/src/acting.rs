@@ -1,0 +1,220 @@
+//! The acting side: the policy and `D(s')` on one frame, from a parameter
+//! blob, for the actor process (early termination when `D(s') < beta`).
+
+use crate::AgentError;
+use crate::blob::{BlobError, BlobSize, BlobWriter, ParamBlob};
+use crate::learning::FeatureExtractor;
+use crate::networks::{self, action_dim, frames_to_tensor};
+use nn::{Module, Sequential, Tensor};
+use protocol::config::{Config, FeatureKind};
+use rand::SeedableRng;
+
+/// The blob size of `modules`' parameters.
+pub fn blob_size(modules: &[&dyn Module]) -> BlobSize {
+    let mut size = BlobSize::default();
+    for m in modules {
+        m.visit_params(&mut |p| size.add(&p.name, &p.shape));
+    }
+    size
+}
+
+/// Writes `modules`' parameters as a blob of `param_version` into `out`;
+/// returns the bytes written.
+pub fn write_blob(
+    modules: &[&dyn Module],
+    param_version: u64,
+    out: &mut [u8],
+) -> Result<usize, AgentError> {
+    let size = blob_size(modules);
+    let mut w = BlobWriter::new(out, size, param_version)?;
+    for m in modules {
+        m.visit_params(&mut |p| w.push(&p.name, &p.shape, &p.value));
+    }
+    Ok(size.total())
+}
+
+/// Loads every parameter of `modules` from the blob tensor of its name,
+/// checking all names and shapes first (nothing changes on error).
+pub fn load_blob(blob: &ParamBlob<'_>, modules: &mut [&mut dyn Module]) -> Result<(), AgentError> {
+    let mut problem: Option<BlobError> = None;
+    for m in modules.iter() {
+        m.visit_params(&mut |p| {
+            if problem.is_some() {
+                return;
+            }
+            match blob.get(&p.name) {
+                Err(e) => problem = Some(e),
+                Ok(t) if t.shape != p.shape => {
+                    problem = Some(BlobError::ShapeMismatch {
+                        name: p.name.clone(),
+                        expected: p.shape.clone(),
+                        got: t.shape.clone(),
+                    })
+                }
+                Ok(_) => {}
+            }
+        });
+    }
+    if let Some(e) = problem {
+        return Err(e.into());
+    }
+    for m in modules.iter_mut() {
+        m.visit_params_mut(&mut |p| {
+            if let Ok(t) = blob.get(&p.name) {
+                t.copy_to(&mut p.value);
+            }
+        });
+    }
+    Ok(())
+}
+
+/// The policy and the discriminator, for one frame at a time.
+pub struct ActingNetworks {
+    encoder: Sequential,
+    policy: Sequential,
+    disc: Sequential,
+    disc_net: Option<Box<dyn Module>>,
+    image_size: usize,
+    frame: Tensor,
+    action: Vec<f32>,
+    param_version: u64,
+}
+
+impl ActingNetworks {
+    /// Builds the acting networks of `config` and loads them from `blob`.
+    /// CPC features need [`ActingNetworks::with_feature_extractor`].
+    pub fn from_blob(blob: &[u8], config: &Config) -> Result<Self, AgentError> {
+        let disc_net: Option<Box<dyn Module>> = match config.imitation.features {
+            FeatureKind::Value => None,
+            FeatureKind::Pixels | FeatureKind::Random => {
+                let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+                Some(Box::new(networks::encoder(
+                    "discriminator_encoder",
+                    &config.network,
+                    config.env.image_size,
+                    &mut rng,
+                )))
+            }
+            FeatureKind::Cpc => return Err(AgentError::MissingFeatureExtractor),
+        };
+        Self::build(blob, config, disc_net, config.network.feature_dim)
+    }
+
+    /// As [`ActingNetworks::from_blob`], with D on a caller-built extractor
+    /// (whose parameters are also loaded from the blob).
+    pub fn with_feature_extractor(
+        blob: &[u8],
+        config: &Config,
+        extractor: Box<dyn FeatureExtractor>,
+    ) -> Result<Self, AgentError> {
+        let dim = extractor.feature_dim();
+        Self::build(
+            blob,
+            config,
+            Some(Box::new(crate::learning::ExtractorModule(extractor))),
+            dim,
+        )
+    }
+
+    fn build(
+        blob: &[u8],
+        config: &Config,
+        disc_net: Option<Box<dyn Module>>,
+        disc_dim: usize,
+    ) -> Result<Self, AgentError> {
+        networks::check_encoder_config(&config.network, config.env.image_size)?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let net = &config.network;
+        let a = action_dim(config.env.task);
+        let im = &config.imitation;
+        let encoder = networks::encoder("encoder", net, config.env.image_size, &mut rng);
+        let policy = networks::mlp(
+            "policy",
+            net.feature_dim,
+            &net.head_hidden,
+            a,
+            true,
+            &mut rng,
+        );
+        let disc = networks::discriminator_head(
+            "discriminator",
+            disc_dim,
+            im.discriminator_layers,
+            im.discriminator_hidden,
+            &mut rng,
+        );
+        let size = config.env.image_size as usize;
+        let mut me = Self {
+            encoder,
+            policy,
+            disc,
+            disc_net,
+            image_size: size,
+            frame: Tensor::zeros([1, 3, size, size]),
+            action: vec![0.0; a],
+            param_version: 0,
+        };
+        me.load(blob)?;
+        Ok(me)
+    }
+
+    /// Replaces the parameters with those of a newer blob.
+    pub fn load(&mut self, blob: &[u8]) -> Result<(), AgentError> {
+        let parsed = ParamBlob::parse(blob)?;
+        let mut modules: Vec<&mut dyn Module> =
+            vec![&mut self.encoder, &mut self.policy, &mut self.disc];
+        if let Some(n) = &mut self.disc_net {
+            modules.push(n.as_mut());
+        }
+        load_blob(&parsed, &mut modules)?;
+        self.param_version = parsed.param_version;
+        Ok(())
+    }
+
+    /// The learner step of the loaded parameters.
+    pub fn param_version(&self) -> u64 {
+        self.param_version
+    }
+
+    /// The action dimension.
+    pub fn action_dim(&self) -> usize {
+        self.action.len()
+    }
+
+    fn check_frame(&self, frame: &[u8]) -> Result<(), AgentError> {
+        let expected = self.image_size * self.image_size * 3;
+        if frame.len() == expected {
+            Ok(())
+        } else {
+            Err(AgentError::LengthMismatch {
+                name: "frame",
+                expected,
+                got: frame.len(),
+            })
+        }
+    }
+
+    /// The deterministic policy action `pi(s)` (in `[-1, 1]`, no
+    /// exploration noise) for one RGB frame `[S, S, 3]`.
+    pub fn act(&mut self, frame: &[u8]) -> Result<&[f32], AgentError> {
+        self.check_frame(frame)?;
+        frames_to_tensor(frame, 1, self.image_size, &mut self.frame);
+        let feats = self.encoder.forward(&self.frame);
+        let action = self.policy.forward(feats);
+        self.action.copy_from_slice(&action.data);
+        Ok(&self.action)
+    }
+
+    /// `D(s)` in (0, 1) for one RGB frame (the actor compares `D(s')` with
+    /// `imitation.early_termination_beta`).
+    pub fn discriminator_score(&mut self, frame: &[u8]) -> Result<f32, AgentError> {
+        self.check_frame(frame)?;
+        frames_to_tensor(frame, 1, self.image_size, &mut self.frame);
+        let feats = match &mut self.disc_net {
+            None => self.encoder.forward(&self.frame),
+            Some(n) => n.forward(&self.frame),
+        };
+        let logit = self.disc.forward(feats).data[0];
+        Ok(1.0 / (1.0 + (-logit).exp()))
+    }
+}

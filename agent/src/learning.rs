@@ -1,0 +1,989 @@
+//! The learner's update step: D4PG critic and policy, the discriminator `D`
+//! and the goal discriminator `D_goal`, on one sampled batch (paper
+//! Algorithm 2, sections 2, 3 and 7.6).
+//!
+//! # One update, in order
+//!
+//! 1. `D(s')` (and `D_goal(s')` when the reward needs it) on each of the N
+//!    next states of every sampled sequence, with the current
+//!    discriminators; the per-step rewards are mixed from them
+//!    ([`crate::reward::mix_reward`]).
+//! 2. The target distribution: the target torso, target policy and target
+//!    critic on the bootstrap state `s_{t+steps}`, projected onto the fixed
+//!    support after the shift `R + discount * z` ([`Support::project`]).
+//! 3. The policy loss `-mean Q(s, pi(s))` through the critic head (the
+//!    torso features stop-gradient), giving the policy gradient; the critic
+//!    gradients this leaves behind are discarded.
+//! 4. The critic loss `mean_b w_b * H(Phi(Z'_b), Z(s_b, a_b))` with the
+//!    importance weights `w_b`; its unweighted per-sample values are the new
+//!    priorities.
+//! 5. `D` by Eq. 4 as a standard GAN cross-entropy: expert frames labelled 1,
+//!    replay states `s_t` labelled 0, so `D(s') -> 1` where the agent looks
+//!    like the expert and the reward `D(s')` rises as it does. `D_goal`
+//!    likewise with expert frames from the last 1/M of each demonstration.
+//! 6. Finite checks of every loss and gradient norm (an error names the
+//!    first bad one and nothing is changed), global-norm clipping of the
+//!    critic gradient (torso + head), Adam steps, and every
+//!    `target_update_period` steps a copy into the target networks.
+//!
+//! All losses and gradients are computed from the parameters as they were
+//! before this update (as Acme's D4PG learner does).
+//!
+//! # Discriminator features
+//!
+//! - `value`: the critic torso's features. With
+//!   `discriminator_grad_to_torso` D's gradient is added into the torso's
+//!   (and applied at the critic's learning rate, inside the critic's clip).
+//! - `pixels`: a second encoder of the same architecture trained by D's loss
+//!   ("GAIL pixels"; `discriminator_clip_norm` clips D and it together).
+//! - `random`: a second encoder, randomly initialised and frozen.
+//! - `cpc`: a frozen [`FeatureExtractor`] supplied by the caller.
+//!
+//! `D_goal` sees the same features as `D`, detached: only its head learns.
+
+use crate::AgentError;
+use crate::distributional::{Support, softmax};
+use crate::networks::{self, action_dim, copy_params, frames_to_tensor};
+use crate::reward::{StepSignals, mix_reward, uses_discriminator, uses_goal_discriminator};
+use nn::{
+    Adam, Module, Sequential, Tensor, clip_grad_global_norm_many, global_grad_norm, zero_grad,
+};
+use protocol::config::{Config, FeatureKind};
+use rand::SeedableRng;
+use serde::Serialize;
+
+/// A frozen feature network for the discriminator (the CPC encoder of the
+/// next issue): NCHW frames in `[0, 1]` to `[N, feature_dim]`.
+pub trait FeatureExtractor: Module {
+    /// Width of the features.
+    fn feature_dim(&self) -> usize;
+}
+
+/// One sampled batch of N-step sequences, borrowed from wherever it lies
+/// (the replay server's shared-memory sample, or a [`BatchBuffers`]).
+///
+/// Frames are RGB u8, `[S, S, 3]` each (NHWC, row 0 at the top). `B` is
+/// `d4pg.batch_size`, `N` is `d4pg.n_step`, `A` the action dimension.
+#[derive(Debug, Clone, Copy)]
+pub struct Batch<'a> {
+    /// `s_t`: `[B, S, S, 3]`.
+    pub obs: &'a [u8],
+    /// `a_t`: `[B, A]`, in `[-1, 1]`.
+    pub actions: &'a [f32],
+    /// Sparse task reward of each step: `[B, N]`.
+    pub sparse_rewards: &'a [f32],
+    /// Dense task reward of each step: `[B, N]`.
+    pub dense_rewards: &'a [f32],
+    /// `s_{t+1} .. s_{t+N}`: `[B, N, S, S, 3]`. Entries past a sequence's
+    /// `steps` are padding (any frame; repeating the last is customary) and
+    /// are ignored.
+    pub next_obs: &'a [u8],
+    /// Actual steps of each sequence, `1..=N` (fewer than N when an episode
+    /// ended first): `[B]`. `next_obs[b, steps - 1]` is the bootstrap state.
+    pub steps: &'a [u32],
+    /// Discount of the bootstrap value: `gamma^steps`, or 0 when the
+    /// sequence ended in a terminal state: `[B]`.
+    pub bootstrap_discount: &'a [f32],
+    /// Prioritized-replay importance weights (normalised by the replay
+    /// server, typically to a maximum of 1): `[B]`.
+    pub importance_weights: &'a [f32],
+}
+
+/// An owned batch, for tests, benchmarks and the lockstep mode.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchBuffers {
+    pub obs: Vec<u8>,
+    pub actions: Vec<f32>,
+    pub sparse_rewards: Vec<f32>,
+    pub dense_rewards: Vec<f32>,
+    pub next_obs: Vec<u8>,
+    pub steps: Vec<u32>,
+    pub bootstrap_discount: Vec<f32>,
+    pub importance_weights: Vec<f32>,
+}
+
+impl BatchBuffers {
+    /// A zero batch of the config's shape (full N-step sequences, unit weights).
+    pub fn zeros(config: &Config) -> Self {
+        let b = config.d4pg.batch_size;
+        let n = config.d4pg.n_step;
+        let frame = frame_len(config);
+        Self {
+            obs: vec![0; b * frame],
+            actions: vec![0.0; b * action_dim(config.env.task)],
+            sparse_rewards: vec![0.0; b * n],
+            dense_rewards: vec![0.0; b * n],
+            next_obs: vec![0; b * n * frame],
+            steps: vec![n as u32; b],
+            bootstrap_discount: vec![config.d4pg.discount.powi(n as i32); b],
+            importance_weights: vec![1.0; b],
+        }
+    }
+
+    /// Borrows it as a [`Batch`].
+    pub fn as_batch(&self) -> Batch<'_> {
+        Batch {
+            obs: &self.obs,
+            actions: &self.actions,
+            sparse_rewards: &self.sparse_rewards,
+            dense_rewards: &self.dense_rewards,
+            next_obs: &self.next_obs,
+            steps: &self.steps,
+            bootstrap_discount: &self.bootstrap_discount,
+            importance_weights: &self.importance_weights,
+        }
+    }
+}
+
+/// Bytes of one frame of the config's size.
+pub fn frame_len(config: &Config) -> usize {
+    let s = config.env.image_size as usize;
+    s * s * 3
+}
+
+/// What one update measured.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct UpdateMetrics {
+    /// The learner step after this update (1 after the first).
+    pub step: u64,
+    /// Importance-weighted mean cross-entropy of the critic.
+    pub critic_loss: f32,
+    /// `-mean Q(s, pi(s))`.
+    pub policy_loss: f32,
+    /// Mean `Q(s, pi(s))`.
+    pub mean_q: f32,
+    /// D's loss (Eq. 4: the sum of the agent and expert mean cross-entropies).
+    pub d_loss: f32,
+    /// Fraction of replay states D scores below 0.5.
+    pub d_accuracy_agent: f32,
+    /// Fraction of expert frames D scores above 0.5.
+    pub d_accuracy_expert: f32,
+    /// D_goal's loss (0 when the reward does not use it).
+    pub goal_d_loss: f32,
+    /// Fraction of goal frames D_goal scores above 0.5.
+    pub goal_d_accuracy_expert: f32,
+    /// Mean `D(s')` over the valid next states of the batch.
+    pub mean_imitation_reward: f32,
+    /// Mean mixed reward per valid step.
+    pub mean_reward: f32,
+    /// Critic gradient norm before clipping.
+    pub critic_grad_norm: f32,
+    /// Policy gradient norm.
+    pub policy_grad_norm: f32,
+    /// D's gradient norm before its optional clip.
+    pub d_grad_norm: f32,
+}
+
+enum DiscFeatures {
+    /// The critic torso.
+    Value,
+    /// A separate network: trained (pixels) or frozen (random, CPC).
+    Own {
+        net: Box<dyn Module>,
+        trainable: bool,
+    },
+}
+
+/// Preallocated work buffers; sized once at construction.
+struct Buffers {
+    frames: Tensor,
+    gather: Vec<u8>,
+    obs: Tensor,
+    features: Tensor,
+    critic_in: Tensor,
+    target: Tensor,
+    logit_grad: Tensor,
+    probs: Vec<f32>,
+    row_loss: Vec<f32>,
+    feat_grad: Tensor,
+    act_grad: Tensor,
+    d_next: Vec<f32>,
+    goal_next: Vec<f32>,
+    agent_feats: Tensor,
+    expert_feats: Tensor,
+    goal_feats: Tensor,
+    d_agent_grad: Tensor,
+    d_expert_grad: Tensor,
+    d_logits: Vec<f32>,
+    d_grad: Tensor,
+    zeros: Vec<f32>,
+    ones: Vec<f32>,
+    priorities: Vec<f32>,
+}
+
+/// The learner's networks, optimisers and counters.
+pub struct Learner {
+    pub(crate) config: Config,
+    support: Support,
+    action_dim: usize,
+    image_size: usize,
+    pub(crate) encoder: Sequential,
+    pub(crate) critic: Sequential,
+    pub(crate) policy: Sequential,
+    pub(crate) target_encoder: Sequential,
+    pub(crate) target_critic: Sequential,
+    pub(crate) target_policy: Sequential,
+    pub(crate) disc: Sequential,
+    pub(crate) goal_disc: Sequential,
+    disc_features: DiscFeatures,
+    pub(crate) critic_opt: Adam,
+    pub(crate) policy_opt: Adam,
+    pub(crate) disc_opt: Adam,
+    pub(crate) step: u64,
+    buf: Buffers,
+}
+
+/// Adam's moment decays and epsilon (PyTorch's and Sonnet's defaults).
+const ADAM_BETAS: (f32, f32) = (0.9, 0.999);
+const ADAM_EPS: f32 = 1e-8;
+
+fn check_len(name: &'static str, expected: usize, got: usize) -> Result<(), AgentError> {
+    if expected == got {
+        Ok(())
+    } else {
+        Err(AgentError::LengthMismatch {
+            name,
+            expected,
+            got,
+        })
+    }
+}
+
+fn check_finite(loss: &'static str, value: f32, step: u64) -> Result<(), AgentError> {
+    if value.is_finite() {
+        Ok(())
+    } else {
+        Err(AgentError::NonFinite { loss, value, step })
+    }
+}
+
+/// Writes `[a_rows ++ b_rows]` row by row into `out` (`[B, Fa + Fb]`).
+fn concat_rows(a: &[f32], fa: usize, b: &[f32], fb: usize, out: &mut Tensor) {
+    let rows = a.len() / fa;
+    out.resize(&[rows, fa + fb]);
+    for (r, dst) in out.data.chunks_exact_mut(fa + fb).enumerate() {
+        dst[..fa].copy_from_slice(&a[r * fa..(r + 1) * fa]);
+        dst[fa..].copy_from_slice(&b[r * fb..(r + 1) * fb]);
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Forward and backward of one half of a discriminator loss: features of
+/// one set (agent: `positive = false`, expert: `true`) through `head`, the
+/// mean sigmoid cross-entropy against the set's label, gradients accumulated
+/// into the head and (when asked) dL/dfeatures copied into `feat_grad`.
+/// Returns (loss, accuracy).
+fn disc_half(
+    head: &mut Sequential,
+    feats: &Tensor,
+    positive: bool,
+    buf_logits: &mut [f32],
+    buf_grad: &mut Tensor,
+    labels: &[f32],
+    feat_grad: Option<&mut Tensor>,
+) -> (f32, f32) {
+    let out = head.forward(feats);
+    buf_logits.copy_from_slice(&out.data);
+    buf_grad.resize(&out.shape);
+    let loss = nn::sigmoid_bce_with_logits(buf_logits, labels, &mut buf_grad.data);
+    let correct = buf_logits
+        .iter()
+        .filter(|&&z| if positive { z > 0.0 } else { z < 0.0 })
+        .count();
+    let grad_in = head.backward(buf_grad);
+    if let Some(g) = feat_grad {
+        g.copy_from(grad_in);
+    }
+    (loss, correct as f32 / buf_logits.len() as f32)
+}
+
+impl Learner {
+    /// Builds every network from `config` (seeded by `run.seed`), the target
+    /// networks as copies of the online ones. CPC features need
+    /// [`Learner::with_feature_extractor`].
+    pub fn new(config: &Config) -> Result<Self, AgentError> {
+        if config.imitation.features == FeatureKind::Cpc {
+            return Err(AgentError::MissingFeatureExtractor);
+        }
+        Self::build(config, None)
+    }
+
+    /// Builds the learner with a frozen pretrained feature extractor for D
+    /// (`imitation.features = "cpc"`).
+    pub fn with_feature_extractor(
+        config: &Config,
+        extractor: Box<dyn FeatureExtractor>,
+    ) -> Result<Self, AgentError> {
+        Self::build(config, Some(extractor))
+    }
+
+    fn build(
+        config: &Config,
+        extractor: Option<Box<dyn FeatureExtractor>>,
+    ) -> Result<Self, AgentError> {
+        let net = &config.network;
+        let d = &config.d4pg;
+        let im = &config.imitation;
+        networks::check_encoder_config(net, config.env.image_size)?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.run.seed);
+        let size = config.env.image_size;
+        let a = action_dim(config.env.task);
+        let f = net.feature_dim;
+        let encoder = networks::encoder("encoder", net, size, &mut rng);
+        let critic = networks::mlp("critic", f + a, &net.head_hidden, d.atoms, false, &mut rng);
+        let policy = networks::mlp("policy", f, &net.head_hidden, a, true, &mut rng);
+        let mut target_encoder = networks::encoder("target_encoder", net, size, &mut rng);
+        let mut target_critic = networks::mlp(
+            "target_critic",
+            f + a,
+            &net.head_hidden,
+            d.atoms,
+            false,
+            &mut rng,
+        );
+        let mut target_policy =
+            networks::mlp("target_policy", f, &net.head_hidden, a, true, &mut rng);
+        copy_params(&encoder, &mut target_encoder);
+        copy_params(&critic, &mut target_critic);
+        copy_params(&policy, &mut target_policy);
+        for t in [&mut target_encoder, &mut target_critic, &mut target_policy] {
+            t.set_trainable(false);
+        }
+        let (disc_features, fd) = match (im.features, extractor) {
+            (FeatureKind::Value, _) => (DiscFeatures::Value, f),
+            (FeatureKind::Pixels, _) => (
+                DiscFeatures::Own {
+                    net: Box::new(networks::encoder(
+                        "discriminator_encoder",
+                        net,
+                        size,
+                        &mut rng,
+                    )),
+                    trainable: true,
+                },
+                f,
+            ),
+            (FeatureKind::Random, _) => {
+                let mut e = networks::encoder("discriminator_encoder", net, size, &mut rng);
+                e.set_trainable(false);
+                (
+                    DiscFeatures::Own {
+                        net: Box::new(e),
+                        trainable: false,
+                    },
+                    f,
+                )
+            }
+            (FeatureKind::Cpc, Some(mut x)) => {
+                let dim = x.feature_dim();
+                x.set_trainable(false);
+                (
+                    DiscFeatures::Own {
+                        net: Box::new(ExtractorModule(x)),
+                        trainable: false,
+                    },
+                    dim,
+                )
+            }
+            (FeatureKind::Cpc, None) => return Err(AgentError::MissingFeatureExtractor),
+        };
+        let disc = networks::discriminator_head(
+            "discriminator",
+            fd,
+            im.discriminator_layers,
+            im.discriminator_hidden,
+            &mut rng,
+        );
+        let goal_disc = networks::discriminator_head(
+            "goal_discriminator",
+            fd,
+            im.discriminator_layers,
+            im.discriminator_hidden,
+            &mut rng,
+        );
+        let b = d.batch_size;
+        let n = d.n_step;
+        let frame = frame_len(config);
+        let buf = Buffers {
+            frames: Tensor::zeros([b, 3, size as usize, size as usize]),
+            gather: vec![0; b * frame],
+            obs: Tensor::zeros([b, 3, size as usize, size as usize]),
+            features: Tensor::zeros([b, f]),
+            critic_in: Tensor::zeros([b, f + a]),
+            target: Tensor::zeros([b, d.atoms]),
+            logit_grad: Tensor::zeros([b, d.atoms]),
+            probs: vec![0.0; d.atoms],
+            row_loss: vec![0.0; b],
+            feat_grad: Tensor::zeros([b, f]),
+            act_grad: Tensor::zeros([b, a]),
+            d_next: vec![0.0; b * n],
+            goal_next: vec![0.0; b * n],
+            agent_feats: Tensor::zeros([b, fd]),
+            expert_feats: Tensor::zeros([b, fd]),
+            goal_feats: Tensor::zeros([b, fd]),
+            d_agent_grad: Tensor::zeros([b, fd]),
+            d_expert_grad: Tensor::zeros([b, fd]),
+            d_logits: vec![0.0; b],
+            d_grad: Tensor::zeros([b, 1]),
+            zeros: vec![0.0; b],
+            ones: vec![1.0; b],
+            priorities: vec![0.0; b],
+        };
+        Ok(Self {
+            config: config.clone(),
+            support: Support::new(d.v_min, d.v_max, d.atoms),
+            action_dim: a,
+            image_size: size as usize,
+            encoder,
+            critic,
+            policy,
+            target_encoder,
+            target_critic,
+            target_policy,
+            disc,
+            goal_disc,
+            disc_features,
+            critic_opt: Adam::new(d.critic_lr, ADAM_BETAS.0, ADAM_BETAS.1, ADAM_EPS),
+            policy_opt: Adam::new(d.actor_lr, ADAM_BETAS.0, ADAM_BETAS.1, ADAM_EPS),
+            disc_opt: Adam::new(im.discriminator_lr, ADAM_BETAS.0, ADAM_BETAS.1, ADAM_EPS),
+            step: 0,
+            buf,
+        })
+    }
+
+    /// The configuration it was built from.
+    pub fn config(&self) -> &Config {
+        &self.config
+    }
+
+    /// Learner steps taken (updates applied).
+    pub fn step(&self) -> u64 {
+        self.step
+    }
+
+    /// The priorities of the last update's samples: the unweighted
+    /// per-sample critic cross-entropy, in batch order.
+    pub fn priorities(&self) -> &[f32] {
+        &self.buf.priorities
+    }
+
+    /// `D(s')` of the last update's next states, `[B, N]`.
+    pub fn imitation_rewards(&self) -> &[f32] {
+        &self.buf.d_next
+    }
+
+    /// Every module, with a stable name, for checkpoints.
+    pub(crate) fn modules(&self) -> Vec<(&'static str, &dyn Module)> {
+        let mut v: Vec<(&'static str, &dyn Module)> = vec![
+            ("encoder", &self.encoder),
+            ("critic", &self.critic),
+            ("policy", &self.policy),
+            ("target_encoder", &self.target_encoder),
+            ("target_critic", &self.target_critic),
+            ("target_policy", &self.target_policy),
+            ("discriminator", &self.disc),
+            ("goal_discriminator", &self.goal_disc),
+        ];
+        if let DiscFeatures::Own { net, .. } = &self.disc_features {
+            v.push(("discriminator_features", net.as_ref()));
+        }
+        v
+    }
+
+    /// Every module, mutably, in the order of [`Learner::modules`].
+    pub(crate) fn modules_mut(&mut self) -> Vec<&mut dyn Module> {
+        let mut v: Vec<&mut dyn Module> = vec![
+            &mut self.encoder,
+            &mut self.critic,
+            &mut self.policy,
+            &mut self.target_encoder,
+            &mut self.target_critic,
+            &mut self.target_policy,
+            &mut self.disc,
+            &mut self.goal_disc,
+        ];
+        if let DiscFeatures::Own { net, .. } = &mut self.disc_features {
+            v.push(net.as_mut());
+        }
+        v
+    }
+
+    /// The modules an actor needs (policy + D), in blob order: the torso,
+    /// the policy head, D's head and, for non-value features, D's own network.
+    pub fn acting_modules(&self) -> Vec<&dyn Module> {
+        let mut v: Vec<&dyn Module> = vec![&self.encoder, &self.policy, &self.disc];
+        if let DiscFeatures::Own { net, .. } = &self.disc_features {
+            v.push(net.as_ref());
+        }
+        v
+    }
+
+    /// Bytes of the parameter blob [`Learner::write_blob`] writes.
+    pub fn blob_len(&self) -> usize {
+        crate::acting::blob_size(&self.acting_modules()).total()
+    }
+
+    /// Writes the acting parameters, versioned by the learner step, into
+    /// `out` (at least [`Learner::blob_len`] bytes; typically a loaned
+    /// shared-memory slice). Returns the bytes written.
+    pub fn write_blob(&self, out: &mut [u8]) -> Result<usize, AgentError> {
+        crate::acting::write_blob(&self.acting_modules(), self.step, out)
+    }
+
+    fn check_inputs(
+        &self,
+        batch: &Batch<'_>,
+        expert: &[u8],
+        goal: &[u8],
+    ) -> Result<(), AgentError> {
+        let b = self.config.d4pg.batch_size;
+        let n = self.config.d4pg.n_step;
+        let frame = frame_len(&self.config);
+        check_len("batch.obs", b * frame, batch.obs.len())?;
+        check_len("batch.actions", b * self.action_dim, batch.actions.len())?;
+        check_len("batch.sparse_rewards", b * n, batch.sparse_rewards.len())?;
+        check_len("batch.dense_rewards", b * n, batch.dense_rewards.len())?;
+        check_len("batch.next_obs", b * n * frame, batch.next_obs.len())?;
+        check_len("batch.steps", b, batch.steps.len())?;
+        check_len(
+            "batch.bootstrap_discount",
+            b,
+            batch.bootstrap_discount.len(),
+        )?;
+        check_len(
+            "batch.importance_weights",
+            b,
+            batch.importance_weights.len(),
+        )?;
+        check_len("expert_frames", b * frame, expert.len())?;
+        if uses_goal_discriminator(self.config.imitation.reward) {
+            check_len("goal_frames", b * frame, goal.len())?;
+        }
+        if let Some(&s) = batch.steps.iter().find(|&&s| s == 0 || s as usize > n) {
+            return Err(AgentError::Config {
+                field: "batch.steps",
+                value: s.to_string(),
+                reason: "every sequence needs 1..=n_step steps",
+            });
+        }
+        Ok(())
+    }
+
+    /// One learner step on `batch`, with `expert_frames` (`[B, S, S, 3]`,
+    /// sampled from the demonstrations) and `goal_frames` (the same shape,
+    /// from the last 1/M of each demonstration; may be empty unless the
+    /// reward is `goal-imitation`). On success the parameters have moved and
+    /// [`Learner::priorities`] holds the new priorities; on a non-finite loss
+    /// or gradient the error names it and nothing has changed.
+    pub fn update(
+        &mut self,
+        batch: &Batch<'_>,
+        expert_frames: &[u8],
+        goal_frames: &[u8],
+    ) -> Result<UpdateMetrics, AgentError> {
+        self.check_inputs(batch, expert_frames, goal_frames)?;
+        let cfg = &self.config;
+        let b = cfg.d4pg.batch_size;
+        let n = cfg.d4pg.n_step;
+        let gamma = cfg.d4pg.discount;
+        let kind = cfg.imitation.reward;
+        let alpha = cfg.imitation.alpha;
+        let use_d = uses_discriminator(kind);
+        let use_goal = uses_goal_discriminator(kind);
+        let grad_to_torso = cfg.imitation.discriminator_grad_to_torso;
+        let frame = frame_len(cfg);
+        let size = self.image_size;
+        let f = cfg.network.feature_dim;
+        let a = self.action_dim;
+        let atoms = cfg.d4pg.atoms;
+        let step = self.step;
+        let buf = &mut self.buf;
+
+        for m in [
+            &mut self.encoder,
+            &mut self.critic,
+            &mut self.policy,
+            &mut self.disc,
+            &mut self.goal_disc,
+        ] {
+            zero_grad(m);
+        }
+        if let DiscFeatures::Own { net, .. } = &mut self.disc_features {
+            zero_grad(net.as_mut());
+        }
+
+        // 1. D(s') and D_goal(s') on the next states, step by step.
+        if use_d {
+            for k in 0..n {
+                for s in 0..b {
+                    let src = (s * n + k) * frame;
+                    buf.gather[s * frame..(s + 1) * frame]
+                        .copy_from_slice(&batch.next_obs[src..src + frame]);
+                }
+                frames_to_tensor(&buf.gather, b, size, &mut buf.frames);
+                let feats = match &mut self.disc_features {
+                    DiscFeatures::Value => self.encoder.forward(&buf.frames),
+                    DiscFeatures::Own { net, .. } => net.forward(&buf.frames),
+                };
+                let logits = self.disc.forward(feats);
+                for s in 0..b {
+                    buf.d_next[s * n + k] = sigmoid(logits.data[s]);
+                }
+                if use_goal {
+                    let logits = self.goal_disc.forward(feats);
+                    for s in 0..b {
+                        buf.goal_next[s * n + k] = sigmoid(logits.data[s]);
+                    }
+                }
+            }
+        }
+
+        // 2. The projected N-step target distribution.
+        for s in 0..b {
+            let last = batch.steps[s] as usize - 1;
+            let src = (s * n + last) * frame;
+            buf.gather[s * frame..(s + 1) * frame]
+                .copy_from_slice(&batch.next_obs[src..src + frame]);
+        }
+        frames_to_tensor(&buf.gather, b, size, &mut buf.frames);
+        let target_feats = self.target_encoder.forward(&buf.frames);
+        let target_actions = self.target_policy.forward(target_feats);
+        concat_rows(
+            &target_feats.data,
+            f,
+            &target_actions.data,
+            a,
+            &mut buf.critic_in,
+        );
+        let target_logits = self.target_critic.forward(&buf.critic_in);
+        let mut reward_sum = 0.0f64;
+        let mut imitation_sum = 0.0f64;
+        let mut valid_steps = 0usize;
+        for s in 0..b {
+            let steps = batch.steps[s] as usize;
+            // Mix the per-step rewards into the (reused) d_next row of this sample.
+            let mut ret = 0.0f32;
+            let mut weight = 1.0f32;
+            for k in 0..steps {
+                let i = s * n + k;
+                let signals = StepSignals {
+                    sparse: batch.sparse_rewards[i],
+                    dense: batch.dense_rewards[i],
+                    imitation: if use_d { buf.d_next[i] } else { 0.0 },
+                    goal: if use_goal { buf.goal_next[i] } else { 0.0 },
+                };
+                let r = mix_reward(kind, alpha, signals);
+                reward_sum += f64::from(r);
+                imitation_sum += f64::from(signals.imitation);
+                ret += weight * r;
+                weight *= gamma;
+            }
+            valid_steps += steps;
+            softmax(
+                &target_logits.data[s * atoms..(s + 1) * atoms],
+                &mut buf.probs,
+            );
+            let row = &mut buf.target.data[s * atoms..(s + 1) * atoms];
+            self.support
+                .project(&buf.probs, ret, batch.bootstrap_discount[s], row);
+        }
+
+        // Expert and goal features that do not need the torso's cache.
+        let value_feats = matches!(self.disc_features, DiscFeatures::Value);
+        if value_feats {
+            if !grad_to_torso {
+                frames_to_tensor(expert_frames, b, size, &mut buf.frames);
+                buf.expert_feats
+                    .copy_from(self.encoder.forward(&buf.frames));
+            }
+            if use_goal {
+                frames_to_tensor(goal_frames, b, size, &mut buf.frames);
+                buf.goal_feats.copy_from(self.encoder.forward(&buf.frames));
+            }
+        }
+
+        // 3. The torso on s_t (kept for its backward), then the policy loss.
+        frames_to_tensor(batch.obs, b, size, &mut buf.obs);
+        buf.features.copy_from(self.encoder.forward(&buf.obs));
+        let policy_actions = self.policy.forward(&buf.features);
+        concat_rows(
+            &buf.features.data,
+            f,
+            &policy_actions.data,
+            a,
+            &mut buf.critic_in,
+        );
+        let logits = self.critic.forward(&buf.critic_in);
+        buf.logit_grad.resize(&logits.shape);
+        let mut q_sum = 0.0f64;
+        for s in 0..b {
+            softmax(&logits.data[s * atoms..(s + 1) * atoms], &mut buf.probs);
+            let q = self.support.mean(&buf.probs);
+            q_sum += f64::from(q);
+            let g = &mut buf.logit_grad.data[s * atoms..(s + 1) * atoms];
+            for (i, gi) in g.iter_mut().enumerate() {
+                *gi = -buf.probs[i] * (self.support.atom(i) - q) / b as f32;
+            }
+        }
+        let mean_q = (q_sum / b as f64) as f32;
+        let policy_loss = -mean_q;
+        let d_input = self.critic.backward(&buf.logit_grad);
+        buf.act_grad.resize(&[b, a]);
+        for s in 0..b {
+            buf.act_grad.data[s * a..(s + 1) * a]
+                .copy_from_slice(&d_input.data[s * (f + a) + f..(s + 1) * (f + a)]);
+        }
+        self.policy.backward(&buf.act_grad);
+        zero_grad(&mut self.critic);
+
+        // 5a. D's agent half on value features (before the torso's backward).
+        let mut d_loss = 0.0;
+        let mut acc_agent = 0.0;
+        let acc_expert;
+        if value_feats {
+            let (l, acc) = disc_half(
+                &mut self.disc,
+                &buf.features,
+                false,
+                &mut buf.d_logits,
+                &mut buf.d_grad,
+                &buf.zeros,
+                grad_to_torso.then_some(&mut buf.d_agent_grad),
+            );
+            d_loss += l;
+            acc_agent = acc;
+            buf.agent_feats.copy_from(&buf.features);
+        }
+
+        // 4. The critic loss and its backward into the torso.
+        concat_rows(&buf.features.data, f, batch.actions, a, &mut buf.critic_in);
+        let logits = self.critic.forward(&buf.critic_in);
+        nn::softmax_cross_entropy(logits, &buf.target, &mut buf.logit_grad, &mut buf.row_loss);
+        let mut critic_sum = 0.0f64;
+        for s in 0..b {
+            let w = batch.importance_weights[s];
+            critic_sum += f64::from(w * buf.row_loss[s]);
+            buf.priorities[s] = buf.row_loss[s];
+            for g in &mut buf.logit_grad.data[s * atoms..(s + 1) * atoms] {
+                *g *= w / b as f32;
+            }
+        }
+        let critic_loss = (critic_sum / b as f64) as f32;
+        let d_input = self.critic.backward(&buf.logit_grad);
+        buf.feat_grad.resize(&[b, f]);
+        for s in 0..b {
+            buf.feat_grad.data[s * f..(s + 1) * f]
+                .copy_from_slice(&d_input.data[s * (f + a)..s * (f + a) + f]);
+        }
+        if value_feats && grad_to_torso {
+            for (g, d) in buf.feat_grad.data.iter_mut().zip(&buf.d_agent_grad.data) {
+                *g += d;
+            }
+        }
+        self.encoder.backward(&buf.feat_grad);
+
+        // 5b. The rest of D (and D_goal).
+        match &mut self.disc_features {
+            DiscFeatures::Value => {
+                if grad_to_torso {
+                    frames_to_tensor(expert_frames, b, size, &mut buf.frames);
+                    buf.expert_feats
+                        .copy_from(self.encoder.forward(&buf.frames));
+                }
+                let (l, acc) = disc_half(
+                    &mut self.disc,
+                    &buf.expert_feats,
+                    true,
+                    &mut buf.d_logits,
+                    &mut buf.d_grad,
+                    &buf.ones,
+                    grad_to_torso.then_some(&mut buf.d_expert_grad),
+                );
+                d_loss += l;
+                acc_expert = acc;
+                if grad_to_torso {
+                    self.encoder.backward(&buf.d_expert_grad);
+                }
+            }
+            DiscFeatures::Own { net, trainable } => {
+                let trainable = *trainable;
+                buf.agent_feats.copy_from(net.forward(&buf.obs));
+                let (l, acc) = disc_half(
+                    &mut self.disc,
+                    &buf.agent_feats,
+                    false,
+                    &mut buf.d_logits,
+                    &mut buf.d_grad,
+                    &buf.zeros,
+                    trainable.then_some(&mut buf.d_agent_grad),
+                );
+                d_loss += l;
+                acc_agent = acc;
+                if trainable {
+                    net.backward(&buf.d_agent_grad);
+                }
+                frames_to_tensor(expert_frames, b, size, &mut buf.frames);
+                buf.expert_feats.copy_from(net.forward(&buf.frames));
+                let (l, acc) = disc_half(
+                    &mut self.disc,
+                    &buf.expert_feats,
+                    true,
+                    &mut buf.d_logits,
+                    &mut buf.d_grad,
+                    &buf.ones,
+                    trainable.then_some(&mut buf.d_expert_grad),
+                );
+                d_loss += l;
+                acc_expert = acc;
+                if trainable {
+                    net.backward(&buf.d_expert_grad);
+                }
+                if use_goal {
+                    frames_to_tensor(goal_frames, b, size, &mut buf.frames);
+                    buf.goal_feats.copy_from(net.forward(&buf.frames));
+                }
+            }
+        }
+        let (mut goal_loss, mut goal_acc) = (0.0, 0.0);
+        if use_goal {
+            let (l0, _) = disc_half(
+                &mut self.goal_disc,
+                &buf.agent_feats,
+                false,
+                &mut buf.d_logits,
+                &mut buf.d_grad,
+                &buf.zeros,
+                None,
+            );
+            let (l1, acc) = disc_half(
+                &mut self.goal_disc,
+                &buf.goal_feats,
+                true,
+                &mut buf.d_logits,
+                &mut buf.d_grad,
+                &buf.ones,
+                None,
+            );
+            goal_loss = l0 + l1;
+            goal_acc = acc;
+        }
+
+        // 6. Checks, clipping, steps.
+        check_finite("critic_loss", critic_loss, step)?;
+        check_finite("policy_loss", policy_loss, step)?;
+        check_finite("d_loss", d_loss, step)?;
+        check_finite("goal_d_loss", goal_loss, step)?;
+        let critic_norm = nn::global_grad_norm(&[&self.encoder, &self.critic]);
+        check_finite("critic_grad_norm", critic_norm, step)?;
+        let policy_norm = global_grad_norm(&[&self.policy]);
+        check_finite("policy_grad_norm", policy_norm, step)?;
+        let d_norm = match &self.disc_features {
+            DiscFeatures::Own {
+                net,
+                trainable: true,
+            } => global_grad_norm(&[&self.disc, net.as_ref()]),
+            _ => global_grad_norm(&[&self.disc]),
+        };
+        check_finite("d_grad_norm", d_norm, step)?;
+
+        clip_grad_global_norm_many(
+            &mut [&mut self.encoder, &mut self.critic],
+            cfg.d4pg.critic_clip_norm,
+        );
+        let d_clip = cfg.imitation.discriminator_clip_norm;
+        if d_clip > 0.0 {
+            match &mut self.disc_features {
+                DiscFeatures::Own {
+                    net,
+                    trainable: true,
+                } => {
+                    clip_grad_global_norm_many(&mut [&mut self.disc, net.as_mut()], d_clip);
+                }
+                _ => {
+                    clip_grad_global_norm_many(&mut [&mut self.disc], d_clip);
+                }
+            }
+        }
+        self.critic_opt.step(&mut self.encoder);
+        self.critic_opt.step(&mut self.critic);
+        self.policy_opt.step(&mut self.policy);
+        self.disc_opt.step(&mut self.disc);
+        if let DiscFeatures::Own {
+            net,
+            trainable: true,
+        } = &mut self.disc_features
+        {
+            self.disc_opt.step(net.as_mut());
+        }
+        if use_goal {
+            self.disc_opt.step(&mut self.goal_disc);
+        }
+        self.step += 1;
+        if self.step % cfg.d4pg.target_update_period.max(1) == 0 {
+            copy_params(&self.encoder, &mut self.target_encoder);
+            copy_params(&self.critic, &mut self.target_critic);
+            copy_params(&self.policy, &mut self.target_policy);
+        }
+        let valid = valid_steps.max(1) as f64;
+        Ok(UpdateMetrics {
+            step: self.step,
+            critic_loss,
+            policy_loss,
+            mean_q,
+            d_loss,
+            d_accuracy_agent: acc_agent,
+            d_accuracy_expert: acc_expert,
+            goal_d_loss: goal_loss,
+            goal_d_accuracy_expert: goal_acc,
+            mean_imitation_reward: (imitation_sum / valid) as f32,
+            mean_reward: (reward_sum / valid) as f32,
+            critic_grad_norm: critic_norm,
+            policy_grad_norm: policy_norm,
+            d_grad_norm: d_norm,
+        })
+    }
+
+    /// `D(s)` for `B` frames (`[B, S, S, 3]`), with the current
+    /// discriminator; written into `out` (`[B]`). Used by tests and
+    /// evaluation; the actor uses [`crate::ActingNetworks`].
+    pub fn discriminator_scores(
+        &mut self,
+        frames: &[u8],
+        out: &mut [f32],
+    ) -> Result<(), AgentError> {
+        let b = self.config.d4pg.batch_size;
+        check_len("frames", b * frame_len(&self.config), frames.len())?;
+        check_len("out", b, out.len())?;
+        frames_to_tensor(frames, b, self.image_size, &mut self.buf.frames);
+        let feats = match &mut self.disc_features {
+            DiscFeatures::Value => self.encoder.forward(&self.buf.frames),
+            DiscFeatures::Own { net, .. } => net.forward(&self.buf.frames),
+        };
+        let logits = self.disc.forward(feats);
+        for (o, &z) in out.iter_mut().zip(&logits.data) {
+            *o = sigmoid(z);
+        }
+        Ok(())
+    }
+}
+
+/// Adapts a boxed [`FeatureExtractor`] to a boxed [`Module`].
+pub(crate) struct ExtractorModule(pub(crate) Box<dyn FeatureExtractor>);
+
+impl Module for ExtractorModule {
+    fn forward(&mut self, input: &Tensor) -> &Tensor {
+        self.0.forward(input)
+    }
+    fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
+        self.0.backward(grad_output)
+    }
+    fn visit_params(&self, f: &mut dyn FnMut(&nn::Param)) {
+        self.0.visit_params(f)
+    }
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut nn::Param)) {
+        self.0.visit_params_mut(f)
+    }
+}

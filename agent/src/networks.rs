@@ -1,0 +1,301 @@
+//! The paper's networks (section 7.5), built from one [`NetworkConfig`] for
+//! every profile.
+//!
+//! # Encoder (the shared torso)
+//!
+//! Input: `[N, 3, S, S]` frames scaled to `[0, 1]`. One block per entry `C`
+//! of `encoder_channels`, each of `convs_per_block` 3x3 convolutions:
+//!
+//! ```text
+//! block b:  conv(stride 2, -> C) -> InstanceNorm -> ELU
+//!           then (convs_per_block - 1) / 2 residual units, each
+//!           x + [conv -> InstanceNorm -> ELU -> conv -> InstanceNorm -> ELU](x)
+//! then      Flatten -> Linear(C_last * (S / 2^blocks)^2 -> feature_dim) -> LayerNorm -> tanh
+//! ```
+//!
+//! `convs_per_block` must be odd; 5 with channels `[64, 128, 256, 512]` is
+//! the paper's twenty convolutional layers. The tanh after the layer norm
+//! bounds the features (as Acme's layer-norm torsos do), which keeps the
+//! single-layer discriminator on them well scaled.
+//!
+//! # Heads
+//!
+//! Three-layer MLPs with ELU between layers (`head_hidden` sets the hidden
+//! widths, the paper's `[1024, 1024]`):
+//! - critic: `[features ++ action] -> hidden -> atoms` logits of the
+//!   categorical return distribution;
+//! - policy: `features -> hidden -> action_dim -> tanh`, on the critic
+//!   torso's features with the gradient stopped (the policy never trains the
+//!   torso; Acme's pixel D4PG does the same).
+//!
+//! The discriminator head is `Linear(features -> 1)` (logit; `D = sigmoid`),
+//! or with `discriminator_layers = L > 1`, `L - 1` hidden layers of
+//! `discriminator_hidden` units with ELU first.
+
+use crate::AgentError;
+use nn::{
+    Conv2d, Elu, Flatten, InstanceNorm2d, LayerNorm, Linear, Module, Residual, Sequential, Tanh,
+    Tensor,
+};
+use protocol::config::{NetworkConfig, Task};
+use rand::Rng;
+
+/// Action dimensions of the Jaco arm (6 arm joints + 3 fingers).
+pub const STACK_ACTION_DIM: usize = 9;
+/// Action dimensions of the planar walker.
+pub const WALKER_ACTION_DIM: usize = 6;
+
+/// The action dimension of a task.
+pub fn action_dim(task: Task) -> usize {
+    match task {
+        Task::Stack => STACK_ACTION_DIM,
+        Task::Walker => WALKER_ACTION_DIM,
+    }
+}
+
+/// Checks the encoder shape against the frame size.
+pub fn check_encoder_config(net: &NetworkConfig, image_size: u32) -> Result<(), AgentError> {
+    if net.convs_per_block % 2 == 0 {
+        return Err(AgentError::Config {
+            field: "network.convs_per_block",
+            value: net.convs_per_block.to_string(),
+            reason: "must be odd: one strided convolution plus residual pairs",
+        });
+    }
+    let down = 1usize << net.encoder_channels.len();
+    if net.encoder_channels.is_empty() || image_size as usize % down != 0 || image_size == 0 {
+        return Err(AgentError::Config {
+            field: "env.image_size",
+            value: image_size.to_string(),
+            reason: "must be a positive multiple of 2^(number of encoder blocks)",
+        });
+    }
+    if net.feature_dim == 0 {
+        return Err(AgentError::Config {
+            field: "network.feature_dim",
+            value: "0".into(),
+            reason: "must be at least 1",
+        });
+    }
+    Ok(())
+}
+
+/// Builds the residual encoder (see the module docs) with parameters named
+/// `{prefix}.block{b}.conv{i}.*`, `{prefix}.block{b}.norm{i}.*`,
+/// `{prefix}.fc.*` and `{prefix}.fc_norm.*`.
+pub fn encoder<R: Rng + ?Sized>(
+    prefix: &str,
+    net: &NetworkConfig,
+    image_size: u32,
+    rng: &mut R,
+) -> Sequential {
+    let mut layers: Vec<Box<dyn Module>> = Vec::new();
+    let mut in_ch = 3;
+    for (b, &ch) in net.encoder_channels.iter().enumerate() {
+        let p = format!("{prefix}.block{b}");
+        let first = Conv2d::new(format!("{p}.conv0"), in_ch, ch, 2, rng).with_input_grad(b > 0);
+        layers.push(Box::new(first));
+        layers.push(Box::new(InstanceNorm2d::new(format!("{p}.norm0"), ch)));
+        layers.push(Box::new(Elu::new()));
+        for unit in 0..(net.convs_per_block - 1) / 2 {
+            let i = 1 + 2 * unit;
+            let j = i + 1;
+            let body: Vec<Box<dyn Module>> = vec![
+                Box::new(Conv2d::new(format!("{p}.conv{i}"), ch, ch, 1, rng)),
+                Box::new(InstanceNorm2d::new(format!("{p}.norm{i}"), ch)),
+                Box::new(Elu::new()),
+                Box::new(Conv2d::new(format!("{p}.conv{j}"), ch, ch, 1, rng)),
+                Box::new(InstanceNorm2d::new(format!("{p}.norm{j}"), ch)),
+                Box::new(Elu::new()),
+            ];
+            layers.push(Box::new(Residual::new(Box::new(Sequential::new(body)))));
+        }
+        in_ch = ch;
+    }
+    let side = image_size as usize >> net.encoder_channels.len();
+    layers.push(Box::new(Flatten::new()));
+    layers.push(Box::new(Linear::new(
+        format!("{prefix}.fc"),
+        in_ch * side * side,
+        net.feature_dim,
+        rng,
+    )));
+    layers.push(Box::new(LayerNorm::new(
+        format!("{prefix}.fc_norm"),
+        net.feature_dim,
+    )));
+    layers.push(Box::new(Tanh::new()));
+    Sequential::new(layers)
+}
+
+/// An MLP `in -> hidden... -> out` with ELU between layers, parameters
+/// named `{prefix}.fc{i}.*`; `tanh_output` appends a tanh.
+pub fn mlp<R: Rng + ?Sized>(
+    prefix: &str,
+    input: usize,
+    hidden: &[usize],
+    output: usize,
+    tanh_output: bool,
+    rng: &mut R,
+) -> Sequential {
+    let mut layers: Vec<Box<dyn Module>> = Vec::new();
+    let mut width = input;
+    for (i, &h) in hidden.iter().enumerate() {
+        layers.push(Box::new(Linear::new(
+            format!("{prefix}.fc{i}"),
+            width,
+            h,
+            rng,
+        )));
+        layers.push(Box::new(Elu::new()));
+        width = h;
+    }
+    layers.push(Box::new(Linear::new(
+        format!("{prefix}.fc{}", hidden.len()),
+        width,
+        output,
+        rng,
+    )));
+    if tanh_output {
+        layers.push(Box::new(Tanh::new()));
+    }
+    Sequential::new(layers)
+}
+
+/// The discriminator head on features: `discriminator_layers` linear layers
+/// ending in one logit.
+pub fn discriminator_head<R: Rng + ?Sized>(
+    prefix: &str,
+    feature_dim: usize,
+    layers: usize,
+    hidden: usize,
+    rng: &mut R,
+) -> Sequential {
+    let hidden_widths = vec![hidden; layers.saturating_sub(1)];
+    mlp(prefix, feature_dim, &hidden_widths, 1, false, rng)
+}
+
+/// Converts `n` RGB u8 frames (`[N, S, S, 3]`, row 0 at the top, as the
+/// renderer writes them) into an NCHW tensor scaled to `[0, 1]`, reusing
+/// `out`'s allocation.
+pub fn frames_to_tensor(frames: &[u8], n: usize, size: usize, out: &mut Tensor) {
+    let plane = size * size;
+    assert_eq!(
+        frames.len(),
+        n * plane * 3,
+        "frames: expected {n} frames of {size}x{size}x3"
+    );
+    out.resize(&[n, 3, size, size]);
+    const SCALE: f32 = 1.0 / 255.0;
+    for (frame, dst) in frames
+        .chunks_exact(plane * 3)
+        .zip(out.data.chunks_exact_mut(plane * 3))
+    {
+        let (r, rest) = dst.split_at_mut(plane);
+        let (g, b) = rest.split_at_mut(plane);
+        for (i, px) in frame.chunks_exact(3).enumerate() {
+            r[i] = f32::from(px[0]) * SCALE;
+            g[i] = f32::from(px[1]) * SCALE;
+            b[i] = f32::from(px[2]) * SCALE;
+        }
+    }
+}
+
+/// Copies every parameter value of `src` into `dst` (same architecture,
+/// possibly other names), in visiting order. Allocates nothing.
+pub fn copy_params(src: &dyn Module, dst: &mut dyn Module) {
+    let mut i = 0;
+    dst.visit_params_mut(&mut |d| {
+        let mut j = 0;
+        src.visit_params(&mut |s| {
+            if j == i {
+                assert_eq!(s.shape, d.shape, "copy_params: {} vs {}", s.name, d.name);
+                d.value.copy_from_slice(&s.value);
+            }
+            j += 1;
+        });
+        i += 1;
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn paper_encoder_has_twenty_convolutions() {
+        let net = NetworkConfig {
+            encoder_channels: vec![64, 128, 256, 512],
+            convs_per_block: 5,
+            feature_dim: 2048,
+            head_hidden: vec![1024, 1024],
+        };
+        check_encoder_config(&net, 128).unwrap();
+        // Count parameters named conv*.weight without building the huge
+        // network twice: build it once.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let enc = encoder("encoder", &net, 128, &mut rng);
+        let mut convs = 0;
+        let mut fc_in = 0;
+        enc.visit_params(&mut |p| {
+            if p.name.contains(".conv") && p.name.ends_with(".weight") {
+                convs += 1;
+            }
+            if p.name == "encoder.fc.weight" {
+                fc_in = p.shape[1];
+            }
+        });
+        assert_eq!(convs, 20);
+        assert_eq!(fc_in, 512 * 8 * 8);
+    }
+
+    #[test]
+    fn even_convs_per_block_is_rejected() {
+        let net = NetworkConfig {
+            convs_per_block: 4,
+            ..NetworkConfig::default()
+        };
+        assert!(matches!(
+            check_encoder_config(&net, 64),
+            Err(AgentError::Config {
+                field: "network.convs_per_block",
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn encoder_output_is_bounded_features() {
+        let net = NetworkConfig {
+            encoder_channels: vec![4, 8],
+            convs_per_block: 3,
+            feature_dim: 10,
+            head_hidden: vec![8],
+        };
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut enc = encoder("e", &net, 16, &mut rng);
+        let frames: Vec<u8> = (0..2 * 16 * 16 * 3).map(|i| (i * 7 % 256) as u8).collect();
+        let mut x = Tensor::default();
+        frames_to_tensor(&frames, 2, 16, &mut x);
+        assert_eq!(x.shape, vec![2, 3, 16, 16]);
+        // channel planes: pixel 1 of frame 0, green = frames[4] / 255
+        assert!((x.data[16 * 16 + 1] - frames[4] as f32 / 255.0).abs() < 1e-6);
+        let y = enc.forward(&x);
+        assert_eq!(y.shape, vec![2, 10]);
+        assert!(y.data.iter().all(|v| v.abs() <= 1.0));
+    }
+
+    #[test]
+    fn copy_params_makes_identical_networks() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let a = mlp("a", 4, &[5], 3, true, &mut rng);
+        let mut b = mlp("b", 4, &[5], 3, true, &mut rng);
+        copy_params(&a, &mut b);
+        let mut va = Vec::new();
+        a.visit_params(&mut |p| va.extend_from_slice(&p.value));
+        let mut vb = Vec::new();
+        b.visit_params(&mut |p| vb.extend_from_slice(&p.value));
+        assert_eq!(va, vb);
+    }
+}
