@@ -1,0 +1,134 @@
+//! Actor → replay server: one message per environment time step.
+//!
+//! A message is a *time step* in the dm_env sense: the observation `s_t`
+//! (the frame, in the `[u8]` slice payload) together with the action
+//! `a_{t-1}`, the rewards `r_{t-1}` and the discount `d_{t-1}` that led to
+//! it (all in the [`TransitionHeader`] user header). The first message of an
+//! episode (`step == 0`, flag [`flags::FIRST`]) carries the reset frame and no
+//! action. Each frame therefore crosses shared memory exactly once and is
+//! stored once: `s'` of step `t` is `s` of step `t + 1`.
+//!
+//! Episode ends are marked on the last message ([`flags::LAST`]) with the
+//! reason: [`flags::TERMINAL`] (a true terminal state: the actor sends
+//! `discount = 0`, no bootstrap), [`flags::TRUNCATED`] (the step limit) or
+//! [`flags::EARLY_TERMINATION`] (`D(s') < beta`, Algorithm 1 of the paper).
+//! Both truncations are *not* terminal: the actor sends `discount = 1` and
+//! the learner bootstraps from the last state, as Acme does for time limits.
+//! The replay server uses the per-step `discount` exactly as sent, so an
+//! actor that wants early termination to be terminal sends `discount = 0`.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Room for the action vector: the Jaco has 9 actuators, the walker 6
+/// (`action_dim` says how many are used; the rest are zero).
+pub const ACTION_CAPACITY: usize = 9;
+
+/// Bits of [`TransitionHeader::flags`].
+pub mod flags {
+    /// First step of an episode (the reset frame; no action, no reward).
+    pub const FIRST: u32 = 1 << 0;
+    /// Last step of an episode; one of the reasons below is also set.
+    pub const LAST: u32 = 1 << 1;
+    /// The episode reached a terminal state (discount 0).
+    pub const TERMINAL: u32 = 1 << 2;
+    /// The episode hit its step limit (bootstraps).
+    pub const TRUNCATED: u32 = 1 << 3;
+    /// The actor ended the episode because `D(s') < beta` (bootstraps
+    /// unless the actor sent discount 0).
+    pub const EARLY_TERMINATION: u32 = 1 << 4;
+    /// Published by the evaluation actor: the replay server counts and
+    /// drops it (evaluation data is not training data).
+    pub const EVALUATION: u32 = 1 << 5;
+}
+
+/// The user header of an actor → replay message. The frame itself is the
+/// message's `[u8]` slice payload (`height * width * channels` bytes, RGB,
+/// row 0 at the top), written by the renderer straight into the loan.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("vima::TransitionHeader")]
+#[repr(C)]
+pub struct TransitionHeader {
+    /// [`crate::PROTOCOL_VERSION`] of the sender; filled by the link.
+    pub protocol_version: u32,
+    /// The actor's id (`--actor-id`), stable across restarts.
+    pub actor_id: u32,
+    /// Random per process start; a restarted actor has a new incarnation.
+    /// Filled by the link.
+    pub incarnation: u64,
+    /// Per-incarnation message counter (0, 1, 2, ...), filled by the link:
+    /// a gap seen by the replay server is a message lost on the way.
+    pub sequence: u64,
+    /// Episode counter of this actor (unique per incarnation).
+    pub episode_id: u64,
+    /// Index `t` of this observation in its episode (0 = reset frame).
+    pub step: u32,
+    /// [`flags`] bits.
+    pub flags: u32,
+    /// `a_{t-1}`: the action that led to this observation.
+    pub action: [f32; ACTION_CAPACITY],
+    /// Used entries of `action`.
+    pub action_dim: u32,
+    /// `r_{t-1}` of the sparse task reward.
+    pub sparse_reward: f32,
+    /// `r_{t-1}` of the dense (staged) task reward.
+    pub dense_reward: f32,
+    /// `d_{t-1}`: 0 at a terminal state, else 1 (multiplied by gamma in the
+    /// learner).
+    pub discount: f32,
+    /// `D(s_t)` computed by the actor's copy of the discriminator (NaN if
+    /// none).
+    pub d_score: f32,
+    /// Version of the parameters the acting policy used.
+    pub param_version: u64,
+    /// Frame geometry; `width * height * channels` must equal the payload
+    /// length.
+    pub frame_width: u32,
+    pub frame_height: u32,
+    pub frame_channels: u32,
+    /// Keeps the struct free of implicit padding.
+    pub reserved: u32,
+}
+
+impl Default for TransitionHeader {
+    fn default() -> Self {
+        Self {
+            protocol_version: crate::PROTOCOL_VERSION,
+            actor_id: 0,
+            incarnation: 0,
+            sequence: 0,
+            episode_id: 0,
+            step: 0,
+            flags: 0,
+            action: [0.0; ACTION_CAPACITY],
+            action_dim: 0,
+            sparse_reward: 0.0,
+            dense_reward: 0.0,
+            discount: 1.0,
+            d_score: f32::NAN,
+            param_version: 0,
+            frame_width: 0,
+            frame_height: 0,
+            frame_channels: 3,
+            reserved: 0,
+        }
+    }
+}
+
+impl TransitionHeader {
+    /// `true` when [`flags::FIRST`] is set.
+    pub fn is_first(&self) -> bool {
+        self.flags & flags::FIRST != 0
+    }
+    /// `true` when [`flags::LAST`] is set.
+    pub fn is_last(&self) -> bool {
+        self.flags & flags::LAST != 0
+    }
+    /// Payload length the header announces.
+    pub fn frame_bytes(&self) -> usize {
+        self.frame_width as usize * self.frame_height as usize * self.frame_channels as usize
+    }
+    /// The used part of the action.
+    pub fn action(&self) -> &[f32] {
+        &self.action[..(self.action_dim as usize).min(ACTION_CAPACITY)]
+    }
+}
