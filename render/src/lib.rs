@@ -4,6 +4,17 @@
 //! `mjv_updateScene` produces, converted by `sim`), plus a camera; the output
 //! is a tightly packed RGB u8 frame (`width * height * 3` bytes, row 0 at the
 //! top). This crate knows nothing about MuJoCo itself.
+//!
+//! Drawing: one unit mesh per primitive (sphere, cylinder, cube, plane
+//! quad), instanced; a capsule is a cylinder and two spheres, an ellipsoid a
+//! scaled sphere. One render pass with a depth test and back-face culling,
+//! Lambert shading from a headlight and a fixed overhead light plus ambient.
+//! Colours are written as given (linear, like MuJoCo's renderer), alpha is
+//! ignored (opaque), except that alpha 0 geoms are not drawn.
+//!
+//! Adapter: whatever wgpu offers first (a real GPU before Mesa's lavapipe or
+//! llvmpipe); `WGPU_BACKEND` (`vulkan`, `gl`), `WGPU_ADAPTER_NAME` and
+//! `WGPU_POWER_PREF` are honoured. Nothing is printed.
 
 /// Primitive shapes, with MuJoCo's size conventions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -57,6 +68,27 @@ pub struct Scene {
     pub camera: Option<Camera>,
 }
 
+pub mod bench;
+mod geometry;
+mod mesh;
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU8, Ordering};
+
+pub use geometry::{
+    AMBIENT, HEADLIGHT_DIFFUSE, LARGE_PLANE_HALF_EXTENT, SUN_DIFFUSE, TO_SUN, default_camera,
+};
+use geometry::{Instance, InstanceLists, Uniforms};
+use mesh::{MESH_KINDS, MeshSet, Vertex};
+
+/// The colour of pixels no geom covers.
+pub const BACKGROUND_RGB: [u8; 3] = [38, 51, 77];
+
+const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
+const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
+/// Instances the buffer holds before it first has to grow.
+const INITIAL_INSTANCE_CAPACITY: usize = 256;
+
 /// Why rendering failed.
 #[derive(Debug, thiserror::Error)]
 pub enum RenderError {
@@ -64,46 +96,322 @@ pub enum RenderError {
     #[error("invalid frame size {width}x{height} (each side must be in 1..={max})")]
     InvalidSize { width: u32, height: u32, max: u32 },
     /// No wgpu adapter could be found.
-    #[error("no wgpu adapter found (backends tried: {backends}): {reason}")]
+    #[error("no wgpu adapter found (backends {backends}): {reason}")]
     NoAdapter { backends: String, reason: String },
     /// The adapter refused to create a device.
     #[error("wgpu device request failed on adapter {adapter}: {reason}")]
     RequestDevice { adapter: String, reason: String },
     /// The output buffer has the wrong length.
-    #[error("output buffer has {got} bytes, expected {expected} (width {width} x height {height} x 3)")]
+    #[error(
+        "output buffer has {got} bytes, expected {expected} (width {width} x height {height} x 3)"
+    )]
     OutputLength {
         expected: usize,
         got: usize,
         width: u32,
         height: u32,
     },
-    /// Mapping the readback buffer failed.
+    /// The camera cannot be used (zero or non-finite direction, bad field of
+    /// view or clip planes).
+    #[error("invalid camera: {reason} ({camera:?})")]
+    InvalidCamera {
+        reason: &'static str,
+        camera: Camera,
+    },
+    /// Mapping the readback buffer or waiting for the device failed.
     #[error("reading the frame back from the device failed: {reason}")]
     Readback { reason: String },
 }
 
+/// Map state shared with the `map_async` callback.
+const MAP_PENDING: u8 = 0;
+const MAP_OK: u8 = 1;
+const MAP_FAILED: u8 = 2;
+
 /// Headless renderer with persistent GPU resources for one frame size.
+///
+/// Steady state allocates nothing of its own: textures, the readback buffer
+/// and the instance buffer persist (the latter grows only when a scene has
+/// more instances than ever before).
 pub struct Renderer {
     width: u32,
     height: u32,
     adapter_info: String,
+    device: wgpu::Device,
+    queue: wgpu::Queue,
+    pipeline: wgpu::RenderPipeline,
+    bind_group: wgpu::BindGroup,
+    uniform_buffer: wgpu::Buffer,
+    vertex_buffer: wgpu::Buffer,
+    index_buffer: wgpu::Buffer,
+    mesh_ranges: [mesh::MeshRange; MESH_KINDS],
+    instance_buffer: wgpu::Buffer,
+    instance_capacity: usize,
+    color_texture: wgpu::Texture,
+    color_view: wgpu::TextureView,
+    depth_view: wgpu::TextureView,
+    readback_buffer: wgpu::Buffer,
+    padded_bytes_per_row: u32,
+    instance_lists: InstanceLists,
+    instances: Vec<Instance>,
+    map_state: Arc<AtomicU8>,
+}
+
+impl std::fmt::Debug for Renderer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Renderer")
+            .field("width", &self.width)
+            .field("height", &self.height)
+            .field("adapter", &self.adapter_info)
+            .finish_non_exhaustive()
+    }
+}
+
+fn describe_adapter(info: &wgpu::AdapterInfo) -> String {
+    let mut text = format!("{} ({:?}, {:?}", info.name, info.backend, info.device_type);
+    if !info.driver.is_empty() {
+        text.push_str(", ");
+        text.push_str(&info.driver);
+    }
+    if !info.driver_info.is_empty() {
+        text.push(' ');
+        text.push_str(&info.driver_info);
+    }
+    text.push(')');
+    text
+}
+
+fn instance_buffer(device: &wgpu::Device, capacity: usize) -> wgpu::Buffer {
+    device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("render instances"),
+        size: (capacity * std::mem::size_of::<Instance>()) as u64,
+        usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
+        mapped_at_creation: false,
+    })
 }
 
 impl Renderer {
     /// Creates a headless renderer (a real GPU if wgpu finds one, else Mesa's
-    /// software Vulkan or GL).
+    /// software Vulkan or GL) for frames of `width` x `height` pixels.
     pub fn new(width: u32, height: u32) -> Result<Renderer, RenderError> {
+        pollster::block_on(Self::new_async(width, height))
+    }
+
+    async fn new_async(width: u32, height: u32) -> Result<Renderer, RenderError> {
+        if width == 0 || height == 0 {
+            return Err(RenderError::InvalidSize {
+                width,
+                height,
+                max: wgpu::Limits::downlevel_webgl2_defaults().max_texture_dimension_2d,
+            });
+        }
+        let descriptor = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        let backends = descriptor.backends;
+        let instance = wgpu::Instance::new(descriptor);
+        let adapter = wgpu::util::initialize_adapter_from_env_or_default(&instance, None)
+            .await
+            .map_err(|error| RenderError::NoAdapter {
+                backends: format!("{backends:?}"),
+                reason: error.to_string(),
+            })?;
+        let adapter_info = describe_adapter(&adapter.get_info());
+        let limits = wgpu::Limits::downlevel_webgl2_defaults().using_resolution(adapter.limits());
+        let max = limits.max_texture_dimension_2d;
+        if width > max || height > max {
+            return Err(RenderError::InvalidSize { width, height, max });
+        }
+        let (device, queue) = adapter
+            .request_device(&wgpu::DeviceDescriptor {
+                label: Some("render"),
+                required_features: wgpu::Features::empty(),
+                required_limits: limits,
+                experimental_features: wgpu::ExperimentalFeatures::disabled(),
+                memory_hints: wgpu::MemoryHints::Performance,
+                trace: wgpu::Trace::Off,
+            })
+            .await
+            .map_err(|error| RenderError::RequestDevice {
+                adapter: adapter_info.clone(),
+                reason: error.to_string(),
+            })?;
+
+        let shader = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("render shader"),
+            source: wgpu::ShaderSource::Wgsl(include_str!("shader.wgsl").into()),
+        });
+        let uniform_buffer = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("render uniforms"),
+            size: std::mem::size_of::<Uniforms>() as u64,
+            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+        let bind_group_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
+            label: Some("render uniforms"),
+            entries: &[wgpu::BindGroupLayoutEntry {
+                binding: 0,
+                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+                ty: wgpu::BindingType::Buffer {
+                    ty: wgpu::BufferBindingType::Uniform,
+                    has_dynamic_offset: false,
+                    min_binding_size: None,
+                },
+                count: None,
+            }],
+        });
+        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("render uniforms"),
+            layout: &bind_group_layout,
+            entries: &[wgpu::BindGroupEntry {
+                binding: 0,
+                resource: uniform_buffer.as_entire_binding(),
+            }],
+        });
+        let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
+            label: Some("render"),
+            bind_group_layouts: &[Some(&bind_group_layout)],
+            immediate_size: 0,
+        });
+        let vertex_attributes = wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3];
+        let instance_attributes = wgpu::vertex_attr_array![
+            2 => Float32x4, 3 => Float32x4, 4 => Float32x4,
+            5 => Float32x4, 6 => Float32x4, 7 => Float32x4,
+            8 => Float32x4
+        ];
+        let pipeline = device.create_render_pipeline(&wgpu::RenderPipelineDescriptor {
+            label: Some("render"),
+            layout: Some(&pipeline_layout),
+            vertex: wgpu::VertexState {
+                module: &shader,
+                entry_point: Some("vs_main"),
+                compilation_options: Default::default(),
+                buffers: &[
+                    Some(wgpu::VertexBufferLayout {
+                        array_stride: std::mem::size_of::<Vertex>() as u64,
+                        step_mode: wgpu::VertexStepMode::Vertex,
+                        attributes: &vertex_attributes,
+                    }),
+                    Some(wgpu::VertexBufferLayout {
+                        array_stride: std::mem::size_of::<Instance>() as u64,
+                        step_mode: wgpu::VertexStepMode::Instance,
+                        attributes: &instance_attributes,
+                    }),
+                ],
+            },
+            primitive: wgpu::PrimitiveState {
+                topology: wgpu::PrimitiveTopology::TriangleList,
+                front_face: wgpu::FrontFace::Ccw,
+                cull_mode: Some(wgpu::Face::Back),
+                ..Default::default()
+            },
+            depth_stencil: Some(wgpu::DepthStencilState {
+                format: DEPTH_FORMAT,
+                depth_write_enabled: Some(true),
+                depth_compare: Some(wgpu::CompareFunction::Less),
+                stencil: Default::default(),
+                bias: Default::default(),
+            }),
+            multisample: Default::default(),
+            fragment: Some(wgpu::FragmentState {
+                module: &shader,
+                entry_point: Some("fs_main"),
+                compilation_options: Default::default(),
+                targets: &[Some(wgpu::ColorTargetState {
+                    format: COLOR_FORMAT,
+                    blend: None,
+                    write_mask: wgpu::ColorWrites::ALL,
+                })],
+            }),
+            multiview_mask: None,
+            cache: None,
+        });
+
+        let meshes = MeshSet::build();
+        let vertex_buffer = wgpu::util::DeviceExt::create_buffer_init(
+            &device,
+            &wgpu::util::BufferInitDescriptor {
+                label: Some("render mesh vertices"),
+                contents: bytemuck::cast_slice(&meshes.vertices),
+                usage: wgpu::BufferUsages::VERTEX,
+            },
+        );
+        // Pad the u16 index list to a multiple of 4 bytes.
+        let mut indices = meshes.indices.clone();
+        if indices.len() % 2 == 1 {
+            indices.push(0);
+        }
+        let index_buffer = wgpu::util::DeviceExt::create_buffer_init(
+            &device,
+            &wgpu::util::BufferInitDescriptor {
+                label: Some("render mesh indices"),
+                contents: bytemuck::cast_slice(&indices),
+                usage: wgpu::BufferUsages::INDEX,
+            },
+        );
+
+        let extent = wgpu::Extent3d {
+            width,
+            height,
+            depth_or_array_layers: 1,
+        };
+        let color_texture = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("render colour"),
+            size: extent,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: COLOR_FORMAT,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+            view_formats: &[],
+        });
+        let depth_texture = device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("render depth"),
+            size: extent,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: DEPTH_FORMAT,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT,
+            view_formats: &[],
+        });
+        let color_view = color_texture.create_view(&Default::default());
+        let depth_view = depth_texture.create_view(&Default::default());
+        let padded_bytes_per_row = (width * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
+            * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+        let readback_buffer = device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("render readback"),
+            size: u64::from(padded_bytes_per_row) * u64::from(height),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        });
+
         Ok(Renderer {
             width,
             height,
-            adapter_info: String::from("skeleton"),
+            adapter_info,
+            instance_buffer: instance_buffer(&device, INITIAL_INSTANCE_CAPACITY),
+            instance_capacity: INITIAL_INSTANCE_CAPACITY,
+            device,
+            queue,
+            pipeline,
+            bind_group,
+            uniform_buffer,
+            vertex_buffer,
+            index_buffer,
+            mesh_ranges: meshes.ranges,
+            color_texture,
+            color_view,
+            depth_view,
+            readback_buffer,
+            padded_bytes_per_row,
+            instance_lists: InstanceLists::default(),
+            instances: Vec::with_capacity(INITIAL_INSTANCE_CAPACITY),
+            map_state: Arc::new(AtomicU8::new(MAP_PENDING)),
         })
     }
 
     /// Renders `scene` into `out` (`width * height * 3` bytes, RGB u8, row 0
-    /// at the top).
+    /// at the top). A scene without a camera uses [`default_camera`].
     pub fn render(&mut self, scene: &Scene, out: &mut [u8]) -> Result<(), RenderError> {
-        let _ = scene;
         let expected = self.width as usize * self.height as usize * 3;
         if out.len() != expected {
             return Err(RenderError::OutputLength {
@@ -113,11 +421,196 @@ impl Renderer {
                 height: self.height,
             });
         }
-        out.fill(0);
+        let camera = scene.camera.unwrap_or_else(default_camera);
+        let uniforms = self.camera_uniforms(&camera)?;
+
+        self.instance_lists.clear();
+        for geom in &scene.geoms {
+            self.instance_lists.push_geom(geom);
+        }
+        let mut instance_ranges: [std::ops::Range<u32>; MESH_KINDS] = Default::default();
+        self.instances.clear();
+        for (range, list) in instance_ranges.iter_mut().zip(&self.instance_lists.lists) {
+            let start = self.instances.len() as u32;
+            self.instances.extend_from_slice(list);
+            *range = start..self.instances.len() as u32;
+        }
+        if self.instances.len() > self.instance_capacity {
+            self.instance_capacity = self.instances.len().next_power_of_two();
+            self.instance_buffer = instance_buffer(&self.device, self.instance_capacity);
+        }
+
+        self.queue
+            .write_buffer(&self.uniform_buffer, 0, bytemuck::bytes_of(&uniforms));
+        if !self.instances.is_empty() {
+            self.queue.write_buffer(
+                &self.instance_buffer,
+                0,
+                bytemuck::cast_slice(&self.instances),
+            );
+        }
+
+        let mut encoder = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
+                label: Some("render frame"),
+            });
+        {
+            let [r, g, b] = BACKGROUND_RGB.map(|c| f64::from(c) / 255.0);
+            let mut pass = encoder.begin_render_pass(&wgpu::RenderPassDescriptor {
+                label: Some("render frame"),
+                color_attachments: &[Some(wgpu::RenderPassColorAttachment {
+                    view: &self.color_view,
+                    depth_slice: None,
+                    resolve_target: None,
+                    ops: wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(wgpu::Color { r, g, b, a: 1.0 }),
+                        store: wgpu::StoreOp::Store,
+                    },
+                })],
+                depth_stencil_attachment: Some(wgpu::RenderPassDepthStencilAttachment {
+                    view: &self.depth_view,
+                    depth_ops: Some(wgpu::Operations {
+                        load: wgpu::LoadOp::Clear(1.0),
+                        store: wgpu::StoreOp::Discard,
+                    }),
+                    stencil_ops: None,
+                }),
+                timestamp_writes: None,
+                occlusion_query_set: None,
+                multiview_mask: None,
+            });
+            if !self.instances.is_empty() {
+                pass.set_pipeline(&self.pipeline);
+                pass.set_bind_group(0, &self.bind_group, &[]);
+                pass.set_vertex_buffer(0, self.vertex_buffer.slice(..));
+                pass.set_vertex_buffer(1, self.instance_buffer.slice(..));
+                pass.set_index_buffer(self.index_buffer.slice(..), wgpu::IndexFormat::Uint16);
+                for (mesh, instances) in
+                    self.mesh_ranges.iter().zip(instance_ranges.iter().cloned())
+                {
+                    if instances.is_empty() {
+                        continue;
+                    }
+                    let indices = mesh.first_index..mesh.first_index + mesh.index_count;
+                    pass.draw_indexed(indices, mesh.base_vertex, instances);
+                }
+            }
+        }
+        encoder.copy_texture_to_buffer(
+            wgpu::TexelCopyTextureInfo {
+                texture: &self.color_texture,
+                mip_level: 0,
+                origin: wgpu::Origin3d::ZERO,
+                aspect: wgpu::TextureAspect::All,
+            },
+            wgpu::TexelCopyBufferInfo {
+                buffer: &self.readback_buffer,
+                layout: wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(self.padded_bytes_per_row),
+                    rows_per_image: Some(self.height),
+                },
+            },
+            wgpu::Extent3d {
+                width: self.width,
+                height: self.height,
+                depth_or_array_layers: 1,
+            },
+        );
+        let submission = self.queue.submit(Some(encoder.finish()));
+        self.read_back(submission, out)
+    }
+
+    fn camera_uniforms(&self, camera: &Camera) -> Result<Uniforms, RenderError> {
+        let invalid = |reason| RenderError::InvalidCamera {
+            reason,
+            camera: *camera,
+        };
+        let scalars = [camera.fovy_deg, camera.znear, camera.zfar];
+        let mut numbers = camera
+            .pos
+            .iter()
+            .chain(&camera.forward)
+            .chain(&camera.up)
+            .chain(&scalars);
+        if !numbers.all(|x| x.is_finite()) {
+            return Err(invalid("a number is not finite"));
+        }
+        if !(camera.fovy_deg > 0.0 && camera.fovy_deg < 180.0) {
+            return Err(invalid("fovy_deg must be in (0, 180)"));
+        }
+        if !(camera.znear > 0.0 && camera.zfar > camera.znear) {
+            return Err(invalid("need 0 < znear < zfar"));
+        }
+        let aspect = self.width as f32 / self.height as f32;
+        geometry::uniforms(camera, aspect).ok_or_else(|| invalid("forward is zero"))
+    }
+
+    /// Waits for `submission`, maps the readback buffer and copies RGB into
+    /// `out`.
+    fn read_back(
+        &mut self,
+        submission: wgpu::SubmissionIndex,
+        out: &mut [u8],
+    ) -> Result<(), RenderError> {
+        self.map_state.store(MAP_PENDING, Ordering::Release);
+        let state = Arc::clone(&self.map_state);
+        self.readback_buffer
+            .map_async(wgpu::MapMode::Read, .., move |result| {
+                let value = if result.is_ok() { MAP_OK } else { MAP_FAILED };
+                state.store(value, Ordering::Release);
+            });
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(submission),
+                timeout: None,
+            })
+            .map_err(|error| RenderError::Readback {
+                reason: error.to_string(),
+            })?;
+        if self.map_state.load(Ordering::Acquire) == MAP_PENDING {
+            // The submission is done; the map callback may need one more poll.
+            self.device
+                .poll(wgpu::PollType::wait_indefinitely())
+                .map_err(|error| RenderError::Readback {
+                    reason: error.to_string(),
+                })?;
+        }
+        match self.map_state.load(Ordering::Acquire) {
+            MAP_OK => {}
+            MAP_FAILED => {
+                return Err(RenderError::Readback {
+                    reason: "map_async reported an error".into(),
+                });
+            }
+            _ => {
+                return Err(RenderError::Readback {
+                    reason: "the buffer was not mapped after the device was idle".into(),
+                });
+            }
+        }
+        {
+            let mapped = self.readback_buffer.get_mapped_range(..).map_err(|error| {
+                RenderError::Readback {
+                    reason: error.to_string(),
+                }
+            })?;
+            let row_bytes = self.width as usize * 3;
+            for (out_row, padded_row) in out
+                .chunks_exact_mut(row_bytes)
+                .zip(mapped.chunks_exact(self.padded_bytes_per_row as usize))
+            {
+                for (rgb, rgba) in out_row.chunks_exact_mut(3).zip(padded_row.chunks_exact(4)) {
+                    rgb.copy_from_slice(&rgba[..3]);
+                }
+            }
+        }
+        self.readback_buffer.unmap();
         Ok(())
     }
 
-    /// The adapter in use: name, backend and device type.
+    /// The adapter in use: name, backend, device type and driver.
     pub fn adapter_info(&self) -> String {
         self.adapter_info.clone()
     }
