@@ -1,1 +1,22 @@
-//! replay-server
+//! The replay server: prioritized N-step replay over frames stored once,
+//! a Reverb-style rate limiter, and the process loop that serves batches
+//! into the learner's shared memory.
+//!
+//! - [`sum_tree`]: proportional sampling in O(log n).
+//! - [`rate_limiter`]: samples-per-insert with tolerance (Reverb's
+//!   `SampleToInsertRatio`).
+//! - [`table`]: the frame store, N-step assembly, eviction, sampling into a
+//!   batch payload, priority updates. Usable without any transport (the
+//!   learner's lockstep mode): `ReplayTable::insert` + `sample_batch`.
+//! - [`server`]: the process: `run::<ipc::Service>(config, run_id, options)`.
+//! - [`bench`]: `replay-server bench`.
+
+pub mod bench;
+pub mod rate_limiter;
+pub mod server;
+pub mod sum_tree;
+pub mod table;
+
+pub use rate_limiter::RateLimiter;
+pub use server::{FinalStats, ReplayServer, ServerError, ServerOptions, run};
+pub use table::{FrameCodec, InsertOutcome, ReplayTable, Sequencer, TableConfig, TableError};

@@ -1,0 +1,357 @@
+//! The replay server process: ingest, rate limiting, batches, priorities,
+//! stats.
+
+use crate::rate_limiter::{RateLimiter, RateLimiterError};
+use crate::table::{InsertOutcome, ReplayTable, StreamCounters, TableConfig, TableError};
+use iceoryx2::prelude::Service;
+use protocol::replay_stats::ReplayStats;
+use protocol::replay_to_learner::BatchViewMut;
+use protocol::transport::{MAX_BATCH_CREDITS, ReplayLink, RunId, TransportError};
+use protocol::{Config, PROTOCOL_VERSION};
+use rand::SeedableRng;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Errors of the server.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error(transparent)]
+    Table(#[from] TableError),
+    #[error(transparent)]
+    RateLimiter(#[from] RateLimiterError),
+    #[error("cannot write stats file {path}: {source}")]
+    StatsFile {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Process-level options (not part of the run config).
+#[derive(Debug, Clone)]
+pub struct ServerOptions {
+    /// Where to write the final (and periodic) counters as JSON.
+    pub stats_path: Option<PathBuf>,
+    /// Period of the stats log line, publication and file.
+    pub stats_interval: Duration,
+    /// Stop after this long (None: until SIGINT/SIGTERM).
+    pub max_duration: Option<Duration>,
+}
+
+impl Default for ServerOptions {
+    fn default() -> Self {
+        Self {
+            stats_path: None,
+            stats_interval: Duration::from_secs(1),
+            max_duration: None,
+        }
+    }
+}
+
+/// The counters written at exit (and every stats interval): the published
+/// [`ReplayStats`] plus the drops by reason, the limiter and per-actor
+/// streams.
+#[derive(Debug, Clone, Serialize)]
+pub struct FinalStats {
+    #[serde(flatten)]
+    pub stats: ReplayStats,
+    /// Received but not stored: the sum of `dropped_by_reason`.
+    pub transitions_dropped: u64,
+    pub dropped_by_reason: BTreeMap<&'static str, u64>,
+    pub bytes_per_stored_transition: f64,
+    pub rate_limiter: RateLimiter,
+    pub per_actor: BTreeMap<u32, StreamCounters>,
+}
+
+/// The server state: table, limiter, counters. Driven by [`run`] over a
+/// [`ReplayLink`]; the pieces are public for the lockstep mode.
+pub struct ReplayServer {
+    pub table: ReplayTable,
+    pub limiter: RateLimiter,
+    pub batch_size: usize,
+    rng: rand_chacha::ChaCha8Rng,
+    stats: ReplayStats,
+    credits: u64,
+    batch_seq: u64,
+    started: Instant,
+    insert_blocked_since: Option<Instant>,
+    sample_blocked_since: Option<Instant>,
+}
+
+impl ReplayServer {
+    /// From the run config.
+    pub fn new(config: &Config) -> Result<Self, ServerError> {
+        let table = ReplayTable::new(TableConfig::from_config(config)?)?;
+        let r = &config.replay;
+        let limiter = RateLimiter::new(
+            r.min_size,
+            f64::from(r.samples_per_insert),
+            f64::from(r.samples_per_insert_tolerance),
+            config.d4pg.batch_size,
+        )?;
+        Ok(Self {
+            table,
+            limiter,
+            batch_size: config.d4pg.batch_size,
+            rng: rand_chacha::ChaCha8Rng::seed_from_u64(config.run.seed ^ 0x7265706c6179),
+            stats: ReplayStats {
+                protocol_version: PROTOCOL_VERSION,
+                ..Default::default()
+            },
+            credits: 0,
+            batch_seq: 0,
+            started: Instant::now(),
+            insert_blocked_since: None,
+            sample_blocked_since: None,
+        })
+    }
+
+    fn size(&self) -> u64 {
+        self.table.items() as u64
+    }
+
+    /// Whether the limiter lets one more transition in; tracks blocked time.
+    pub fn insert_allowed(&mut self) -> bool {
+        let ok = self.limiter.can_insert(self.size());
+        match (ok, self.insert_blocked_since) {
+            (false, None) => {
+                self.stats.insert_blocked_events += 1;
+                self.insert_blocked_since = Some(Instant::now());
+            }
+            (true, Some(t)) => {
+                self.stats.insert_blocked_ms += t.elapsed().as_millis() as u64;
+                self.insert_blocked_since = None;
+            }
+            _ => {}
+        }
+        ok
+    }
+
+    /// Whether a batch may be sampled now (a credit is outstanding and the
+    /// limiter agrees); tracks blocked time.
+    pub fn sample_allowed(&mut self) -> bool {
+        if self.credits == 0 {
+            return false;
+        }
+        let ok = self.limiter.can_sample(self.batch_size as u64, self.size())
+            && self.table.action_dim() > 0;
+        match (ok, self.sample_blocked_since) {
+            (false, None) => {
+                self.stats.sample_blocked_events += 1;
+                self.sample_blocked_since = Some(Instant::now());
+            }
+            (true, Some(t)) => {
+                self.stats.sample_blocked_ms += t.elapsed().as_millis() as u64;
+                self.sample_blocked_since = None;
+            }
+            _ => {}
+        }
+        ok
+    }
+
+    /// Inserts one message into the table and the limiter.
+    pub fn insert(&mut self, header: &protocol::actor_to_replay::TransitionHeader, frame: &[u8]) {
+        if let InsertOutcome::Stored { items } = self.table.insert(header, frame) {
+            self.limiter.record_inserts(items as u64);
+        }
+    }
+
+    /// Applies one priority message; returns the credits it grants.
+    pub fn apply_priorities(
+        &mut self,
+        entries: &[protocol::learner_to_replay::PriorityEntry],
+        credits: u32,
+    ) {
+        for e in entries {
+            self.table.update_priority(e.key, e.priority);
+        }
+        self.credits = (self.credits + u64::from(credits)).min(MAX_BATCH_CREDITS as u64);
+    }
+
+    /// The counters as published.
+    pub fn stats(&mut self) -> ReplayStats {
+        let c = self.table.counters();
+        let s = &mut self.stats;
+        s.transitions_received = c.received;
+        s.transitions_stored = c.stored;
+        s.dropped_protocol = c.dropped_protocol;
+        s.dropped_malformed = c.dropped_malformed;
+        s.dropped_evaluation = c.dropped_evaluation;
+        s.transitions_lost_in_transit = c.lost_in_transit;
+        s.frames_evicted = c.frames_evicted;
+        s.items_inserted = c.items_inserted;
+        s.items_evicted = c.items_evicted;
+        s.items_abandoned = c.items_abandoned;
+        s.items_in_table = self.table.items() as u64;
+        s.frames_in_store = self.table.frames();
+        s.frame_bytes_stored = self.table.frame_bytes_stored();
+        s.items_sampled = c.items_sampled;
+        s.priority_updates = c.priority_updates;
+        s.priority_updates_stale = c.priority_updates_stale;
+        s.credits_outstanding = self.credits;
+        s.actor_incarnations = c.actor_incarnations;
+        s.insert_blocked_now = u32::from(self.insert_blocked_since.is_some());
+        s.uptime_s = self.started.elapsed().as_secs_f64();
+        *s
+    }
+
+    /// Everything for the stats file.
+    pub fn final_stats(&mut self) -> FinalStats {
+        let stats = self.stats();
+        let dropped_by_reason = BTreeMap::from([
+            ("protocol_version", stats.dropped_protocol),
+            ("malformed", stats.dropped_malformed),
+            ("evaluation", stats.dropped_evaluation),
+        ]);
+        FinalStats {
+            stats,
+            transitions_dropped: dropped_by_reason.values().sum(),
+            dropped_by_reason,
+            bytes_per_stored_transition: self.table.bytes_per_stored_transition(),
+            rate_limiter: self.limiter.clone(),
+            per_actor: self.table.stream_counters().collect(),
+        }
+    }
+}
+
+fn write_stats(path: &Path, stats: &FinalStats) -> Result<(), ServerError> {
+    let err = |source| ServerError::StatsFile {
+        path: path.to_owned(),
+        source,
+    };
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string_pretty(stats).expect("stats serialise");
+    std::fs::write(&tmp, text + "\n").map_err(err)?;
+    std::fs::rename(&tmp, path).map_err(err)
+}
+
+/// Runs the server until SIGINT/SIGTERM (or `max_duration`), then returns
+/// the final counters (also written to `options.stats_path`).
+pub fn run<S: Service>(
+    config: &Config,
+    run_id: &RunId,
+    options: &ServerOptions,
+) -> Result<FinalStats, ServerError> {
+    let cleaned = protocol::transport::cleanup_stale::<S>(run_id)?;
+    if cleaned > 0 {
+        tracing::info!(
+            cleaned,
+            "removed resources of dead processes of this run id"
+        );
+    }
+    let mut server = ReplayServer::new(config)?;
+    let frame_bytes = server.table.config().frame_bytes();
+    let max_batch = protocol::replay_to_learner::BatchLayout::new(
+        server.batch_size,
+        config.d4pg.n_step,
+        protocol::actor_to_replay::ACTION_CAPACITY,
+        frame_bytes,
+    )
+    .total_bytes;
+    let link = ReplayLink::<S>::open(run_id, max_batch)?;
+    tracing::info!(
+        run_id = run_id.as_str(),
+        capacity = config.replay.capacity,
+        n_step = config.d4pg.n_step,
+        batch_size = server.batch_size,
+        frame_bytes,
+        min_size = config.replay.min_size,
+        samples_per_insert = config.replay.samples_per_insert,
+        "replay server ready"
+    );
+    let deadline = options.max_duration.map(|d| Instant::now() + d);
+    let mut next_stats = Instant::now() + options.stats_interval;
+    let mut next_cleanup = Instant::now() + Duration::from_secs(5);
+    loop {
+        if link.termination_requested() || deadline.is_some_and(|d| Instant::now() >= d) {
+            break;
+        }
+        let mut progress = false;
+        // Priorities and credits first: they unblock sampling.
+        while let Some(p) = link.recv_priorities()? {
+            if p.header().protocol_version == PROTOCOL_VERSION {
+                server.apply_priorities(p.entries(), p.header().credits);
+            }
+            progress = true;
+        }
+        // Transitions, as far as the limiter allows (bounded per round so
+        // batches are served promptly).
+        let mut taken = 0;
+        while taken < 256 && server.insert_allowed() {
+            let Some(t) = link.recv_transition()? else {
+                break;
+            };
+            server.insert(t.header(), t.frame());
+            taken += 1;
+        }
+        progress |= taken > 0;
+        // Batches, one per outstanding credit.
+        while server.sample_allowed() {
+            let header = server
+                .table
+                .batch_header(server.batch_size, server.batch_seq);
+            let mut loan = link.loan_batch(header)?;
+            let layout = header.layout();
+            {
+                let mut view =
+                    BatchViewMut::new(layout, loan.bytes_mut()).map_err(TransportError::from)?;
+                server.table.sample_into(&mut server.rng, &mut view)?;
+            }
+            server.limiter.record_samples(server.batch_size as u64);
+            server.credits -= 1;
+            server.batch_seq += 1;
+            if link.send_batch(loan)? == 0 {
+                // The learner is gone: undo, and wait for new credits.
+                server.limiter.rollback_samples(server.batch_size as u64);
+                server.stats.batches_undelivered += 1;
+                server.credits = 0;
+            } else {
+                server.stats.batches_sampled += 1;
+            }
+            progress = true;
+        }
+        let now = Instant::now();
+        if now >= next_stats {
+            next_stats = now + options.stats_interval;
+            let s = server.stats();
+            link.publish_stats(&s)?;
+            tracing::info!(
+                received = s.transitions_received,
+                stored = s.transitions_stored,
+                lost = s.transitions_lost_in_transit,
+                items = s.items_in_table,
+                frames = s.frames_in_store,
+                batches = s.batches_sampled,
+                insert_blocked = s.insert_blocked_now == 1,
+                insert_blocked_ms = s.insert_blocked_ms,
+                sample_blocked_ms = s.sample_blocked_ms,
+                credits = s.credits_outstanding,
+                bytes_per_transition = server.table.bytes_per_stored_transition() as u64,
+                "replay stats"
+            );
+            if let Some(path) = &options.stats_path {
+                write_stats(path, &server.final_stats())?;
+            }
+        }
+        if now >= next_cleanup {
+            next_cleanup = now + Duration::from_secs(5);
+            let n = link.cleanup_dead_nodes();
+            if n > 0 {
+                tracing::info!(cleaned = n, "freed the ports of dead processes");
+            }
+        }
+        if !progress {
+            link.wait(Duration::from_millis(20))?;
+        }
+    }
+    let final_stats = server.final_stats();
+    let _ = link.publish_stats(&final_stats.stats);
+    if let Some(path) = &options.stats_path {
+        write_stats(path, &final_stats)?;
+    }
+    Ok(final_stats)
+}

@@ -1,0 +1,696 @@
+//! The replay table: frames stored once (compressed), N-step items over
+//! them, prioritized sampling into a batch payload.
+//!
+//! Storage is a ring of `capacity` *time-step slots*, one per received
+//! message (see `protocol::actor_to_replay`): the compressed frame `s_t`
+//! plus the action, rewards and discount that led to it. A slot links to
+//! its successor in the same episode, so `s'` of step `t` is the frame of
+//! step `t + 1`: no frame is stored twice.
+//!
+//! An *item* is an N-step sequence starting at slot `t`: `s_t`, `a_t`,
+//! `r_t .. r_{t+k-1}`, `d_t .. d_{t+k-1}`, `s_{t+1} .. s_{t+k}` with
+//! `k = N`, or fewer when the episode ends first (the item of step `t` of
+//! an episode that ends at `t + k < t + N` has `k` steps). It becomes
+//! sampleable (enters the sum tree at the highest priority seen) when its
+//! N-th successor arrives or its episode ends. Items are keyed by the
+//! global insertion number of their first slot.
+//!
+//! Eviction is first-in first-out: when the ring wraps, the oldest slot is
+//! overwritten and the item starting there is removed. No other item can
+//! reference it: items only reference their own start and *later* slots,
+//! and all items starting earlier were evicted before. An incomplete item
+//! whose start slot is overwritten before its sequence completes (a very
+//! slow actor on a small table) is abandoned and counted.
+//!
+//! Discounts and truncation: the per-step discount is stored as the actor
+//! sent it (0 at a terminal state, 1 otherwise, including the step limit and
+//! early termination by `D(s') < beta`, which therefore bootstrap).
+
+use crate::sum_tree::SumTree;
+use protocol::PROTOCOL_VERSION;
+use protocol::actor_to_replay::{ACTION_CAPACITY, TransitionHeader, flags};
+use protocol::replay_to_learner::{AlignedBuffer, BatchHeader, BatchLayout, BatchViewMut};
+use rand::Rng;
+use serde::Serialize;
+use std::collections::{HashMap, VecDeque};
+
+const NONE: u64 = u64::MAX;
+/// Added to a learner priority before the exponent, so no item starves.
+pub const PRIORITY_EPSILON: f64 = 1e-6;
+
+/// How frames are kept in memory.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum FrameCodec {
+    /// LZ4 block compression (fast; rendered frames compress several-fold).
+    Lz4,
+    /// Raw bytes.
+    None,
+}
+
+impl FrameCodec {
+    /// From `replay.frame_codec` (already validated by the config).
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "lz4" => Some(Self::Lz4),
+            "none" => Some(Self::None),
+            _ => None,
+        }
+    }
+}
+
+/// Errors of the table.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum TableError {
+    #[error("replay table is empty: nothing to sample")]
+    Empty,
+    #[error("stored frame of slot {slot} is corrupt: {message}")]
+    CorruptFrame { slot: usize, message: String },
+    #[error("batch payload does not match the layout: {0}")]
+    Layout(String),
+    #[error("invalid replay setting `{field}` = {value}: {reason}")]
+    Invalid {
+        field: &'static str,
+        value: String,
+        reason: &'static str,
+    },
+}
+
+/// Settings of a table.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TableConfig {
+    /// Time-step slots (frames) kept; the paper's 1e6.
+    pub capacity: usize,
+    pub n_step: usize,
+    pub priority_exponent: f64,
+    pub importance_exponent: f64,
+    pub codec: FrameCodec,
+    pub frame_width: u32,
+    pub frame_height: u32,
+    pub frame_channels: u32,
+}
+
+impl TableConfig {
+    /// From the run config (square `env.image_size` RGB frames).
+    pub fn from_config(config: &protocol::Config) -> Result<Self, TableError> {
+        let r = &config.replay;
+        let codec = FrameCodec::from_name(&r.frame_codec).ok_or(TableError::Invalid {
+            field: "replay.frame_codec",
+            value: r.frame_codec.clone(),
+            reason: "must be \"lz4\" or \"none\"",
+        })?;
+        if config.d4pg.n_step > 255 {
+            return Err(TableError::Invalid {
+                field: "d4pg.n_step",
+                value: config.d4pg.n_step.to_string(),
+                reason: "at most 255",
+            });
+        }
+        Ok(Self {
+            capacity: r.capacity,
+            n_step: config.d4pg.n_step,
+            priority_exponent: f64::from(r.priority_exponent),
+            importance_exponent: f64::from(r.importance_exponent),
+            codec,
+            frame_width: config.env.image_size,
+            frame_height: config.env.image_size,
+            frame_channels: 3,
+        })
+    }
+
+    pub fn frame_bytes(&self) -> usize {
+        (self.frame_width * self.frame_height * self.frame_channels) as usize
+    }
+}
+
+/// Why a received message was not stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DropReason {
+    /// Header protocol version differs.
+    Protocol,
+    /// Frame length or geometry differs from the table's.
+    Malformed,
+    /// Evaluation-actor data.
+    Evaluation,
+}
+
+/// Result of [`ReplayTable::insert`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InsertOutcome {
+    /// Stored; `items` N-step items became sampleable.
+    Stored {
+        items: usize,
+    },
+    Dropped(DropReason),
+}
+
+/// Counters of a table.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct TableCounters {
+    pub received: u64,
+    pub stored: u64,
+    pub dropped_protocol: u64,
+    pub dropped_malformed: u64,
+    pub dropped_evaluation: u64,
+    pub lost_in_transit: u64,
+    pub frames_evicted: u64,
+    pub items_inserted: u64,
+    pub items_evicted: u64,
+    pub items_abandoned: u64,
+    pub items_sampled: u64,
+    pub priority_updates: u64,
+    pub priority_updates_stale: u64,
+    pub actor_incarnations: u64,
+}
+
+/// Per-actor view for the stats file.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct StreamCounters {
+    pub received: u64,
+    pub lost_in_transit: u64,
+    pub incarnations: u64,
+    pub last_sequence: u64,
+    pub episodes: u64,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct StepMeta {
+    action: [f32; ACTION_CAPACITY],
+    sparse_reward: f32,
+    dense_reward: f32,
+    discount: f32,
+    d_score: f32,
+    flags: u32,
+}
+
+#[derive(Debug)]
+struct Slot {
+    /// Global insertion number, `NONE` when empty.
+    generation: u64,
+    /// Generation of the next step of the same episode, or `NONE`.
+    next: u64,
+    /// Steps of the item starting here once complete (0: no item).
+    item_steps: u8,
+    meta: StepMeta,
+    frame: Vec<u8>,
+}
+
+#[derive(Debug, Default)]
+struct Stream {
+    incarnation: u64,
+    last_sequence: Option<u64>,
+    episode_id: u64,
+    last_step: u32,
+    /// Generation of the newest slot of the current episode, or `NONE`.
+    last_generation: u64,
+    /// Incomplete items: (start generation, steps so far).
+    pending: VecDeque<(u64, u8)>,
+    counters: StreamCounters,
+}
+
+/// What one sampled batch was.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SampleInfo {
+    pub items: usize,
+    pub max_weight_before_normalisation: f64,
+}
+
+/// The replay table (see the module docs).
+pub struct ReplayTable {
+    config: TableConfig,
+    slots: Vec<Slot>,
+    next_generation: u64,
+    tree: SumTree,
+    max_priority: f64,
+    streams: HashMap<u32, Stream>,
+    action_dim: usize,
+    counters: TableCounters,
+    scratch: Vec<u8>,
+    frame_bytes_stored: u64,
+    frames_in_store: u64,
+    picks: Vec<(usize, f64)>,
+}
+
+impl ReplayTable {
+    /// An empty table. Slots are allocated up front (metadata only; frame
+    /// buffers grow as frames arrive).
+    pub fn new(config: TableConfig) -> Result<Self, TableError> {
+        if config.capacity == 0 {
+            return Err(TableError::Invalid {
+                field: "replay.capacity",
+                value: "0".into(),
+                reason: "must be at least 1",
+            });
+        }
+        if config.n_step == 0 || config.n_step > 255 {
+            return Err(TableError::Invalid {
+                field: "d4pg.n_step",
+                value: config.n_step.to_string(),
+                reason: "must be in 1..=255",
+            });
+        }
+        let empty_meta = StepMeta {
+            action: [0.0; ACTION_CAPACITY],
+            sparse_reward: 0.0,
+            dense_reward: 0.0,
+            discount: 0.0,
+            d_score: 0.0,
+            flags: 0,
+        };
+        let slots = (0..config.capacity)
+            .map(|_| Slot {
+                generation: NONE,
+                next: NONE,
+                item_steps: 0,
+                meta: empty_meta,
+                frame: Vec::new(),
+            })
+            .collect();
+        let scratch = vec![0; lz4_flex::block::get_maximum_output_size(config.frame_bytes())];
+        Ok(Self {
+            tree: SumTree::new(config.capacity),
+            slots,
+            next_generation: 0,
+            max_priority: 1.0,
+            streams: HashMap::new(),
+            action_dim: 0,
+            counters: TableCounters::default(),
+            scratch,
+            frame_bytes_stored: 0,
+            frames_in_store: 0,
+            picks: Vec::new(),
+            config,
+        })
+    }
+
+    pub fn config(&self) -> &TableConfig {
+        &self.config
+    }
+    pub fn counters(&self) -> TableCounters {
+        self.counters
+    }
+    /// Sampleable items.
+    pub fn items(&self) -> usize {
+        self.tree.nonzero()
+    }
+    /// Frames currently held.
+    pub fn frames(&self) -> u64 {
+        self.frames_in_store
+    }
+    /// Action width seen in the data (0 before the first message).
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+    /// Bytes held by compressed frames (allocated capacity).
+    pub fn frame_bytes_stored(&self) -> u64 {
+        self.frame_bytes_stored
+    }
+    /// Bytes per stored transition: frame buffers plus slot metadata and the
+    /// sum-tree leaf, over the frames held.
+    pub fn bytes_per_stored_transition(&self) -> f64 {
+        if self.frames_in_store == 0 {
+            return 0.0;
+        }
+        let per_slot_overhead = std::mem::size_of::<Slot>() + 2 * std::mem::size_of::<f64>();
+        self.frame_bytes_stored as f64 / self.frames_in_store as f64 + per_slot_overhead as f64
+    }
+    /// Per-actor counters.
+    pub fn stream_counters(&self) -> impl Iterator<Item = (u32, StreamCounters)> + '_ {
+        self.streams.iter().map(|(id, s)| (*id, s.counters))
+    }
+
+    fn resident(&self, generation: u64) -> bool {
+        generation != NONE
+            && self.slots[(generation % self.config.capacity as u64) as usize].generation
+                == generation
+    }
+
+    /// Stores one received message (see `protocol::actor_to_replay`).
+    pub fn insert(&mut self, header: &TransitionHeader, frame: &[u8]) -> InsertOutcome {
+        self.counters.received += 1;
+        if header.protocol_version != PROTOCOL_VERSION {
+            self.counters.dropped_protocol += 1;
+            return InsertOutcome::Dropped(DropReason::Protocol);
+        }
+        let geometry = (
+            header.frame_width,
+            header.frame_height,
+            header.frame_channels,
+        );
+        let ours = (
+            self.config.frame_width,
+            self.config.frame_height,
+            self.config.frame_channels,
+        );
+        if geometry != ours
+            || frame.len() != self.config.frame_bytes()
+            || header.action_dim as usize > ACTION_CAPACITY
+        {
+            self.counters.dropped_malformed += 1;
+            return InsertOutcome::Dropped(DropReason::Malformed);
+        }
+        if header.flags & flags::EVALUATION != 0 {
+            self.counters.dropped_evaluation += 1;
+            return InsertOutcome::Dropped(DropReason::Evaluation);
+        }
+        if header.action_dim > 0 {
+            self.action_dim = self.action_dim.max(header.action_dim as usize);
+        }
+
+        // The actor's stream: a new incarnation or a sequence gap breaks the
+        // chain of the current episode.
+        let mut stream = self.streams.remove(&header.actor_id).unwrap_or_default();
+        let new_incarnation =
+            stream.last_sequence.is_none() || stream.incarnation != header.incarnation;
+        let mut broken = false;
+        if new_incarnation {
+            stream.incarnation = header.incarnation;
+            stream.counters.incarnations += 1;
+            self.counters.actor_incarnations += 1;
+            broken = true;
+        } else if let Some(last) = stream.last_sequence {
+            if header.sequence != last + 1 {
+                let lost = header.sequence.saturating_sub(last + 1);
+                stream.counters.lost_in_transit += lost;
+                self.counters.lost_in_transit += lost;
+                broken = true;
+            }
+        }
+        stream.last_sequence = Some(header.sequence);
+        stream.counters.last_sequence = header.sequence;
+        stream.counters.received += 1;
+        let continues = !broken
+            && !header.is_first()
+            && stream.last_generation != NONE
+            && stream.episode_id == header.episode_id
+            && header.step == stream.last_step.wrapping_add(1)
+            && self.resident(stream.last_generation);
+        if !continues {
+            self.counters.items_abandoned += stream.pending.len() as u64;
+            stream.pending.clear();
+            stream.last_generation = NONE;
+        }
+        if header.is_first() {
+            stream.counters.episodes += 1;
+        }
+
+        let generation = self.store(header, frame);
+        // A table smaller than an episode may just have overwritten the
+        // predecessor.
+        let continues = if continues && !self.resident(stream.last_generation) {
+            self.counters.items_abandoned += stream.pending.len() as u64;
+            stream.pending.clear();
+            false
+        } else {
+            continues
+        };
+        let mut completed = 0;
+        if continues {
+            let prev = (stream.last_generation % self.config.capacity as u64) as usize;
+            self.slots[prev].next = generation;
+            for p in stream.pending.iter_mut() {
+                p.1 += 1;
+            }
+            while let Some(&(start, steps)) = stream.pending.front() {
+                if steps as usize >= self.config.n_step || header.is_last() {
+                    stream.pending.pop_front();
+                    completed += usize::from(self.complete(start, steps));
+                } else {
+                    break;
+                }
+            }
+        }
+        if header.is_last() {
+            stream.last_generation = NONE;
+        } else {
+            stream.pending.push_back((generation, 0));
+            stream.last_generation = generation;
+        }
+        stream.episode_id = header.episode_id;
+        stream.last_step = header.step;
+        self.streams.insert(header.actor_id, stream);
+        self.counters.stored += 1;
+        InsertOutcome::Stored { items: completed }
+    }
+
+    /// Writes the frame and metadata into the next ring slot, evicting.
+    fn store(&mut self, header: &TransitionHeader, frame: &[u8]) -> u64 {
+        let generation = self.next_generation;
+        self.next_generation += 1;
+        let i = (generation % self.config.capacity as u64) as usize;
+        if self.slots[i].generation != NONE {
+            self.counters.frames_evicted += 1;
+            self.frames_in_store -= 1;
+            if self.slots[i].item_steps > 0 {
+                self.tree.set(i, 0.0);
+                self.counters.items_evicted += 1;
+            }
+        }
+        let n = match self.config.codec {
+            FrameCodec::Lz4 => lz4_flex::block::compress_into(frame, &mut self.scratch)
+                .expect("scratch holds the worst case"),
+            FrameCodec::None => {
+                self.scratch[..frame.len()].copy_from_slice(frame);
+                frame.len()
+            }
+        };
+        let slot = &mut self.slots[i];
+        self.frame_bytes_stored -= slot.frame.capacity() as u64;
+        slot.frame.clear();
+        slot.frame.extend_from_slice(&self.scratch[..n]);
+        if slot.frame.capacity() > 2 * n + 256 {
+            // A frame far smaller than the buffer: give memory back so the
+            // table's footprint follows the data.
+            slot.frame.shrink_to_fit();
+        }
+        self.frame_bytes_stored += slot.frame.capacity() as u64;
+        self.frames_in_store += 1;
+        slot.generation = generation;
+        slot.next = NONE;
+        slot.item_steps = 0;
+        slot.meta = StepMeta {
+            action: header.action,
+            sparse_reward: header.sparse_reward,
+            dense_reward: header.dense_reward,
+            discount: header.discount,
+            d_score: header.d_score,
+            flags: header.flags,
+        };
+        generation
+    }
+
+    /// Makes the item starting at `start` sampleable; false if its start
+    /// slot was overwritten meanwhile.
+    fn complete(&mut self, start: u64, steps: u8) -> bool {
+        if !self.resident(start) || steps == 0 {
+            self.counters.items_abandoned += 1;
+            return false;
+        }
+        let i = (start % self.config.capacity as u64) as usize;
+        self.slots[i].item_steps = steps;
+        self.tree.set(i, self.max_priority);
+        self.counters.items_inserted += 1;
+        true
+    }
+
+    /// Applies a learner priority to item `key`; false if it is gone.
+    pub fn update_priority(&mut self, key: u64, priority: f32) -> bool {
+        let i = (key % self.config.capacity as u64) as usize;
+        if !self.resident(key) || self.slots[i].item_steps == 0 || !priority.is_finite() {
+            self.counters.priority_updates_stale += 1;
+            return false;
+        }
+        let p =
+            (f64::from(priority.max(0.0)) + PRIORITY_EPSILON).powf(self.config.priority_exponent);
+        self.tree.set(i, p);
+        self.max_priority = self.max_priority.max(p);
+        self.counters.priority_updates += 1;
+        true
+    }
+
+    /// The layout of a batch of `batch_size` from this table.
+    pub fn layout(&self, batch_size: usize) -> BatchLayout {
+        BatchLayout::new(
+            batch_size,
+            self.config.n_step,
+            self.action_dim,
+            self.config.frame_bytes(),
+        )
+    }
+
+    /// The header of a batch of `batch_size` (before sampling).
+    pub fn batch_header(&self, batch_size: usize, batch_seq: u64) -> BatchHeader {
+        let layout = self.layout(batch_size);
+        BatchHeader {
+            protocol_version: PROTOCOL_VERSION,
+            batch_size: batch_size as u32,
+            batch_seq,
+            n_step: self.config.n_step as u32,
+            action_dim: self.action_dim as u32,
+            frame_width: self.config.frame_width,
+            frame_height: self.config.frame_height,
+            frame_channels: self.config.frame_channels,
+            reserved: 0,
+            replay_size: self.items() as u64,
+            inserts: self.counters.items_inserted,
+            payload_bytes: layout.total_bytes as u64,
+        }
+    }
+
+    /// Draws `layout.batch_size` items proportionally to priority
+    /// (stratified: one draw per equal slice of the total) and writes them,
+    /// frames decompressed, into `out`. Importance weights are
+    /// `(n P(i))^-importance_exponent`, normalised by the batch maximum.
+    pub fn sample_into<R: Rng>(
+        &mut self,
+        rng: &mut R,
+        out: &mut BatchViewMut<'_>,
+    ) -> Result<SampleInfo, TableError> {
+        let b = out.layout.batch_size;
+        let n_step = self.config.n_step;
+        if out.layout.n_step != n_step
+            || out.layout.frame_bytes != self.config.frame_bytes()
+            || out.layout.action_dim != self.action_dim
+        {
+            return Err(TableError::Layout(format!(
+                "n_step {} / frame_bytes {} / action_dim {} vs table {} / {} / {}",
+                out.layout.n_step,
+                out.layout.frame_bytes,
+                out.layout.action_dim,
+                n_step,
+                self.config.frame_bytes(),
+                self.action_dim
+            )));
+        }
+        let total = self.tree.total();
+        let count = self.tree.nonzero();
+        if count == 0 || total <= 0.0 {
+            return Err(TableError::Empty);
+        }
+        let mut picks = std::mem::take(&mut self.picks);
+        picks.clear();
+        let slice = total / b as f64;
+        let mut max_w: f64 = 0.0;
+        for k in 0..b {
+            let u = (k as f64 + rng.random::<f64>()) * slice;
+            let i = self.tree.find(u).ok_or(TableError::Empty)?;
+            let p = self.tree.get(i) / total;
+            let w = (count as f64 * p).powf(-self.config.importance_exponent);
+            max_w = max_w.max(w);
+            picks.push((i, w));
+        }
+        let ad = self.action_dim;
+        let result = (|| {
+            for (k, &(i, w)) in picks.iter().enumerate() {
+                let slot = &self.slots[i];
+                let steps = slot.item_steps as usize;
+                out.keys[k] = slot.generation;
+                out.weights[k] = (w / max_w) as f32;
+                out.steps[k] = steps as u32;
+                self.decode(i, out.frame_mut(k, 0))?;
+                let mut cur = slot.next;
+                let mut last_flags = 0;
+                for j in 0..n_step {
+                    let r = k * n_step + j;
+                    if j < steps {
+                        let si = (cur % self.config.capacity as u64) as usize;
+                        let s = &self.slots[si];
+                        debug_assert_eq!(s.generation, cur, "successor of a live item is live");
+                        if j == 0 {
+                            out.actions[k * ad..(k + 1) * ad].copy_from_slice(&s.meta.action[..ad]);
+                        }
+                        out.sparse_rewards[r] = s.meta.sparse_reward;
+                        out.dense_rewards[r] = s.meta.dense_reward;
+                        out.discounts[r] = s.meta.discount;
+                        out.d_scores[r] = s.meta.d_score;
+                        last_flags = s.meta.flags;
+                        self.decode(si, out.frame_mut(k, j + 1))?;
+                        cur = s.next;
+                    } else {
+                        out.sparse_rewards[r] = 0.0;
+                        out.dense_rewards[r] = 0.0;
+                        out.discounts[r] = 0.0;
+                        out.d_scores[r] = 0.0;
+                        out.frame_mut(k, j + 1).fill(0);
+                    }
+                }
+                out.last_flags[k] = last_flags;
+            }
+            Ok(())
+        })();
+        self.picks = picks;
+        result?;
+        self.counters.items_sampled += b as u64;
+        Ok(SampleInfo {
+            items: b,
+            max_weight_before_normalisation: max_w,
+        })
+    }
+
+    fn decode(&self, i: usize, out: &mut [u8]) -> Result<(), TableError> {
+        let frame = &self.slots[i].frame;
+        match self.config.codec {
+            FrameCodec::Lz4 => {
+                let n = lz4_flex::block::decompress_into(frame, out).map_err(|e| {
+                    TableError::CorruptFrame {
+                        slot: i,
+                        message: e.to_string(),
+                    }
+                })?;
+                if n != out.len() {
+                    return Err(TableError::CorruptFrame {
+                        slot: i,
+                        message: format!("{n} bytes decoded, {} expected", out.len()),
+                    });
+                }
+            }
+            FrameCodec::None => out.copy_from_slice(frame),
+        }
+        Ok(())
+    }
+
+    /// Convenience for a batch outside shared memory (the lockstep mode and
+    /// tests): sizes `buf`, samples into it and returns the header to read
+    /// it with `BatchView::new(&header, buf.as_bytes())`.
+    pub fn sample_batch<R: Rng>(
+        &mut self,
+        rng: &mut R,
+        batch_size: usize,
+        batch_seq: u64,
+        buf: &mut AlignedBuffer,
+    ) -> Result<BatchHeader, TableError> {
+        let header = self.batch_header(batch_size, batch_seq);
+        buf.resize(header.payload_bytes as usize);
+        let mut view = BatchViewMut::new(header.layout(), buf.as_bytes_mut())
+            .map_err(|e| TableError::Layout(e.to_string()))?;
+        self.sample_into(rng, &mut view)?;
+        Ok(header)
+    }
+}
+
+/// Stamps `actor_id`, `incarnation` and consecutive `sequence` numbers on
+/// headers, as `protocol::transport::ActorLink` does, for code that feeds a
+/// [`ReplayTable`] directly (the lockstep mode, tests).
+#[derive(Debug, Clone)]
+pub struct Sequencer {
+    pub actor_id: u32,
+    pub incarnation: u64,
+    pub next_sequence: u64,
+}
+
+impl Sequencer {
+    pub fn new(actor_id: u32, incarnation: u64) -> Self {
+        Self {
+            actor_id,
+            incarnation,
+            next_sequence: 0,
+        }
+    }
+    /// Fills the link-owned fields of `header`.
+    pub fn stamp(&mut self, header: &mut TransitionHeader) {
+        header.protocol_version = PROTOCOL_VERSION;
+        header.actor_id = self.actor_id;
+        header.incarnation = self.incarnation;
+        header.sequence = self.next_sequence;
+        self.next_sequence += 1;
+    }
+}
