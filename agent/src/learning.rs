@@ -577,8 +577,25 @@ impl Learner {
     /// from the last 1/M of each demonstration; may be empty unless the
     /// reward is `goal-imitation`). On success the parameters have moved and
     /// [`Learner::priorities`] holds the new priorities; on a non-finite loss
-    /// or gradient the error names it and nothing has changed.
+    /// or gradient the error names it and no parameter has changed.
     pub fn update(
+        &mut self,
+        batch: &Batch<'_>,
+        expert_frames: &[u8],
+        goal_frames: &[u8],
+    ) -> Result<UpdateMetrics, AgentError> {
+        let mut metrics = self.gradients(batch, expert_frames, goal_frames)?;
+        self.apply_gradients();
+        metrics.step = self.step;
+        Ok(metrics)
+    }
+
+    /// Steps 1 to 5 of an update and the finite checks: every loss and
+    /// gradient of this batch, accumulated into the parameters' `grad`
+    /// (unclipped), with the parameters themselves left unchanged. The
+    /// metrics' `step` is the current step. For gradient checks and
+    /// debugging; [`Learner::update`] is this plus the optimiser steps.
+    pub fn gradients(
         &mut self,
         batch: &Batch<'_>,
         expert_frames: &[u8],
@@ -889,6 +906,30 @@ impl Learner {
         };
         check_finite("d_grad_norm", d_norm, step)?;
 
+        let valid = valid_steps.max(1) as f64;
+        Ok(UpdateMetrics {
+            step,
+            critic_loss,
+            policy_loss,
+            mean_q,
+            d_loss,
+            d_accuracy_agent: acc_agent,
+            d_accuracy_expert: acc_expert,
+            goal_d_loss: goal_loss,
+            goal_d_accuracy_expert: goal_acc,
+            mean_imitation_reward: (imitation_sum / valid) as f32,
+            mean_reward: (reward_sum / valid) as f32,
+            critic_grad_norm: critic_norm,
+            policy_grad_norm: policy_norm,
+            d_grad_norm: d_norm,
+        })
+    }
+
+    /// Clips and applies the gradients [`Learner::gradients`] left, steps
+    /// the counter and refreshes the target networks when due.
+    fn apply_gradients(&mut self) {
+        let cfg = &self.config;
+        let use_goal = uses_goal_discriminator(cfg.imitation.reward);
         clip_grad_global_norm_many(
             &mut [&mut self.encoder, &mut self.critic],
             cfg.d4pg.critic_clip_norm,
@@ -922,28 +963,41 @@ impl Learner {
             self.disc_opt.step(&mut self.goal_disc);
         }
         self.step += 1;
-        if self.step % cfg.d4pg.target_update_period.max(1) == 0 {
+        if self
+            .step
+            .is_multiple_of(cfg.d4pg.target_update_period.max(1))
+        {
             copy_params(&self.encoder, &mut self.target_encoder);
             copy_params(&self.critic, &mut self.target_critic);
             copy_params(&self.policy, &mut self.target_policy);
         }
-        let valid = valid_steps.max(1) as f64;
-        Ok(UpdateMetrics {
-            step: self.step,
-            critic_loss,
-            policy_loss,
-            mean_q,
-            d_loss,
-            d_accuracy_agent: acc_agent,
-            d_accuracy_expert: acc_expert,
-            goal_d_loss: goal_loss,
-            goal_d_accuracy_expert: goal_acc,
-            mean_imitation_reward: (imitation_sum / valid) as f32,
-            mean_reward: (reward_sum / valid) as f32,
-            critic_grad_norm: critic_norm,
-            policy_grad_norm: policy_norm,
-            d_grad_norm: d_norm,
-        })
+    }
+
+    /// Visits every parameter of every network (online, target, D, D_goal,
+    /// D's own features), in a fixed order.
+    pub fn visit_params(&self, f: &mut dyn FnMut(&nn::Param)) {
+        for (_, m) in self.modules() {
+            m.visit_params(f);
+        }
+    }
+
+    /// Visits every parameter mutably, in the order of [`Learner::visit_params`].
+    pub fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut nn::Param)) {
+        for m in self.modules_mut() {
+            m.visit_params_mut(f);
+        }
+    }
+
+    /// The deterministic policy `pi(s)` for `B` frames (`[B, S, S, 3]`),
+    /// written into `out` (`[B, A]`).
+    pub fn policy_actions(&mut self, frames: &[u8], out: &mut [f32]) -> Result<(), AgentError> {
+        let b = self.config.d4pg.batch_size;
+        check_len("frames", b * frame_len(&self.config), frames.len())?;
+        check_len("out", b * self.action_dim, out.len())?;
+        frames_to_tensor(frames, b, self.image_size, &mut self.buf.frames);
+        let feats = self.encoder.forward(&self.buf.frames);
+        out.copy_from_slice(&self.policy.forward(feats).data);
+        Ok(())
     }
 
     /// `D(s)` for `B` frames (`[B, S, S, 3]`), with the current

@@ -55,7 +55,7 @@ pub fn action_dim(task: Task) -> usize {
 
 /// Checks the encoder shape against the frame size.
 pub fn check_encoder_config(net: &NetworkConfig, image_size: u32) -> Result<(), AgentError> {
-    if net.convs_per_block % 2 == 0 {
+    if net.convs_per_block.is_multiple_of(2) {
         return Err(AgentError::Config {
             field: "network.convs_per_block",
             value: net.convs_per_block.to_string(),
@@ -63,7 +63,10 @@ pub fn check_encoder_config(net: &NetworkConfig, image_size: u32) -> Result<(), 
         });
     }
     let down = 1usize << net.encoder_channels.len();
-    if net.encoder_channels.is_empty() || image_size as usize % down != 0 || image_size == 0 {
+    if net.encoder_channels.is_empty()
+        || !(image_size as usize).is_multiple_of(down)
+        || image_size == 0
+    {
         return Err(AgentError::Config {
             field: "env.image_size",
             value: image_size.to_string(),

@@ -1,0 +1,514 @@
+//! Integration tests of the learning step on small networks: gradient
+//! checks of the full losses, the discriminator on a separable toy set,
+//! checkpoint restore, the NaN stop and the acting blob.
+
+use agent::learning::frame_len;
+use agent::{ActingNetworks, AgentError, BatchBuffers, Learner};
+use protocol::config::{Config, FeatureKind, RewardKind};
+use rand::{Rng, SeedableRng};
+
+/// A tiny profile: 8x8 frames, one block of 4 channels, features of 6.
+fn tiny_config() -> Config {
+    let mut c = Config::default();
+    c.env.image_size = 8;
+    c.network.encoder_channels = vec![4];
+    c.network.convs_per_block = 3;
+    c.network.feature_dim = 6;
+    c.network.head_hidden = vec![10, 10];
+    c.d4pg.batch_size = 4;
+    c.d4pg.n_step = 3;
+    c.d4pg.atoms = 11;
+    c.d4pg.v_max = 10.0;
+    c.d4pg.discount = 0.9;
+    c
+}
+
+fn random_batch(c: &Config, seed: u64) -> BatchBuffers {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut b = BatchBuffers::zeros(c);
+    b.obs.iter_mut().for_each(|x| *x = rng.random());
+    b.next_obs.iter_mut().for_each(|x| *x = rng.random());
+    b.actions
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(-1.0..1.0));
+    b.sparse_rewards
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(0.0..1.0));
+    b.dense_rewards
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(0.0..1.0));
+    b.importance_weights
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(0.3..1.0));
+    // One sequence cut by a terminal state after 2 steps, one by a time limit after 1.
+    b.steps[1] = 2;
+    b.bootstrap_discount[1] = 0.0;
+    b.steps[2] = 1;
+    b.bootstrap_discount[2] = c.d4pg.discount;
+    b
+}
+
+fn random_frames(c: &Config, seed: u64) -> Vec<u8> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    (0..c.d4pg.batch_size * frame_len(c))
+        .map(|_| rng.random())
+        .collect()
+}
+
+/// Finite-difference check of `loss` with respect to the parameters whose
+/// name starts with `prefix`, against the gradients `gradients` left.
+fn check_gradients(
+    learner: &mut Learner,
+    batch: &BatchBuffers,
+    expert: &[u8],
+    goal: &[u8],
+    prefix: &str,
+    loss: fn(&agent::UpdateMetrics) -> f32,
+) -> f32 {
+    learner.gradients(&batch.as_batch(), expert, goal).unwrap();
+    let mut analytic: Vec<(String, usize, f32)> = Vec::new();
+    learner.visit_params(&mut |p| {
+        if p.name.starts_with(prefix) && p.trainable {
+            let stride = (p.len() / 12).max(1);
+            for i in (0..p.len()).step_by(stride) {
+                analytic.push((p.name.clone(), i, p.grad[i]));
+            }
+        }
+    });
+    assert!(!analytic.is_empty(), "no parameters named {prefix}*");
+    let eps = 3e-3f32;
+    let mut worst = 0.0f32;
+    for (name, i, g) in analytic {
+        let mut eval = |delta: f32| {
+            learner.visit_params_mut(&mut |p| {
+                if p.name == name {
+                    p.value[i] += delta;
+                }
+            });
+            let m = learner.gradients(&batch.as_batch(), expert, goal).unwrap();
+            learner.visit_params_mut(&mut |p| {
+                if p.name == name {
+                    p.value[i] -= delta;
+                }
+            });
+            f64::from(loss(&m))
+        };
+        let numeric = ((eval(eps) - eval(-eps)) / (2.0 * f64::from(eps))) as f32;
+        let err = (g - numeric).abs() / g.abs().max(numeric.abs()).max(1e-2);
+        worst = worst.max(err);
+        assert!(err < 5e-2, "{name}[{i}]: analytic {g}, numeric {numeric}");
+    }
+    worst
+}
+
+#[test]
+fn critic_loss_gradient_matches_finite_differences() {
+    let mut c = tiny_config();
+    // Sparse reward: the target does not depend on the online parameters.
+    c.imitation.reward = RewardKind::Sparse;
+    let mut learner = Learner::new(&c).unwrap();
+    let batch = random_batch(&c, 1);
+    let expert = random_frames(&c, 2);
+    for prefix in ["critic.", "encoder."] {
+        check_gradients(&mut learner, &batch, &expert, &[], prefix, |m| {
+            m.critic_loss
+        });
+    }
+}
+
+#[test]
+fn policy_loss_gradient_matches_finite_differences() {
+    let mut c = tiny_config();
+    c.imitation.reward = RewardKind::Sparse;
+    let mut learner = Learner::new(&c).unwrap();
+    let batch = random_batch(&c, 3);
+    let expert = random_frames(&c, 4);
+    check_gradients(&mut learner, &batch, &expert, &[], "policy.", |m| {
+        m.policy_loss
+    });
+    // The policy loss never reaches the critic's parameters: with only the
+    // policy loss changing, the critic gradient is the critic loss's alone,
+    // which the critic check above verifies.
+}
+
+#[test]
+fn discriminator_loss_gradient_matches_finite_differences() {
+    for (features, layers) in [(FeatureKind::Value, 1), (FeatureKind::Pixels, 2)] {
+        let mut c = tiny_config();
+        c.imitation.features = features;
+        c.imitation.discriminator_layers = layers;
+        c.imitation.discriminator_hidden = 5;
+        let mut learner = Learner::new(&c).unwrap();
+        let batch = random_batch(&c, 5);
+        let expert = random_frames(&c, 6);
+        check_gradients(&mut learner, &batch, &expert, &[], "discriminator.", |m| {
+            m.d_loss
+        });
+        if features == FeatureKind::Pixels {
+            check_gradients(
+                &mut learner,
+                &batch,
+                &expert,
+                &[],
+                "discriminator_encoder.",
+                |m| m.d_loss,
+            );
+        }
+    }
+}
+
+#[test]
+fn discriminator_gradient_reaches_the_torso_only_when_asked() {
+    let mut c = tiny_config();
+    c.imitation.reward = RewardKind::Sparse;
+    let batch = random_batch(&c, 7);
+    let expert = random_frames(&c, 8);
+    let torso_grad = |c: &Config| {
+        let mut l = Learner::new(c).unwrap();
+        l.gradients(&batch.as_batch(), &expert, &[]).unwrap();
+        let mut g = Vec::new();
+        l.visit_params(&mut |p| {
+            if p.name.starts_with("encoder.") {
+                g.extend_from_slice(&p.grad);
+            }
+        });
+        g
+    };
+    let detached = torso_grad(&c);
+    c.imitation.discriminator_grad_to_torso = true;
+    let attached = torso_grad(&c);
+    assert_ne!(detached, attached);
+    // With the switch on, d_loss's gradient w.r.t. the torso is checked too.
+    let mut learner = Learner::new(&c).unwrap();
+    check_gradients(
+        &mut learner,
+        &batch,
+        &expert,
+        &[],
+        "encoder.block0.conv2",
+        |m| m.critic_loss + m.d_loss,
+    );
+}
+
+/// Frames, each dark with a bright patch on its left (`side = 0`), right
+/// (`1`) or bottom (`2`) half, plus noise. Instance norm removes overall
+/// brightness, so the classes differ in layout, as block positions do.
+fn patch_frames(c: &Config, side: u8, rng: &mut impl Rng) -> Vec<u8> {
+    let s = c.env.image_size as usize;
+    let mut out = vec![0u8; c.d4pg.batch_size * frame_len(c)];
+    for (i, px) in out.iter_mut().enumerate() {
+        let pixel = (i / 3) % (s * s);
+        let (y, x) = (pixel / s, pixel % s);
+        let lit = match side {
+            0 => x < s / 2,
+            1 => x >= s / 2,
+            _ => y >= s / 2,
+        };
+        *px = if lit { 200 } else { 30 } + rng.random_range(0..30);
+    }
+    out
+}
+
+#[test]
+fn discriminator_separates_expert_frames_from_agent_frames() {
+    for features in [FeatureKind::Value, FeatureKind::Random, FeatureKind::Pixels] {
+        let mut c = tiny_config();
+        c.d4pg.batch_size = 16;
+        c.imitation.features = features;
+        c.imitation.reward = RewardKind::SparseImitation;
+        c.imitation.discriminator_lr = 1e-2;
+        let mut learner = Learner::new(&c).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let mut batch = BatchBuffers::zeros(&c);
+        let mut first = None;
+        let mut last = Default::default();
+        for _ in 0..200 {
+            batch.obs = patch_frames(&c, 0, &mut rng);
+            batch.next_obs = (0..c.d4pg.n_step)
+                .flat_map(|_| patch_frames(&c, 0, &mut rng))
+                .collect();
+            let expert = patch_frames(&c, 1, &mut rng);
+            let m = learner.update(&batch.as_batch(), &expert, &[]).unwrap();
+            first.get_or_insert(m);
+            last = m;
+        }
+        let first = first.unwrap();
+        assert!(
+            last.d_loss < 0.5 * first.d_loss,
+            "{features:?}: {} -> {}",
+            first.d_loss,
+            last.d_loss
+        );
+        assert!(
+            last.d_accuracy_agent > 0.9 && last.d_accuracy_expert > 0.9,
+            "{features:?}: {last:?}"
+        );
+        // Agent states now look unlike the expert: low imitation reward.
+        assert!(
+            last.mean_imitation_reward < 0.3,
+            "{features:?}: {}",
+            last.mean_imitation_reward
+        );
+        let mut scores = vec![0.0; 16];
+        learner
+            .discriminator_scores(&patch_frames(&c, 1, &mut rng), &mut scores)
+            .unwrap();
+        assert!(scores.iter().all(|&s| s > 0.5), "{features:?}: {scores:?}");
+    }
+}
+
+#[test]
+fn goal_discriminator_learns_goal_frames() {
+    let mut c = tiny_config();
+    c.d4pg.batch_size = 16;
+    c.imitation.reward = RewardKind::GoalImitation;
+    c.imitation.discriminator_lr = 1e-2;
+    let mut learner = Learner::new(&c).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(10);
+    let mut batch = BatchBuffers::zeros(&c);
+    let mut m = Default::default();
+    for _ in 0..200 {
+        batch.obs = patch_frames(&c, 0, &mut rng);
+        batch.next_obs = (0..c.d4pg.n_step)
+            .flat_map(|_| patch_frames(&c, 0, &mut rng))
+            .collect();
+        let expert = patch_frames(&c, 1, &mut rng);
+        let goal = patch_frames(&c, 2, &mut rng);
+        m = learner.update(&batch.as_batch(), &expert, &goal).unwrap();
+    }
+    let m: agent::UpdateMetrics = m;
+    assert!(m.goal_d_accuracy_expert > 0.9, "{m:?}");
+    assert!(m.goal_d_loss < 0.7, "{m:?}");
+    // Eq. 6 with no task reward: the reward is alpha * D_goal + (1 - alpha) * D, both low here.
+    assert!(m.mean_reward < 0.3, "{m:?}");
+}
+
+fn all_params(l: &Learner) -> Vec<f32> {
+    let mut v = Vec::new();
+    l.visit_params(&mut |p| v.extend_from_slice(&p.value));
+    v
+}
+
+#[test]
+fn checkpoint_restore_gives_an_identical_next_update() {
+    let mut c = tiny_config();
+    c.d4pg.target_update_period = 2;
+    let dir = tempfile::tempdir().unwrap();
+    let batches: Vec<_> = (0..4).map(|i| random_batch(&c, 20 + i)).collect();
+    let expert = random_frames(&c, 30);
+    let mut a = Learner::new(&c).unwrap();
+    for b in &batches[..3] {
+        a.update(&b.as_batch(), &expert, &[]).unwrap();
+    }
+    a.save_checkpoint(dir.path()).unwrap();
+    let next_a = a.update(&batches[3].as_batch(), &expert, &[]).unwrap();
+
+    let mut other = c.clone();
+    other.run.seed = 99; // different initial weights: all must come from the checkpoint
+    let mut b = Learner::new(&other).unwrap();
+    assert_eq!(b.restore(dir.path()).unwrap(), 3);
+    assert_eq!(b.step(), 3);
+    let next_b = b.update(&batches[3].as_batch(), &expert, &[]).unwrap();
+    assert_eq!(next_a, next_b);
+    assert_eq!(all_params(&a), all_params(&b));
+    assert_eq!(a.priorities(), b.priorities());
+}
+
+#[test]
+fn interrupted_checkpoint_keeps_the_last_good_one() {
+    let c = tiny_config();
+    let dir = tempfile::tempdir().unwrap();
+    let batch = random_batch(&c, 40);
+    let expert = random_frames(&c, 41);
+    let mut a = Learner::new(&c).unwrap();
+    a.update(&batch.as_batch(), &expert, &[]).unwrap();
+    let good = a.save_checkpoint(dir.path()).unwrap();
+    let saved = all_params(&a);
+    a.update(&batch.as_batch(), &expert, &[]).unwrap();
+    // A crash mid-write leaves a half-written temporary directory behind.
+    let tmp = dir.path().join(".tmp-step-000000000002");
+    std::fs::create_dir(&tmp).unwrap();
+    std::fs::write(tmp.join("params.safetensors"), b"garbage").unwrap();
+    assert_eq!(
+        agent::checkpoint::latest_checkpoint(dir.path()).unwrap(),
+        good
+    );
+    let mut b = Learner::new(&c).unwrap();
+    assert_eq!(b.restore(dir.path()).unwrap(), 1);
+    assert_eq!(all_params(&b), saved);
+    // Saving again succeeds over the leftover and prunes to two.
+    for _ in 0..3 {
+        a.update(&batch.as_batch(), &expert, &[]).unwrap();
+        a.save_checkpoint(dir.path()).unwrap();
+    }
+    let kept = std::fs::read_dir(dir.path())
+        .unwrap()
+        .filter(|e| {
+            e.as_ref()
+                .unwrap()
+                .file_name()
+                .to_string_lossy()
+                .starts_with("step-")
+        })
+        .count();
+    assert_eq!(kept, 2);
+}
+
+#[test]
+fn non_finite_loss_stops_with_its_name_and_changes_nothing() {
+    let c = tiny_config();
+    let mut learner = Learner::new(&c).unwrap();
+    let expert = random_frames(&c, 50);
+    let mut batch = random_batch(&c, 51);
+    batch.sparse_rewards[0] = f32::NAN;
+    let before = all_params(&learner);
+    let err = learner.update(&batch.as_batch(), &expert, &[]).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            AgentError::NonFinite {
+                loss: "critic_loss",
+                step: 0,
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert!(err.to_string().contains("critic_loss"));
+    assert_eq!(all_params(&learner), before);
+    assert_eq!(learner.step(), 0);
+    let mut batch = random_batch(&c, 52);
+    batch.importance_weights[3] = f32::INFINITY;
+    let err = learner.update(&batch.as_batch(), &expert, &[]).unwrap_err();
+    assert!(
+        matches!(
+            err,
+            AgentError::NonFinite {
+                loss: "critic_loss",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    assert_eq!(all_params(&learner), before);
+}
+
+#[test]
+fn bad_batch_shapes_are_named() {
+    let c = tiny_config();
+    let mut learner = Learner::new(&c).unwrap();
+    let mut batch = random_batch(&c, 60);
+    batch.actions.pop();
+    let err = learner
+        .update(&batch.as_batch(), &random_frames(&c, 61), &[])
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            AgentError::LengthMismatch {
+                name: "batch.actions",
+                ..
+            }
+        ),
+        "{err}"
+    );
+    let mut batch = random_batch(&c, 60);
+    batch.steps[0] = 0;
+    assert!(
+        learner
+            .update(&batch.as_batch(), &random_frames(&c, 61), &[])
+            .is_err()
+    );
+}
+
+#[test]
+fn acting_networks_from_the_blob_match_the_learner() {
+    for features in [FeatureKind::Value, FeatureKind::Pixels] {
+        let mut c = tiny_config();
+        c.imitation.features = features;
+        let mut learner = Learner::new(&c).unwrap();
+        let batch = random_batch(&c, 70);
+        let expert = random_frames(&c, 71);
+        learner.update(&batch.as_batch(), &expert, &[]).unwrap();
+        let mut blob = vec![0u8; learner.blob_len()];
+        assert_eq!(learner.write_blob(&mut blob).unwrap(), blob.len());
+        let mut acting = ActingNetworks::from_blob(&blob, &c).unwrap();
+        assert_eq!(acting.param_version(), 1);
+        let frames = random_frames(&c, 72);
+        let mut actions = vec![0.0; 4 * 9];
+        let mut scores = vec![0.0; 4];
+        learner.policy_actions(&frames, &mut actions).unwrap();
+        learner.discriminator_scores(&frames, &mut scores).unwrap();
+        let fl = frame_len(&c);
+        for i in 0..4 {
+            let frame = &frames[i * fl..(i + 1) * fl];
+            let a = acting.act(frame).unwrap().to_vec();
+            for (x, y) in a.iter().zip(&actions[i * 9..(i + 1) * 9]) {
+                assert!((x - y).abs() < 1e-4, "{features:?} action {x} vs {y}");
+                assert!(x.abs() <= 1.0);
+            }
+            let s = acting.discriminator_score(frame).unwrap();
+            assert!(
+                (s - scores[i]).abs() < 1e-4,
+                "{features:?} D {s} vs {}",
+                scores[i]
+            );
+        }
+        // A blob of another layout version is refused.
+        let mut old = blob.clone();
+        old[8..12].copy_from_slice(&(agent::PARAM_BLOB_VERSION + 1).to_le_bytes());
+        assert!(matches!(
+            acting.load(&old),
+            Err(AgentError::Blob(
+                agent::blob::BlobError::VersionMismatch { .. }
+            ))
+        ));
+        // A blob of other networks is refused with the tensor named.
+        let mut wide = c.clone();
+        wide.network.feature_dim = 7;
+        let err = ActingNetworks::from_blob(&blob, &wide).err().unwrap();
+        assert!(err.to_string().contains("encoder.fc"), "{err}");
+    }
+}
+
+#[test]
+fn random_features_stay_frozen_and_targets_follow_the_period() {
+    let mut c = tiny_config();
+    c.imitation.features = FeatureKind::Random;
+    c.d4pg.target_update_period = 2;
+    let mut learner = Learner::new(&c).unwrap();
+    let snapshot = |l: &Learner, prefix: &str| {
+        let mut v = Vec::new();
+        l.visit_params(&mut |p| {
+            if p.name.starts_with(prefix) {
+                v.extend_from_slice(&p.value);
+            }
+        });
+        v
+    };
+    let frozen = snapshot(&learner, "discriminator_encoder.");
+    let target0 = snapshot(&learner, "target_critic.");
+    assert_eq!(target0, snapshot(&learner, "critic."));
+    let expert = random_frames(&c, 80);
+    learner
+        .update(&random_batch(&c, 81).as_batch(), &expert, &[])
+        .unwrap();
+    assert_eq!(
+        snapshot(&learner, "target_critic."),
+        target0,
+        "no copy after 1 step"
+    );
+    assert_ne!(snapshot(&learner, "critic."), target0);
+    learner
+        .update(&random_batch(&c, 82).as_batch(), &expert, &[])
+        .unwrap();
+    assert_eq!(
+        snapshot(&learner, "target_critic."),
+        snapshot(&learner, "critic.")
+    );
+    assert_eq!(
+        snapshot(&learner, "target_encoder."),
+        snapshot(&learner, "encoder.")
+    );
+    assert_eq!(snapshot(&learner, "discriminator_encoder."), frozen);
+}
