@@ -694,3 +694,7 @@ impl Sequencer {
         self.next_sequence += 1;
     }
 }
+
+#[cfg(test)]
+#[path = "table_tests.rs"]
+mod tests;

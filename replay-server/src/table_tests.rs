@@ -1,0 +1,480 @@
+//! N-step assembly, eviction, priorities and importance weights on
+//! hand-built sequences.
+
+use super::*;
+use protocol::replay_to_learner::BatchView;
+use rand::SeedableRng;
+
+const SIDE: u32 = 4;
+const FB: usize = (SIDE * SIDE * 3) as usize;
+
+fn cfg(capacity: usize, n_step: usize, codec: FrameCodec) -> TableConfig {
+    TableConfig {
+        capacity,
+        n_step,
+        priority_exponent: 1.0,
+        importance_exponent: 0.5,
+        codec,
+        frame_width: SIDE,
+        frame_height: SIDE,
+        frame_channels: 3,
+    }
+}
+
+/// Frame of `actor`'s step `t` of episode `ep`: first byte actor, second
+/// episode, third step (and a smooth rest).
+fn frame(actor: u32, ep: u64, t: u32) -> Vec<u8> {
+    let mut f = vec![0u8; FB];
+    f[0] = actor as u8;
+    f[1] = ep as u8;
+    f[2] = t as u8;
+    for (i, b) in f.iter_mut().enumerate().skip(3) {
+        *b = (i / 7) as u8;
+    }
+    f
+}
+
+struct Actor {
+    id: u32,
+    seq: Sequencer,
+}
+
+impl Actor {
+    fn new(id: u32) -> Self {
+        Self {
+            id,
+            seq: Sequencer::new(id, 1000 + u64::from(id)),
+        }
+    }
+    /// Message for step `t` of episode `ep`: reward r_{t-1} = t, discount
+    /// as given.
+    fn header(&mut self, ep: u64, t: u32, extra_flags: u32, discount: f32) -> TransitionHeader {
+        let mut h = TransitionHeader {
+            episode_id: ep,
+            step: t,
+            flags: extra_flags | if t == 0 { flags::FIRST } else { 0 },
+            action: [t as f32; ACTION_CAPACITY],
+            action_dim: 9,
+            sparse_reward: t as f32,
+            dense_reward: 10.0 * t as f32,
+            discount,
+            d_score: 0.01 * t as f32,
+            frame_width: SIDE,
+            frame_height: SIDE,
+            frame_channels: 3,
+            ..Default::default()
+        };
+        self.seq.stamp(&mut h);
+        h
+    }
+    /// Inserts an episode of `len` steps (len + 1 messages) ending with
+    /// `last_flags` and the given final discount.
+    fn episode(
+        &mut self,
+        t: &mut ReplayTable,
+        ep: u64,
+        len: u32,
+        last_flags: u32,
+        last_discount: f32,
+    ) {
+        for step in 0..=len {
+            let last = step == len;
+            let h = self.header(
+                ep,
+                step,
+                if last { flags::LAST | last_flags } else { 0 },
+                if last { last_discount } else { 1.0 },
+            );
+            assert!(matches!(
+                t.insert(&h, &frame(self.id, ep, step)),
+                InsertOutcome::Stored { .. }
+            ));
+        }
+    }
+}
+
+fn sample(t: &mut ReplayTable, batch: usize, seed: u64) -> (BatchHeader, AlignedBuffer) {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut buf = AlignedBuffer::default();
+    let h = t.sample_batch(&mut rng, batch, 0, &mut buf).unwrap();
+    (h, buf)
+}
+
+/// Checks every item of a batch against the hand-built episode data and
+/// returns (actor, episode, start step, steps) per item.
+fn check_items(
+    view: &BatchView<'_>,
+    episode_len: &dyn Fn(u32, u64) -> u32,
+) -> Vec<(u32, u64, u32, u32)> {
+    let n = view.header.n_step as usize;
+    let mut out = Vec::new();
+    for b in 0..view.header.batch_size as usize {
+        let s0 = view.frame(b, 0);
+        let (actor, ep, t0) = (u32::from(s0[0]), u64::from(s0[1]), u32::from(s0[2]));
+        let len = episode_len(actor, ep);
+        let k = view.steps[b];
+        let expected_k = (len - t0).min(n as u32);
+        assert_eq!(
+            k, expected_k,
+            "item at step {t0} of an episode of {len} has {k} steps"
+        );
+        assert_eq!(
+            view.actions[b * 9],
+            (t0 + 1) as f32,
+            "a_t is the action of message t+1"
+        );
+        for j in 0..n {
+            let r = b * n + j;
+            if (j as u32) < k {
+                let tj = t0 + 1 + j as u32;
+                assert_eq!(view.sparse_rewards[r], tj as f32);
+                assert_eq!(view.dense_rewards[r], 10.0 * tj as f32);
+                assert!((view.d_scores[r] - 0.01 * tj as f32).abs() < 1e-6);
+                assert_eq!(
+                    view.frame(b, j + 1),
+                    frame(actor, ep, tj).as_slice(),
+                    "s_(t+{})",
+                    j + 1
+                );
+            } else {
+                assert_eq!(view.sparse_rewards[r], 0.0);
+                assert_eq!(view.discounts[r], 0.0);
+                assert!(
+                    view.frame(b, j + 1).iter().all(|&p| p == 0),
+                    "padding frames are zero"
+                );
+            }
+        }
+        out.push((actor, ep, t0, k));
+    }
+    out
+}
+
+#[test]
+fn n_step_items_inside_and_at_the_end_of_an_episode() {
+    for codec in [FrameCodec::Lz4, FrameCodec::None] {
+        let mut t = ReplayTable::new(cfg(100, 3, codec)).unwrap();
+        let mut a = Actor::new(1);
+        a.episode(&mut t, 0, 7, flags::TRUNCATED, 1.0);
+        // one item per step with a successor: t = 0..6
+        assert_eq!(t.items(), 7);
+        assert_eq!(t.counters().items_inserted, 7);
+        assert_eq!(t.frames(), 8, "each frame stored once");
+        let (h, buf) = sample(&mut t, 64, 1);
+        let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+        let items = check_items(&v, &|_, _| 7);
+        let mut starts: Vec<u32> = items.iter().map(|i| i.2).collect();
+        starts.sort();
+        starts.dedup();
+        assert_eq!(
+            starts,
+            (0..7).collect::<Vec<_>>(),
+            "every item is drawn from 64 samples"
+        );
+        // truncation bootstraps: discount 1 all the way, flags say why it ended
+        for b in 0..64 {
+            let (t0, k) = (items[b].2, items[b].3 as usize);
+            assert!(v.discounts[b * 3..b * 3 + k].iter().all(|&d| d == 1.0));
+            let ends = t0 as usize + k == 7;
+            assert_eq!(v.last_flags[b] & flags::LAST != 0, ends);
+            assert_eq!(v.last_flags[b] & flags::TRUNCATED != 0, ends);
+        }
+    }
+}
+
+#[test]
+fn items_become_sampleable_only_when_complete() {
+    let mut t = ReplayTable::new(cfg(100, 3, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(0);
+    for step in 0..3 {
+        let h = a.header(0, step, 0, 1.0);
+        t.insert(&h, &frame(0, 0, step));
+        assert_eq!(t.items(), 0, "after s_{step} no item has 3 steps yet");
+    }
+    let h = a.header(0, 3, 0, 1.0);
+    assert_eq!(
+        t.insert(&h, &frame(0, 0, 3)),
+        InsertOutcome::Stored { items: 1 }
+    );
+    // the episode ends early: the pending items complete with fewer steps
+    let h = a.header(0, 4, flags::LAST | flags::EARLY_TERMINATION, 1.0);
+    assert_eq!(
+        t.insert(&h, &frame(0, 0, 4)),
+        InsertOutcome::Stored { items: 3 }
+    );
+    assert_eq!(t.items(), 4);
+    let (h, buf) = sample(&mut t, 32, 2);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let items = check_items(&v, &|_, _| 4);
+    for (b, item) in items.iter().enumerate() {
+        if item.2 + item.3 == 4 {
+            assert_ne!(v.last_flags[b] & flags::EARLY_TERMINATION, 0);
+            // early termination bootstraps unless the actor said otherwise
+            assert_eq!(v.discounts[b * 3 + item.3 as usize - 1], 1.0);
+        }
+    }
+}
+
+#[test]
+fn terminal_zeroes_the_bootstrap_discount() {
+    let mut t = ReplayTable::new(cfg(100, 5, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(2);
+    a.episode(&mut t, 3, 3, flags::TERMINAL, 0.0);
+    let (h, buf) = sample(&mut t, 16, 3);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let items = check_items(&v, &|_, _| 3);
+    for (b, &(_, _, t0, k)) in items.iter().enumerate() {
+        assert_eq!(
+            t0 + k,
+            3,
+            "every item of a 3-step episode reaches its end with N = 5"
+        );
+        let d = &v.discounts[b * 5..b * 5 + k as usize];
+        assert_eq!(*d.last().unwrap(), 0.0, "terminal step has discount 0");
+        assert!(d[..d.len() - 1].iter().all(|&x| x == 1.0));
+        assert_ne!(v.last_flags[b] & flags::TERMINAL, 0);
+    }
+}
+
+#[test]
+fn interleaved_actors_keep_their_own_chains() {
+    let mut t = ReplayTable::new(cfg(1000, 3, FrameCodec::Lz4)).unwrap();
+    let mut actors = [Actor::new(0), Actor::new(1), Actor::new(2)];
+    let len = [9u32, 5, 12];
+    for step in 0..=12u32 {
+        for (k, a) in actors.iter_mut().enumerate() {
+            if step <= len[k] {
+                let last = step == len[k];
+                let h = a.header(
+                    7,
+                    step,
+                    if last {
+                        flags::LAST | flags::TRUNCATED
+                    } else {
+                        0
+                    },
+                    1.0,
+                );
+                t.insert(&h, &frame(a.id, 7, step));
+            }
+        }
+    }
+    assert_eq!(t.items(), (9 + 5 + 12) as usize);
+    let (h, buf) = sample(&mut t, 128, 4);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let items = check_items(&v, &|actor, _| len[actor as usize]);
+    for actor in 0..3u32 {
+        assert!(items.iter().any(|i| i.0 == actor));
+    }
+}
+
+#[test]
+fn eviction_removes_items_and_keeps_the_rest_consistent() {
+    let capacity = 10;
+    let mut t = ReplayTable::new(cfg(capacity, 3, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(0);
+    a.episode(&mut t, 0, 30, flags::TRUNCATED, 1.0);
+    assert_eq!(t.frames(), capacity as u64);
+    assert_eq!(t.counters().frames_evicted, 31 - capacity as u64);
+    // the ring holds steps 21..=30; items start at 21..=29
+    assert_eq!(t.items(), 9);
+    let (h, buf) = sample(&mut t, 64, 5);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let items = check_items(&v, &|_, _| 30);
+    assert!(
+        items.iter().all(|i| i.2 >= 21),
+        "no item of an evicted start survives"
+    );
+    // a key of an evicted item is stale
+    assert!(!t.update_priority(0, 5.0));
+    assert!(t.update_priority(v.keys[0], 5.0));
+    let c = t.counters();
+    assert_eq!(c.priority_updates_stale, 1);
+    assert_eq!(c.items_inserted, c.items_evicted + t.items() as u64);
+}
+
+#[test]
+fn a_slow_episode_on_a_small_table_abandons_items_whose_start_is_gone() {
+    // actor 1 is slow: its start frames are evicted by actor 0's flood
+    let mut t = ReplayTable::new(cfg(6, 3, FrameCodec::Lz4)).unwrap();
+    let mut slow = Actor::new(1);
+    let mut fast = Actor::new(0);
+    let h = slow.header(0, 0, 0, 1.0);
+    t.insert(&h, &frame(1, 0, 0));
+    fast.episode(&mut t, 0, 8, flags::TRUNCATED, 1.0);
+    let h = slow.header(0, 1, 0, 1.0);
+    t.insert(&h, &frame(1, 0, 1));
+    let c = t.counters();
+    assert!(c.items_abandoned >= 1, "{c:?}");
+    let (h, buf) = sample(&mut t, 32, 6);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    check_items(&v, &|actor, _| if actor == 0 { 8 } else { 100 });
+}
+
+#[test]
+fn a_sequence_gap_breaks_the_chain_and_is_counted() {
+    let mut t = ReplayTable::new(cfg(100, 3, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(0);
+    for step in 0..=3 {
+        let h = a.header(0, step, 0, 1.0);
+        t.insert(&h, &frame(0, 0, step));
+    }
+    let _lost = a.header(0, 4, 0, 1.0); // never arrives
+    for step in 5..=9 {
+        let last = step == 9;
+        let h = a.header(
+            0,
+            step,
+            if last {
+                flags::LAST | flags::TRUNCATED
+            } else {
+                0
+            },
+            1.0,
+        );
+        t.insert(&h, &frame(0, 0, step));
+    }
+    let c = t.counters();
+    assert_eq!(c.lost_in_transit, 1);
+    assert_eq!(c.items_abandoned, 3, "items at 1, 2, 3 can never complete");
+    // items: 0 (complete before the gap) and 5..=8 after it
+    assert_eq!(t.items(), 5);
+    let (h, buf) = sample(&mut t, 64, 7);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    for b in 0..64 {
+        let t0 = u32::from(v.frame(b, 0)[2]);
+        let k = v.steps[b];
+        assert!(t0 + k <= 3 || t0 >= 5, "item {t0}+{k} spans the gap");
+    }
+}
+
+#[test]
+fn a_restarted_actor_starts_a_new_chain() {
+    let mut t = ReplayTable::new(cfg(100, 3, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(4);
+    for step in 0..=2 {
+        let h = a.header(0, step, 0, 1.0);
+        t.insert(&h, &frame(4, 0, step));
+    }
+    // killed; the restart has a new incarnation and starts at sequence 0
+    let mut b = Actor {
+        id: 4,
+        seq: Sequencer::new(4, 99),
+    };
+    b.episode(&mut t, 0, 4, flags::TRUNCATED, 1.0);
+    let c = t.counters();
+    assert_eq!(c.actor_incarnations, 2);
+    assert_eq!(c.items_abandoned, 3);
+    assert_eq!(c.lost_in_transit, 0);
+    assert_eq!(t.items(), 4);
+}
+
+#[test]
+fn bad_messages_are_dropped_with_a_reason() {
+    let mut t = ReplayTable::new(cfg(100, 3, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(0);
+    let mut h = a.header(0, 0, 0, 1.0);
+    h.protocol_version = PROTOCOL_VERSION + 1;
+    assert_eq!(
+        t.insert(&h, &frame(0, 0, 0)),
+        InsertOutcome::Dropped(DropReason::Protocol)
+    );
+    let h = a.header(0, 0, 0, 1.0);
+    assert_eq!(
+        t.insert(&h, &[0; 5]),
+        InsertOutcome::Dropped(DropReason::Malformed)
+    );
+    let h = a.header(0, 0, flags::EVALUATION, 1.0);
+    assert_eq!(
+        t.insert(&h, &frame(0, 0, 0)),
+        InsertOutcome::Dropped(DropReason::Evaluation)
+    );
+    let c = t.counters();
+    assert_eq!((c.received, c.stored), (3, 0));
+    assert_eq!(
+        c.dropped_protocol + c.dropped_malformed + c.dropped_evaluation,
+        3
+    );
+}
+
+#[test]
+fn priorities_drive_sampling_and_importance_weights() {
+    // two one-step episodes -> two items; priority_exponent 1, beta 0.5
+    let mut t = ReplayTable::new(cfg(100, 1, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(0);
+    a.episode(&mut t, 0, 1, flags::TRUNCATED, 1.0);
+    a.episode(&mut t, 1, 1, flags::TRUNCATED, 1.0);
+    assert_eq!(t.items(), 2);
+    let (h, buf) = sample(&mut t, 2, 8);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let key_of = |ep: u64| {
+        (0..2)
+            .find(|&b| u64::from(v.frame(b, 0)[1]) == ep)
+            .map(|b| v.keys[b])
+    };
+    let (k0, k1) = (key_of(0).unwrap(), key_of(1).unwrap());
+    assert!(t.update_priority(k0, 1.0 - PRIORITY_EPSILON as f32));
+    assert!(t.update_priority(k1, 4.0 - PRIORITY_EPSILON as f32));
+    let (h, buf) = sample(&mut t, 4000, 9);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let n1 = v.keys.iter().filter(|&&k| k == k1).count() as f64;
+    let share = n1 / 4000.0;
+    assert!((share - 0.8).abs() < 0.02, "P(item 1) = 4/5, drew {share}");
+    // w = (2 * P)^-0.5 normalised by the max (item 0's):
+    // w0 = 1, w1 = (0.4 / 1.6)^0.5 = 0.5
+    for b in 0..4000 {
+        let expected = if v.keys[b] == k1 { 0.5 } else { 1.0 };
+        assert!(
+            (v.weights[b] - expected).abs() < 1e-4,
+            "weight {} for key {}",
+            v.weights[b],
+            v.keys[b]
+        );
+    }
+}
+
+#[test]
+fn new_items_enter_at_the_highest_priority_seen() {
+    let mut t = ReplayTable::new(cfg(100, 1, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(0);
+    a.episode(&mut t, 0, 1, flags::TRUNCATED, 1.0);
+    let (h, buf) = sample(&mut t, 1, 10);
+    let key = BatchView::new(&h, buf.as_bytes()).unwrap().keys[0];
+    assert!(t.update_priority(key, 9.0));
+    a.episode(&mut t, 1, 1, flags::TRUNCATED, 1.0);
+    let (h, buf) = sample(&mut t, 2000, 11);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let share_new = v.keys.iter().filter(|&&k| k != key).count() as f64 / 2000.0;
+    assert!(
+        (share_new - 0.5).abs() < 0.03,
+        "new item shares the max priority: {share_new}"
+    );
+}
+
+#[test]
+fn empty_table_is_an_error() {
+    let mut t = ReplayTable::new(cfg(10, 3, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(0);
+    let h = a.header(0, 0, 0, 1.0);
+    t.insert(&h, &frame(0, 0, 0));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut buf = AlignedBuffer::default();
+    assert_eq!(
+        t.sample_batch(&mut rng, 4, 0, &mut buf).unwrap_err(),
+        TableError::Empty
+    );
+}
+
+#[test]
+fn same_seed_same_batch() {
+    let build = || {
+        let mut t = ReplayTable::new(cfg(100, 3, FrameCodec::Lz4)).unwrap();
+        let mut a = Actor::new(0);
+        a.episode(&mut t, 0, 20, flags::TRUNCATED, 1.0);
+        t
+    };
+    let (mut t1, mut t2) = (build(), build());
+    let (_, b1) = sample(&mut t1, 16, 42);
+    let (_, b2) = sample(&mut t2, 16, 42);
+    assert_eq!(b1.as_bytes(), b2.as_bytes());
+}
