@@ -12,9 +12,10 @@
 //! Colours are written as given (linear, like MuJoCo's renderer), alpha is
 //! ignored (opaque), except that alpha 0 geoms are not drawn.
 //!
-//! Adapter: whatever wgpu offers first (a real GPU before Mesa's lavapipe or
-//! llvmpipe); `WGPU_BACKEND` (`vulkan`, `gl`), `WGPU_ADAPTER_NAME` and
-//! `WGPU_POWER_PREF` are honoured. Nothing is printed.
+//! Adapter: a real GPU first (Vulkan before GL), else Mesa's llvmpipe GL
+//! before lavapipe Vulkan (faster here for small frames); `WGPU_BACKEND`
+//! (`vulkan`, `gl`), `WGPU_ADAPTER_NAME` and `WGPU_POWER_PREF` override the
+//! choice. Nothing is printed by this crate.
 
 /// Primitive shapes, with MuJoCo's size conventions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -137,6 +138,8 @@ pub struct Renderer {
     width: u32,
     height: u32,
     adapter_info: String,
+    /// Kept alive for as long as the device.
+    _instance: wgpu::Instance,
     device: wgpu::Device,
     queue: wgpu::Queue,
     pipeline: wgpu::RenderPipeline,
@@ -190,6 +193,95 @@ fn instance_buffer(device: &wgpu::Device, capacity: usize) -> wgpu::Buffer {
     })
 }
 
+/// Whether this machine could have a hardware GPU at all: Linux GPU drivers
+/// need a DRM render node or NVIDIA's device files.
+fn hardware_gpu_possible() -> bool {
+    let dri_render_node = std::fs::read_dir("/dev/dri").is_ok_and(|entries| {
+        entries
+            .filter_map(Result::ok)
+            .any(|entry| entry.file_name().to_string_lossy().starts_with("renderD"))
+    });
+    dri_render_node || std::path::Path::new("/dev/nvidiactl").exists()
+}
+
+/// Preference among adapters, smaller first: hardware before software; on
+/// hardware Vulkan before GL, in software GL (llvmpipe) before Vulkan
+/// (lavapipe), which measured faster here for these small frames.
+fn adapter_rank(info: &wgpu::AdapterInfo) -> (u8, u8) {
+    let device = match info.device_type {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    };
+    let software = info.device_type == wgpu::DeviceType::Cpu;
+    let backend = match (info.backend, software) {
+        (wgpu::Backend::Vulkan, false) | (wgpu::Backend::Gl, true) => 0,
+        (wgpu::Backend::Gl, false) | (wgpu::Backend::Vulkan, true) => 1,
+        _ => 2,
+    };
+    (device, backend)
+}
+
+fn instance_for(backends: wgpu::Backends) -> wgpu::Instance {
+    let mut descriptor = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+    descriptor.backends = backends;
+    wgpu::Instance::new(descriptor)
+}
+
+/// Picks the adapter. `WGPU_ADAPTER_NAME` or `WGPU_BACKEND` (with
+/// `WGPU_POWER_PREF`) decide when set. Otherwise the best of all adapters by
+/// [`adapter_rank`]; on a machine with no GPU device files only GL is asked
+/// first, since enumerating Vulkan there brings nothing but Mesa's
+/// device-select layer complaining on stderr when `XDG_RUNTIME_DIR` is unset.
+async fn select_adapter() -> Result<(wgpu::Instance, wgpu::Adapter), RenderError> {
+    let no_adapter = |backends: wgpu::Backends, reason: String| RenderError::NoAdapter {
+        backends: format!("{backends:?}"),
+        reason,
+    };
+    // An empty WGPU_BACKEND counts as unset; one naming no backend is an
+    // error that says so.
+    let env_value = std::env::var("WGPU_BACKEND").unwrap_or_default();
+    let env_backends = if env_value.trim().is_empty() {
+        None
+    } else {
+        let backends = wgpu::Backends::from_comma_list(&env_value);
+        if backends.is_empty() {
+            return Err(RenderError::NoAdapter {
+                backends: format!("WGPU_BACKEND={env_value:?}"),
+                reason: "names no known backend (vulkan, gl)".into(),
+            });
+        }
+        Some(backends)
+    };
+    if env_backends.is_some() || std::env::var_os("WGPU_ADAPTER_NAME").is_some() {
+        let backends = env_backends.unwrap_or(wgpu::Backends::all());
+        let instance = instance_for(backends);
+        let adapter = wgpu::util::initialize_adapter_from_env_or_default(&instance, None)
+            .await
+            .map_err(|error| no_adapter(backends, error.to_string()))?;
+        return Ok((instance, adapter));
+    }
+    let mut tries = vec![wgpu::Backends::VULKAN | wgpu::Backends::GL];
+    if !hardware_gpu_possible() {
+        tries = vec![wgpu::Backends::GL, wgpu::Backends::VULKAN];
+    }
+    let mut tried = wgpu::Backends::empty();
+    for backends in tries {
+        tried |= backends;
+        let instance = instance_for(backends);
+        let adapters = instance.enumerate_adapters(backends).await;
+        if let Some(adapter) = adapters
+            .into_iter()
+            .min_by_key(|adapter| adapter_rank(&adapter.get_info()))
+        {
+            return Ok((instance, adapter));
+        }
+    }
+    Err(no_adapter(tried, "no adapter enumerated".into()))
+}
+
 impl Renderer {
     /// Creates a headless renderer (a real GPU if wgpu finds one, else Mesa's
     /// software Vulkan or GL) for frames of `width` x `height` pixels.
@@ -205,15 +297,7 @@ impl Renderer {
                 max: wgpu::Limits::downlevel_webgl2_defaults().max_texture_dimension_2d,
             });
         }
-        let descriptor = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
-        let backends = descriptor.backends;
-        let instance = wgpu::Instance::new(descriptor);
-        let adapter = wgpu::util::initialize_adapter_from_env_or_default(&instance, None)
-            .await
-            .map_err(|error| RenderError::NoAdapter {
-                backends: format!("{backends:?}"),
-                reason: error.to_string(),
-            })?;
+        let (instance, adapter) = select_adapter().await?;
         let adapter_info = describe_adapter(&adapter.get_info());
         let limits = wgpu::Limits::downlevel_webgl2_defaults().using_resolution(adapter.limits());
         let max = limits.max_texture_dimension_2d;
@@ -388,6 +472,7 @@ impl Renderer {
             width,
             height,
             adapter_info,
+            _instance: instance,
             instance_buffer: instance_buffer(&device, INITIAL_INSTANCE_CAPACITY),
             instance_capacity: INITIAL_INSTANCE_CAPACITY,
             device,
