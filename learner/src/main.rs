@@ -1,1 +1,74 @@
-fn main() {}
+//! `learner`: the learner process (thin binary over the library).
+
+use clap::{Parser, Subcommand};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "learner", about = "The learner: D4PG + the minimal adversary")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Time one full update (critic + policy + D) on a synthetic batch.
+    Bench {
+        /// Run config (TOML); the default profile when omitted.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// End with one JSON line of figures.
+        #[arg(long)]
+        json: bool,
+        /// Override `d4pg.batch_size` (for slow profiles).
+        #[arg(long)]
+        batch_size: Option<usize>,
+        /// Timed updates (after one warm-up); chosen for ~10 s when omitted.
+        #[arg(long)]
+        iters: Option<usize>,
+        /// Override `learner.threads`.
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    // `Train { .. }` (the training loop) is added here by the runtime.
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Bench {
+            config,
+            json,
+            batch_size,
+            iters,
+            threads,
+        } => {
+            let (mut cfg, profile) = match &config {
+                Some(path) => (
+                    protocol::Config::from_file(path)?,
+                    path.file_stem()
+                        .map_or("custom".into(), |s| s.to_string_lossy().into_owned()),
+                ),
+                None => (protocol::Config::default(), "default".to_string()),
+            };
+            if let Some(b) = batch_size {
+                cfg.d4pg.batch_size = b;
+            }
+            if let Some(t) = threads {
+                cfg.learner.threads = t;
+            }
+            let options = learner::bench::BenchOptions {
+                profile,
+                json,
+                iters,
+            };
+            learner::bench::run_bench_with(&cfg, &options)?;
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,137 @@
+//! `learner bench`: the time of one full learner update (critic, policy, D,
+//! and D_goal when the reward uses it) at a profile's batch size, on a
+//! synthetic batch of random frames. One warm-up update, then timed ones;
+//! the figure is the median. `launch/bench-learner.sh` runs it beside the
+//! PyTorch twin `learner/pytorch/bench_update.py`.
+
+use agent::{BatchBuffers, Learner};
+use protocol::Config;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use std::time::Instant;
+
+/// Options of [`run_bench_with`].
+#[derive(Debug, Clone, Default)]
+pub struct BenchOptions {
+    /// Profile name for the report (the config file's stem).
+    pub profile: String,
+    /// Print the report as one JSON line at the end.
+    pub json: bool,
+    /// Timed updates; `None` picks enough for about 10 s (3 to 20).
+    pub iters: Option<usize>,
+}
+
+/// What `learner bench` measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub profile: String,
+    pub batch_size: usize,
+    pub image_size: u32,
+    pub encoder_channels: Vec<usize>,
+    pub convs_per_block: usize,
+    pub feature_dim: usize,
+    pub n_step: usize,
+    pub threads: usize,
+    /// Trainable parameters of the online critic (torso + head).
+    pub critic_params: usize,
+    /// Median milliseconds of one update.
+    pub update_ms: f64,
+    /// Fastest update.
+    pub update_ms_min: f64,
+    /// Timed updates.
+    pub updates: usize,
+    /// Critic loss of the last update (a sanity figure).
+    pub last_critic_loss: f32,
+}
+
+/// Times the update with the default options (profile `custom`).
+pub fn run_bench(config: &Config, json: bool) -> anyhow::Result<BenchReport> {
+    run_bench_with(
+        config,
+        &BenchOptions {
+            profile: "custom".into(),
+            json,
+            iters: None,
+        },
+    )
+}
+
+/// Times the update; prints a human line per figure, and with
+/// `options.json` one JSON line of the [`BenchReport`] at the end.
+pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result<BenchReport> {
+    nn::set_threads(config.learner.threads);
+    let mut learner = Learner::new(config)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.run.seed ^ 0xbe7c);
+    let mut batch = BatchBuffers::zeros(config);
+    batch.obs.iter_mut().for_each(|x| *x = rng.random());
+    batch.next_obs.iter_mut().for_each(|x| *x = rng.random());
+    batch
+        .actions
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(-1.0..1.0));
+    batch
+        .sparse_rewards
+        .iter_mut()
+        .for_each(|x| *x = f32::from(rng.random_bool(0.1)));
+    batch
+        .dense_rewards
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(0.0..1.25));
+    batch
+        .importance_weights
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(0.2..1.0));
+    let frame = agent::learning::frame_len(config);
+    let b = config.d4pg.batch_size;
+    let expert: Vec<u8> = (0..b * frame).map(|_| rng.random()).collect();
+    let goal: Vec<u8> = (0..b * frame).map(|_| rng.random()).collect();
+
+    let mut critic_params = 0;
+    learner.visit_params(&mut |p| {
+        if p.trainable && (p.name.starts_with("encoder.") || p.name.starts_with("critic.")) {
+            critic_params += p.len();
+        }
+    });
+    let warm = Instant::now();
+    learner.update(&batch.as_batch(), &expert, &goal)?;
+    let warm_ms = warm.elapsed().as_secs_f64() * 1e3;
+    let iters = options
+        .iters
+        .unwrap_or_else(|| ((10_000.0 / warm_ms.max(1.0)) as usize).clamp(3, 20))
+        .max(1);
+    eprintln!(
+        "learner bench: profile {}, batch {b}, {}x{} frames, {} threads, warm-up {warm_ms:.1} ms, timing {iters} updates",
+        options.profile, config.env.image_size, config.env.image_size, config.learner.threads
+    );
+    let mut times = Vec::with_capacity(iters);
+    let mut last = None;
+    for _ in 0..iters {
+        let t = Instant::now();
+        last = Some(learner.update(&batch.as_batch(), &expert, &goal)?);
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    let report = BenchReport {
+        profile: options.profile.clone(),
+        batch_size: b,
+        image_size: config.env.image_size,
+        encoder_channels: config.network.encoder_channels.clone(),
+        convs_per_block: config.network.convs_per_block,
+        feature_dim: config.network.feature_dim,
+        n_step: config.d4pg.n_step,
+        threads: config.learner.threads,
+        critic_params,
+        update_ms: times[times.len() / 2],
+        update_ms_min: times[0],
+        updates: iters,
+        last_critic_loss: last.map_or(f32::NAN, |m| m.critic_loss),
+    };
+    eprintln!(
+        "learner bench: update {:.1} ms (median of {iters}, min {:.1} ms)",
+        report.update_ms, report.update_ms_min
+    );
+    if options.json {
+        println!("{}", serde_json::to_string(&report)?);
+    }
+    Ok(report)
+}
