@@ -1,0 +1,1039 @@
+//! `actor run`: one actor process of a distributed run.
+//!
+//! The actor steps its environment with the newest policy plus Gaussian
+//! exploration noise and publishes every time step to the replay server
+//! over iceoryx2 shared memory (see `protocol::actor_to_replay` for the
+//! message: the frame of `s_t` with the action, rewards and discount that
+//! led to it). The frame is rendered straight into the loaned
+//! shared-memory sample; the policy and the discriminator read it there
+//! before it is sent, so a frame is written exactly once.
+//!
+//! # Acting
+//!
+//! - **Before the first parameter blob arrives**, actions are uniform in
+//!   `[-1, 1]` (random exploration) and no episode is ended early, since
+//!   there is no discriminator yet. The learner publishes its first blob
+//!   after `learner.param_publish_interval` updates (at once when it
+//!   resumed from a checkpoint).
+//! - **Afterwards**, `a_t = clamp(pi(s_t) + N(0, d4pg.exploration_sigma^2), -1, 1)`.
+//! - Every `actor.param_pull_interval` acting steps the actor takes the
+//!   newest blob, if a newer one was published. When the learner is gone it
+//!   keeps acting with the parameters it has.
+//! - **Early termination** (the paper's Algorithm 1): when
+//!   `imitation.early_termination` is set, the reward uses the
+//!   discriminator, and parameters have arrived, the episode ends at the
+//!   first `s_{t+1}` with `D(s_{t+1}) < imitation.early_termination_beta`.
+//!   That step is sent with `discount = 0` (flags `LAST | EARLY_TERMINATION`):
+//!   the agent loses all future (positive) reward, which is what makes
+//!   leaving the expert's state distribution costly. Episodes that reach
+//!   `env.episode_steps` are truncated (`LAST | TRUNCATED`, discount 1,
+//!   the learner bootstraps).
+//!
+//! # Evaluation (`--eval`)
+//!
+//! The evaluation actor waits for the first parameters, then runs
+//! `eval.episode_steps`-step episodes with the deterministic policy (no
+//! noise, no early termination), refreshing its parameters every
+//! `eval.episodes` episodes. Each episode appends one JSON line to
+//! `--eval-log`: its sparse success (the task's success predicate at the
+//! last step, and whether it ever held), the dense stage reached (the
+//! highest dense reward) and the parameter version. Its transitions are
+//! published flagged `EVALUATION`; the replay server counts and drops them.
+//!
+//! # Counters
+//!
+//! `--stats FILE` holds the actor's counters as one JSON object, rewritten
+//! in place after every published transition (one `pwrite` of a fixed-size
+//! record, so a process killed with SIGKILL still leaves exact counts up to
+//! its last publication) and marked `"final": true` at a clean exit
+//! (SIGTERM or SIGINT: the actor finishes its step, writes, and exits 0).
+
+use agent::ActingNetworks;
+use iceoryx2::prelude::ipc;
+use iceoryx2::service::Service;
+use protocol::actor_to_replay::{ACTION_CAPACITY, TransitionHeader, flags};
+use protocol::learner_to_actor::ParamsHeader;
+use protocol::config::Config;
+use protocol::transport::{
+    ActorLink, ActorLinkCounters, Delivery, ReplayLink, RunId, TransitionLoan, TransportError,
+};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+use serde::Serialize;
+use sim::Env;
+use std::fs::File;
+use std::io::Write;
+use std::os::unix::fs::FileExt;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// How long a send waits while the replay server's queue for this actor is
+/// full (the rate limiter blocks inserts) before the transition is dropped
+/// and counted as `dropped_backpressure`.
+pub const INSERT_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Bytes of the fixed-size stats record (padded JSON).
+const STATS_RECORD: usize = 1024;
+
+/// Arguments of `actor run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Run config (TOML).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Run id: prefixes every shared-memory service of the run.
+    #[arg(long)]
+    pub run_id: String,
+    /// This actor's id (stable across restarts).
+    #[arg(long)]
+    pub actor_id: u32,
+    /// Evaluation actor: no noise, no early termination, per-episode results.
+    #[arg(long)]
+    pub eval: bool,
+    /// Counters file (JSON), kept current while running.
+    #[arg(long)]
+    pub stats: Option<PathBuf>,
+    /// Evaluation results (JSON lines; with --eval).
+    #[arg(long)]
+    pub eval_log: Option<PathBuf>,
+    /// Stop after this many environment steps (overrides actor.max_steps; 0 = never).
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Stop after this many episodes (0 = never).
+    #[arg(long, default_value_t = 0)]
+    pub max_episodes: u64,
+}
+
+/// Errors of the actor process.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error(transparent)]
+    Config(#[from] protocol::ConfigError),
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error("environment: {0}")]
+    Sim(#[from] sim::SimError),
+    #[error("acting networks: {0}")]
+    Agent(#[from] agent::AgentError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("action dimension {got} of task {task:?} exceeds the protocol's {capacity}")]
+    ActionDim {
+        task: protocol::config::Task,
+        got: usize,
+        capacity: usize,
+    },
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RunError + '_ {
+    move |source| RunError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// The counters an actor reports (its `--stats` file).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct ActorStats {
+    pub actor_id: u32,
+    pub eval: bool,
+    pub pid: u32,
+    pub incarnation: u64,
+    /// Environment steps taken (`Env::step` calls).
+    pub env_steps: u64,
+    pub episodes: u64,
+    /// Transitions handed to the transport (one per observation: an episode
+    /// of L steps publishes L + 1).
+    pub published: u64,
+    pub delivered: u64,
+    /// No replay server was connected.
+    pub dropped_no_receiver: u64,
+    /// The replay server's queue stayed full past [`INSERT_TIMEOUT`].
+    pub dropped_backpressure: u64,
+    pub params_received: u64,
+    /// Parameter blobs refused (other layout version, or not loadable).
+    pub params_rejected: u64,
+    /// Parameter version (learner step) of the acting policy; 0 = none yet.
+    pub param_version_applied: u64,
+    pub early_terminations: u64,
+    /// Seconds since the process started.
+    pub uptime_s: f64,
+    /// `true` once written at a clean exit.
+    pub final_record: bool,
+}
+
+/// Keeps the `--stats` file current with one positioned write per update.
+struct StatsFile {
+    file: File,
+    path: PathBuf,
+    buf: Vec<u8>,
+}
+
+impl StatsFile {
+    fn create(path: &Path) -> Result<Self, RunError> {
+        let file = File::create(path).map_err(io_err(path))?;
+        Ok(Self {
+            file,
+            path: path.to_owned(),
+            buf: Vec::with_capacity(STATS_RECORD),
+        })
+    }
+
+    /// Writes `stats` as a space-padded JSON record at offset 0 (a single
+    /// `pwrite`: a SIGKILL leaves either the previous or this record).
+    fn write(&mut self, stats: &ActorStats) -> Result<(), RunError> {
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, stats).expect("stats serialise");
+        let len = self.buf.len().max(STATS_RECORD - 1);
+        self.buf.resize(len, b' ');
+        self.buf.push(b'\n');
+        self.file
+            .write_all_at(&self.buf, 0)
+            .map_err(io_err(&self.path))
+    }
+}
+
+/// One evaluation episode's result (a line of `--eval-log`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct EvalEpisode {
+    pub episode: u64,
+    pub seed: u64,
+    pub param_version: u64,
+    pub steps: u32,
+    /// The task's success predicate in the final state.
+    pub success: bool,
+    /// Whether the success predicate held at any step.
+    pub ever_success: bool,
+    /// Highest dense (staged) reward reached.
+    pub dense_stage: f32,
+    pub sparse_return: f32,
+    pub dense_return: f32,
+    pub time_s: f64,
+}
+
+/// Where an actor's transitions go. The frame of each transition is
+/// rendered into [`Sink::begin`]'s slice, read there by the policy, and sent
+/// by [`Sink::send`] with its header (the sink stamps the fields it owns:
+/// actor id, incarnation, sequence, protocol version).
+pub trait Sink {
+    /// Starts a transition; returns the frame buffer (`size * size * 3`).
+    fn begin(&mut self) -> Result<&mut [u8], RunError>;
+    /// Sends the transition begun last.
+    fn send(&mut self, header: TransitionHeader) -> Result<Delivery, RunError>;
+    /// Calls `apply` with the newest parameters published since the last
+    /// call, if any.
+    fn pull_params(
+        &mut self,
+        apply: &mut dyn FnMut(&ParamsHeader, &[u8]),
+    ) -> Result<(), RunError>;
+    /// Delivery counters.
+    fn counters(&self) -> ActorLinkCounters;
+    /// Random per process start (0 where there is none).
+    fn incarnation(&self) -> u64;
+    /// `true` once the process was asked to stop.
+    fn termination_requested(&self) -> bool;
+}
+
+/// The production sink: iceoryx2 shared memory to the replay server.
+pub struct ShmSink<S: Service> {
+    link: ActorLink<S>,
+    loan: Option<TransitionLoan<S>>,
+}
+
+impl<S: Service> ShmSink<S> {
+    /// Opens the actor's side of run `run_id` for `size x size` frames.
+    pub fn open(run_id: &RunId, actor_id: u32, size: u32) -> Result<Self, RunError> {
+        Ok(Self {
+            link: ActorLink::open(run_id, actor_id, size, size, INSERT_TIMEOUT)?,
+            loan: None,
+        })
+    }
+}
+
+impl<S: Service> Sink for ShmSink<S> {
+    fn begin(&mut self) -> Result<&mut [u8], RunError> {
+        let loan = self.loan.insert(self.link.loan()?);
+        Ok(loan.frame_mut())
+    }
+
+    fn send(&mut self, header: TransitionHeader) -> Result<Delivery, RunError> {
+        let mut loan = self.loan.take().expect("send follows begin");
+        *loan.header_mut() = header;
+        Ok(self.link.publish(loan)?)
+    }
+
+    fn pull_params(
+        &mut self,
+        apply: &mut dyn FnMut(&ParamsHeader, &[u8]),
+    ) -> Result<(), RunError> {
+        if let Some(sample) = self.link.latest_params()? {
+            apply(sample.header(), sample.blob());
+        }
+        Ok(())
+    }
+
+    fn counters(&self) -> ActorLinkCounters {
+        self.link.counters()
+    }
+
+    fn incarnation(&self) -> u64 {
+        self.link.incarnation()
+    }
+
+    fn termination_requested(&self) -> bool {
+        self.link.termination_requested()
+    }
+}
+
+/// Publishing off (`actor bench`): frames go into a private buffer.
+pub struct NullSink {
+    frame: Vec<u8>,
+}
+
+impl NullSink {
+    pub fn new(size: u32) -> Self {
+        Self {
+            frame: vec![0; size as usize * size as usize * 3],
+        }
+    }
+}
+
+impl Sink for NullSink {
+    fn begin(&mut self) -> Result<&mut [u8], RunError> {
+        Ok(&mut self.frame)
+    }
+    fn send(&mut self, _header: TransitionHeader) -> Result<Delivery, RunError> {
+        Ok(Delivery::NoReceiver)
+    }
+    fn pull_params(
+        &mut self,
+        _apply: &mut dyn FnMut(&ParamsHeader, &[u8]),
+    ) -> Result<(), RunError> {
+        Ok(())
+    }
+    fn counters(&self) -> ActorLinkCounters {
+        ActorLinkCounters::default()
+    }
+    fn incarnation(&self) -> u64 {
+        0
+    }
+    fn termination_requested(&self) -> bool {
+        false
+    }
+}
+
+/// How an episode ended.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct EpisodeOutcome {
+    pub steps: u32,
+    pub success: bool,
+    pub ever_success: bool,
+    pub dense_stage: f32,
+    pub sparse_return: f32,
+    pub dense_return: f32,
+    pub early_terminated: bool,
+    /// A stop was requested mid-episode.
+    pub interrupted: bool,
+}
+
+/// splitmix64: decorrelates seeds derived from (seed, actor id, ...).
+fn mix(mut x: u64) -> u64 {
+    x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    x = (x ^ (x >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    x ^ (x >> 31)
+}
+
+/// The acting loop of one actor, over any [`Sink`].
+pub struct Actor<K: Sink> {
+    config: Config,
+    env: Box<dyn Env>,
+    sink: K,
+    policy: Option<ActingNetworks>,
+    eval: bool,
+    rng: ChaCha8Rng,
+    noise: Normal<f32>,
+    action_dim: usize,
+    early_termination: bool,
+    stats: ActorStats,
+    stats_file: Option<StatsFile>,
+    started: Instant,
+}
+
+impl<S: Service> Actor<ShmSink<S>> {
+    /// An actor publishing on the run `run_id`'s services.
+    pub fn connect(
+        config: Config,
+        run_id: &RunId,
+        actor_id: u32,
+        eval: bool,
+    ) -> Result<Self, RunError> {
+        let sink = ShmSink::open(run_id, actor_id, config.env.image_size)?;
+        Self::new(config, sink, actor_id, eval)
+    }
+}
+
+impl<K: Sink> Actor<K> {
+    /// An actor of `config` sending into `sink`. Its random stream (episode
+    /// seeds, noise) derives from `run.seed`, the actor id and the sink's
+    /// incarnation (so a restarted actor does not replay its predecessor's
+    /// episodes); the evaluator's is fixed by `run.seed`.
+    pub fn new(config: Config, sink: K, actor_id: u32, eval: bool) -> Result<Self, RunError> {
+        let env = sim::make_env(config.env.task, config.env.image_size)?;
+        let action_dim = env.action_dim();
+        if action_dim > ACTION_CAPACITY {
+            return Err(RunError::ActionDim {
+                task: config.env.task,
+                got: action_dim,
+                capacity: ACTION_CAPACITY,
+            });
+        }
+        let incarnation = sink.incarnation();
+        let stream = if eval {
+            mix(config.run.seed ^ 0xE7A1)
+        } else {
+            mix(mix(config.run.seed ^ u64::from(actor_id)) ^ incarnation)
+        };
+        let sigma = if eval {
+            0.0
+        } else {
+            config.d4pg.exploration_sigma.max(0.0)
+        };
+        let early_termination = !eval
+            && config.imitation.early_termination
+            && agent::reward::uses_discriminator(config.imitation.reward);
+        Ok(Self {
+            noise: Normal::new(0.0, sigma).expect("a finite sigma"),
+            rng: ChaCha8Rng::seed_from_u64(stream),
+            env,
+            sink,
+            policy: None,
+            eval,
+            action_dim,
+            early_termination,
+            stats: ActorStats {
+                actor_id,
+                eval,
+                pid: std::process::id(),
+                incarnation,
+                ..ActorStats::default()
+            },
+            stats_file: None,
+            started: Instant::now(),
+            config,
+        })
+    }
+
+    /// The sink (the lockstep mode reaches its in-memory table through it).
+    pub fn sink_mut(&mut self) -> &mut K {
+        &mut self.sink
+    }
+
+    /// Keeps `path` current with the counters.
+    pub fn write_stats_to(&mut self, path: &Path) -> Result<(), RunError> {
+        self.stats_file = Some(StatsFile::create(path)?);
+        self.flush_stats(false)
+    }
+
+    /// The counters so far.
+    pub fn stats(&self) -> ActorStats {
+        with_sink_counters(self.stats, &self.sink, &self.started)
+    }
+
+    fn flush_stats(&mut self, final_record: bool) -> Result<(), RunError> {
+        let mut s = self.stats();
+        s.final_record = final_record;
+        match &mut self.stats_file {
+            Some(f) => f.write(&s),
+            None => Ok(()),
+        }
+    }
+
+    /// `true` once SIGTERM or SIGINT arrived.
+    pub fn termination_requested(&self) -> bool {
+        self.sink.termination_requested()
+    }
+
+    /// Takes the newest parameter blob from the sink if a newer one
+    /// arrived; returns whether the policy changed.
+    pub fn pull_params(&mut self) -> Result<bool, RunError> {
+        let Self {
+            sink,
+            policy,
+            stats,
+            config,
+            ..
+        } = self;
+        let mut changed = Ok(false);
+        sink.pull_params(&mut |header, blob| {
+            changed = apply_blob(
+                policy,
+                stats,
+                config,
+                header.layout_version,
+                header.param_version,
+                blob,
+            );
+        })?;
+        changed
+    }
+
+    /// Loads a parameter blob handed over directly (the lockstep mode).
+    pub fn apply_params(&mut self, blob: &[u8], param_version: u64) -> Result<bool, RunError> {
+        apply_blob(
+            &mut self.policy,
+            &mut self.stats,
+            &self.config,
+            agent::PARAM_BLOB_VERSION,
+            param_version,
+            blob,
+        )
+    }
+
+    /// Whether the actor has parameters to act with.
+    pub fn has_policy(&self) -> bool {
+        self.policy.is_some()
+    }
+
+    /// Draws the seed of the next training episode.
+    pub fn next_episode_seed(&mut self) -> u64 {
+        self.rng.random()
+    }
+
+    /// Runs one episode of at most `max_steps` steps from `seed`, stopping
+    /// early on a termination request. With `pull`, parameters are
+    /// refreshed every `actor.param_pull_interval` acting steps.
+    pub fn run_episode(
+        &mut self,
+        seed: u64,
+        max_steps: u32,
+        pull: bool,
+    ) -> Result<EpisodeOutcome, RunError> {
+        let pull_interval = self.config.actor.param_pull_interval.max(1);
+        let mut episode = self.begin_episode(seed);
+        loop {
+            self.step(&mut episode, max_steps)?;
+            if episode.done {
+                break;
+            }
+            if pull && self.stats.env_steps % pull_interval == 0 {
+                self.pull_params()?;
+            }
+            if self.termination_requested() {
+                episode.outcome.interrupted = true;
+                break;
+            }
+        }
+        Ok(episode.outcome)
+    }
+
+    /// Resets the environment for a new episode (nothing is sent yet).
+    pub fn begin_episode(&mut self, seed: u64) -> Episode {
+        self.env.reset(seed);
+        let id = self.stats.episodes;
+        self.stats.episodes += 1;
+        Episode {
+            id,
+            t: 0,
+            action: [0.0; ACTION_CAPACITY],
+            last_result: sim::StepResult::default(),
+            done: false,
+            outcome: EpisodeOutcome::default(),
+        }
+    }
+
+    /// One time step: renders `s_t` into the sink, decides whether the
+    /// episode ends there, otherwise picks `a_t`; sends the transition; and
+    /// unless the episode ended, steps the environment with `a_t`.
+    pub fn step(&mut self, ep: &mut Episode, max_steps: u32) -> Result<(), RunError> {
+        let beta = self.config.imitation.early_termination_beta;
+        let t = ep.t;
+        let mut next_action = [0.0f32; ACTION_CAPACITY];
+        let (eval, early_termination, action_dim) =
+            (self.eval, self.early_termination, self.action_dim);
+        let size = self.config.env.image_size;
+        let Self {
+            env,
+            sink,
+            policy,
+            rng,
+            noise,
+            stats,
+            stats_file,
+            started,
+            ..
+        } = self;
+        let frame = sink.begin()?;
+        env.render(frame)?;
+        let d_score = match (policy.as_mut(), early_termination) {
+            (Some(p), true) if t > 0 => p.discriminator_score(frame)?,
+            _ => f32::NAN,
+        };
+        let mut step_flags = if t == 0 { flags::FIRST } else { 0 };
+        if eval {
+            step_flags |= flags::EVALUATION;
+        }
+        let mut discount = 1.0;
+        if t > 0 && d_score < beta {
+            step_flags |= flags::LAST | flags::EARLY_TERMINATION;
+            discount = 0.0;
+            ep.done = true;
+            ep.outcome.early_terminated = true;
+            stats.early_terminations += 1;
+        } else if t >= max_steps {
+            step_flags |= flags::LAST | flags::TRUNCATED;
+            ep.done = true;
+        }
+        if !ep.done {
+            let noise = (!eval).then_some(&*noise);
+            choose_action(
+                policy.as_mut(),
+                rng,
+                noise,
+                frame,
+                &mut next_action[..action_dim],
+            )?;
+        }
+        let header = TransitionHeader {
+            episode_id: ep.id,
+            step: t,
+            flags: step_flags,
+            action: ep.action,
+            action_dim: action_dim as u32,
+            sparse_reward: ep.last_result.sparse_reward,
+            dense_reward: ep.last_result.dense_reward,
+            discount,
+            d_score,
+            param_version: stats.param_version_applied,
+            frame_width: size,
+            frame_height: size,
+            frame_channels: 3,
+            ..TransitionHeader::default()
+        };
+        // The record is written before the send and counts it as delivered,
+        // so a SIGKILL at any point leaves a count that includes every
+        // transition that may have reached the replay queue; it is corrected
+        // right after if the send did not deliver.
+        if let Some(f) = stats_file.as_mut() {
+            let mut s = with_sink_counters(*stats, &*sink, started);
+            s.published += 1;
+            s.delivered += 1;
+            f.write(&s)?;
+        }
+        match sink.send(header)? {
+            Delivery::Delivered => {}
+            Delivery::NoReceiver => {
+                tracing::trace!("no replay server connected; transition dropped");
+                self.flush_stats(false)?;
+            }
+            Delivery::Backpressure => {
+                tracing::debug!("replay queue full past the insert timeout; dropped");
+                self.flush_stats(false)?;
+            }
+        }
+        if ep.done {
+            return Ok(());
+        }
+        let r = self.env.step(&next_action[..action_dim]);
+        ep.action = next_action;
+        ep.last_result = r;
+        ep.t += 1;
+        self.stats.env_steps += 1;
+        let o = &mut ep.outcome;
+        o.steps = ep.t;
+        o.success = r.success;
+        o.ever_success |= r.success;
+        o.dense_stage = o.dense_stage.max(r.dense_reward);
+        o.sparse_return += r.sparse_reward;
+        o.dense_return += r.dense_reward;
+        Ok(())
+    }
+}
+
+/// An episode in progress (see [`Actor::begin_episode`], [`Actor::step`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Episode {
+    pub id: u64,
+    /// Index of the next observation to send.
+    pub t: u32,
+    action: [f32; ACTION_CAPACITY],
+    last_result: sim::StepResult,
+    /// The last transition (flag `LAST`) was sent.
+    pub done: bool,
+    pub outcome: EpisodeOutcome,
+}
+
+fn apply_blob(
+    policy: &mut Option<ActingNetworks>,
+    stats: &mut ActorStats,
+    config: &Config,
+    layout_version: u32,
+    param_version: u64,
+    blob: &[u8],
+) -> Result<bool, RunError> {
+    if layout_version != agent::PARAM_BLOB_VERSION {
+        stats.params_rejected += 1;
+        tracing::warn!(
+            theirs = layout_version,
+            ours = agent::PARAM_BLOB_VERSION,
+            "parameter blob of another layout version refused"
+        );
+        return Ok(false);
+    }
+    if policy.is_some() && param_version <= stats.param_version_applied {
+        return Ok(false);
+    }
+    let loaded = match policy {
+        Some(p) => p.load(blob),
+        None => ActingNetworks::from_blob(blob, config).map(|p| {
+            *policy = Some(p);
+        }),
+    };
+    match loaded {
+        Ok(()) => {
+            stats.param_version_applied = param_version;
+            tracing::debug!(version = param_version, "parameters applied");
+            Ok(true)
+        }
+        Err(e) => {
+            stats.params_rejected += 1;
+            tracing::warn!(error = %e, version = param_version, "parameter blob refused");
+            Ok(false)
+        }
+    }
+}
+
+fn with_sink_counters<K: Sink>(mut s: ActorStats, sink: &K, started: &Instant) -> ActorStats {
+    let c = sink.counters();
+    s.published = c.published;
+    s.delivered = c.delivered;
+    s.dropped_no_receiver = c.dropped_no_receiver;
+    s.dropped_backpressure = c.dropped_backpressure;
+    s.params_received = c.params_received;
+    s.uptime_s = started.elapsed().as_secs_f64();
+    s
+}
+
+/// `pi(s) + noise` (clamped to `[-1, 1]`; no noise when `noise` is None),
+/// or uniform random actions before any parameters arrived.
+fn choose_action(
+    policy: Option<&mut ActingNetworks>,
+    rng: &mut ChaCha8Rng,
+    noise: Option<&Normal<f32>>,
+    frame: &[u8],
+    out: &mut [f32],
+) -> Result<(), RunError> {
+    match policy {
+        Some(p) => {
+            let pi = p.act(frame)?;
+            for (o, &m) in out.iter_mut().zip(pi) {
+                let n = noise.map_or(0.0, |d| d.sample(rng));
+                *o = (m + n).clamp(-1.0, 1.0);
+            }
+        }
+        None => {
+            for o in out.iter_mut() {
+                *o = rng.random_range(-1.0..=1.0);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// `actor run`: the whole process (also the body of `main`).
+pub fn run(args: &RunArgs) -> Result<(), RunError> {
+    let config = Config::from_file(&args.config)?;
+    let run_id = RunId::new(&args.run_id)?;
+    let mut actor = Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, args.actor_id, args.eval)?;
+    if let Some(path) = &args.stats {
+        actor.write_stats_to(path)?;
+    }
+    tracing::info!(
+        run_id = %run_id,
+        actor_id = args.actor_id,
+        eval = args.eval,
+        task = ?config.env.task,
+        image_size = config.env.image_size,
+        "actor started"
+    );
+    let result = if args.eval {
+        eval_loop(&mut actor, &config, args)
+    } else {
+        train_loop(&mut actor, &config, args)
+    };
+    actor.flush_stats(true)?;
+    let s = actor.stats();
+    tracing::info!(
+        env_steps = s.env_steps,
+        episodes = s.episodes,
+        published = s.published,
+        delivered = s.delivered,
+        param_version = s.param_version_applied,
+        "actor stopped"
+    );
+    result
+}
+
+fn train_loop(
+    actor: &mut Actor<ShmSink<ipc::Service>>,
+    config: &Config,
+    args: &RunArgs,
+) -> Result<(), RunError> {
+    let max_steps = args.max_steps.unwrap_or(config.actor.max_steps);
+    actor.pull_params()?;
+    let mut last_log = Instant::now();
+    while !actor.termination_requested() {
+        let seed = actor.next_episode_seed();
+        let out = actor.run_episode(seed, config.env.episode_steps, true)?;
+        tracing::trace!(?out, "episode");
+        if last_log.elapsed() >= Duration::from_secs(10) {
+            last_log = Instant::now();
+            let s = actor.stats();
+            tracing::info!(
+                env_steps = s.env_steps,
+                episodes = s.episodes,
+                steps_per_s = s.env_steps as f64 / s.uptime_s.max(1e-9),
+                param_version = s.param_version_applied,
+                early_terminations = s.early_terminations,
+                "acting"
+            );
+        }
+        let s = actor.stats();
+        if (max_steps > 0 && s.env_steps >= max_steps)
+            || (args.max_episodes > 0 && s.episodes >= args.max_episodes)
+        {
+            break;
+        }
+    }
+    Ok(())
+}
+
+fn eval_loop(
+    actor: &mut Actor<ShmSink<ipc::Service>>,
+    config: &Config,
+    args: &RunArgs,
+) -> Result<(), RunError> {
+    let mut log = match &args.eval_log {
+        Some(path) => Some((
+            std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .map_err(io_err(path))?,
+            path.clone(),
+        )),
+        None => None,
+    };
+    let per_round = u64::from(config.eval.episodes.max(1));
+    let mut episode = 0u64;
+    let base_seed = mix(config.run.seed ^ 0x5EED_E7A1);
+    while !actor.termination_requested() {
+        if episode % per_round == 0 || !actor.has_policy() {
+            actor.pull_params()?;
+        }
+        if !actor.has_policy() {
+            std::thread::sleep(Duration::from_millis(100));
+            continue;
+        }
+        let seed = mix(base_seed.wrapping_add(episode));
+        let version = actor.stats.param_version_applied;
+        let started = Instant::now();
+        let out = actor.run_episode(seed, config.eval.episode_steps, false)?;
+        if out.interrupted {
+            break;
+        }
+        let record = EvalEpisode {
+            episode,
+            seed,
+            param_version: version,
+            steps: out.steps,
+            success: out.success,
+            ever_success: out.ever_success,
+            dense_stage: out.dense_stage,
+            sparse_return: out.sparse_return,
+            dense_return: out.dense_return,
+            time_s: started.elapsed().as_secs_f64(),
+        };
+        tracing::info!(
+            episode,
+            param_version = version,
+            success = out.success,
+            dense_stage = out.dense_stage,
+            "evaluation episode"
+        );
+        if let Some((file, path)) = &mut log {
+            let mut line = serde_json::to_vec(&record).expect("record serialises");
+            line.push(b'\n');
+            file.write_all(&line).map_err(io_err(path))?;
+        }
+        episode += 1;
+        if args.max_episodes > 0 && episode >= args.max_episodes {
+            break;
+        }
+    }
+    Ok(())
+}
+
+/// Step times of one actor with publishing on and off (`actor bench`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TransportOverhead {
+    /// Mean step time, rendering into a private buffer.
+    pub step_ms_publish_off: f64,
+    /// Mean step time, rendering into the loaned sample and publishing to a
+    /// replay-side subscriber in another thread.
+    pub step_ms_publish_on: f64,
+    /// `on / off - 1`.
+    pub transport_overhead: f64,
+    pub steps_per_round: u64,
+    pub rounds: u32,
+}
+
+/// Mean milliseconds per environment step over at least `steps` steps.
+fn time_steps<K: Sink>(a: &mut Actor<K>, steps: u64) -> Result<f64, RunError> {
+    let before = a.stats.env_steps;
+    let episode_steps = a.config.env.episode_steps;
+    let started = Instant::now();
+    while a.stats.env_steps - before < steps {
+        let seed = a.next_episode_seed();
+        a.run_episode(seed, episode_steps, false)?;
+    }
+    Ok(started.elapsed().as_secs_f64() * 1e3 / (a.stats.env_steps - before) as f64)
+}
+
+/// Measures what publishing adds to an actor's step: `rounds` alternating
+/// rounds of `steps` environment steps (random actions: no network, so the
+/// ratio is the worst case) with publishing off, then on, over a private
+/// run id whose receiving side drains the queue in a second thread.
+pub fn measure_transport_overhead(
+    config: &Config,
+    steps: u64,
+    rounds: u32,
+) -> Result<TransportOverhead, RunError> {
+    let run_id = RunId::new(&format!("bench-{}", std::process::id()))?;
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    let receiver = {
+        let run_id = run_id.clone();
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let link = match ReplayLink::<ipc::Service>::open(&run_id, 1) {
+                Ok(l) => {
+                    let _ = ready_tx.send(Ok(()));
+                    l
+                }
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e.to_string()));
+                    return;
+                }
+            };
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let _ = link.wait(Duration::from_millis(10));
+                while let Ok(Some(sample)) = link.recv_transition() {
+                    drop(sample);
+                }
+            }
+        })
+    };
+    let ready = ready_rx
+        .recv()
+        .unwrap_or_else(|_| Err("receiver thread died".into()));
+    if let Err(message) = ready {
+        return Err(RunError::Transport(TransportError::OpenService {
+            service: format!("{run_id}/actor_to_replay"),
+            message,
+        }));
+    }
+    let mut off = Actor::new(config.clone(), NullSink::new(config.env.image_size), 0, false)?;
+    let mut on = Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, 0, false)?;
+    // Warm up both (renderer creation, page faults in the segments).
+    time_steps(&mut off, steps)?;
+    time_steps(&mut on, steps)?;
+    let (mut total_off, mut total_on) = (0.0, 0.0);
+    for _ in 0..rounds.max(1) {
+        total_off += time_steps(&mut off, steps)?;
+        total_on += time_steps(&mut on, steps)?;
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = receiver.join();
+    let r = f64::from(rounds.max(1));
+    let (off_ms, on_ms) = (total_off / r, total_on / r);
+    Ok(TransportOverhead {
+        step_ms_publish_off: off_ms,
+        step_ms_publish_on: on_ms,
+        transport_overhead: on_ms / off_ms - 1.0,
+        steps_per_round: steps,
+        rounds: rounds.max(1),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use iceoryx2::prelude::local;
+
+    fn smoke_config() -> Config {
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml"),
+        )
+        .unwrap();
+        let mut c = Config::from_toml_str(&text, Path::new("smoke.toml")).unwrap();
+        c.env.episode_steps = 6;
+        c
+    }
+
+    #[test]
+    fn an_episode_publishes_one_message_per_observation_with_boundaries() {
+        let config = smoke_config();
+        let run_id = RunId::new(&format!("actor-test-{}", std::process::id())).unwrap();
+        let replay = ReplayLink::<local::Service>::open(&run_id, 1).unwrap();
+        let mut actor = Actor::<ShmSink<local::Service>>::connect(config.clone(), &run_id, 3, false).unwrap();
+        let out = actor.run_episode(7, 6, false).unwrap();
+        assert_eq!(out.steps, 6);
+        let mut seen = Vec::new();
+        while let Some(t) = replay.recv_transition().unwrap() {
+            let h = *t.header();
+            assert_eq!(t.frame().len(), 32 * 32 * 3);
+            assert!(t.frame().iter().any(|&p| p != 0), "a rendered frame");
+            seen.push(h);
+        }
+        assert_eq!(seen.len(), 7, "reset frame + 6 steps");
+        assert_eq!(seen[0].flags, flags::FIRST);
+        assert!(seen[0].action().iter().all(|&a| a == 0.0));
+        for (t, h) in seen.iter().enumerate() {
+            assert_eq!(h.step as usize, t);
+            assert_eq!(h.actor_id, 3);
+            assert_eq!(h.sequence as usize, t);
+            assert_eq!(h.action_dim, 9);
+            assert_eq!(h.discount, 1.0);
+        }
+        for h in &seen[1..] {
+            assert!(h.action().iter().all(|a| (-1.0..=1.0).contains(a)));
+            assert!(h.action().iter().any(|&a| a != 0.0), "random actions before parameters");
+        }
+        assert_eq!(seen[6].flags, flags::LAST | flags::TRUNCATED);
+        let s = actor.stats();
+        assert_eq!((s.env_steps, s.published, s.delivered), (6, 7, 7));
+    }
+
+    #[test]
+    fn stats_record_is_valid_json_after_rewrites() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("a.stats.json");
+        let mut f = StatsFile::create(&path).unwrap();
+        let mut s = ActorStats {
+            published: 123_456,
+            ..Default::default()
+        };
+        f.write(&s).unwrap();
+        s.published = 7;
+        f.write(&s).unwrap();
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        assert_eq!(v["published"], 7);
+    }
+}

@@ -1,0 +1,283 @@
+#!/usr/bin/env bash
+# Starts one training run on this host and supervises it:
+#   replay-server, learner, N actors and one evaluation actor, each its own
+#   process with its own log file in the run directory.
+#
+# Usage:
+#   launch/local.sh [--config FILE] [--actors N] [--run-dir DIR]
+#                   [--minutes M | --learner-steps S] [--run-id ID]
+#                   [--demo-episodes E] [--no-learner] [--no-eval] [--no-build]
+#
+#   --config FILE      run config (default configs/cpu.toml)
+#   --actors N         training actors (default: run.actors of the config)
+#   --run-dir DIR      logs, stats, checkpoints, summary.json (default runs/<run-id>)
+#   --minutes M        stop after M minutes (may be fractional)
+#   --learner-steps S  stop when the learner has done S updates
+#                      (neither: run until Ctrl-C)
+#   --run-id ID        prefixes every shared-memory service (default: local-<pid>)
+#   --demo-episodes E  episodes to record when run.demos is missing (default 20)
+#   --no-learner       acting alone: replay server and actors only (scaling bench)
+#   --no-eval          no evaluation actor
+#   --no-build         use target/release/* as they are (tests use this; cargo
+#                      holds its build lock while `cargo test` runs)
+#
+# Supervision: an actor that dies is restarted with the same id (counted as
+# actor_restarts); a learner or replay server that dies stops the run with a
+# message naming its log. On exit, Ctrl-C or the time limit every process
+# gets SIGTERM (actors first, then the learner, then the replay server, which
+# drains its queue), SIGKILL after a grace period, and is reaped; then the
+# run's leftover shared memory is removed and RUN_DIR/summary.json written
+# from the stats files every process writes when it stops.
+#
+# Exit status: 0 for a run that ended as asked, 1 when a learner or replay
+# server died or a process could not start, 2 for bad arguments.
+set -uo pipefail
+
+repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+bin="$repo/target/release"
+
+config="$repo/configs/cpu.toml"
+actors=""
+run_dir=""
+minutes=""
+learner_steps=""
+run_id="local-$$"
+demo_episodes=20
+with_learner=1
+with_eval=1
+build=1
+grace_s=${LOCAL_GRACE_S:-15}
+max_restarts_per_actor=${LOCAL_MAX_RESTARTS:-20}
+
+die_usage() {
+    echo "local.sh: $*" >&2
+    echo "usage: launch/local.sh [--config FILE] [--actors N] [--run-dir DIR] [--minutes M | --learner-steps S] [--run-id ID] [--demo-episodes E] [--no-learner] [--no-eval] [--no-build]" >&2
+    exit 2
+}
+
+while [ $# -gt 0 ]; do
+    case "$1" in
+    --config) config=${2:?--config needs a file}; shift 2 ;;
+    --actors) actors=${2:?--actors needs a number}; shift 2 ;;
+    --run-dir) run_dir=${2:?--run-dir needs a directory}; shift 2 ;;
+    --minutes) minutes=${2:?--minutes needs a number}; shift 2 ;;
+    --learner-steps) learner_steps=${2:?--learner-steps needs a number}; shift 2 ;;
+    --run-id) run_id=${2:?--run-id needs an id}; shift 2 ;;
+    --demo-episodes) demo_episodes=${2:?--demo-episodes needs a number}; shift 2 ;;
+    --no-learner) with_learner=0; shift ;;
+    --no-eval) with_eval=0; shift ;;
+    --no-build) build=0; shift ;;
+    -h | --help) sed -n '2,32p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    *) die_usage "unknown argument \`$1\`" ;;
+    esac
+done
+
+[ -n "$minutes" ] && [ -n "$learner_steps" ] && die_usage "give --minutes or --learner-steps, not both"
+[ -n "$actors" ] && ! [[ "$actors" =~ ^[0-9]+$ ]] && die_usage "--actors must be a whole number, got \`$actors\`"
+[ -n "$learner_steps" ] && ! [[ "$learner_steps" =~ ^[1-9][0-9]*$ ]] && die_usage "--learner-steps must be a positive whole number, got \`$learner_steps\`"
+[ -n "$minutes" ] && ! [[ "$minutes" =~ ^[0-9]*\.?[0-9]+$ ]] && die_usage "--minutes must be a number, got \`$minutes\`"
+[ -n "$learner_steps" ] && [ "$with_learner" = 0 ] && die_usage "--learner-steps needs the learner"
+[ -f "$config" ] || { echo "local.sh: config file $config not found" >&2; exit 1; }
+
+log() { echo "[local.sh $(date +%H:%M:%S)] $*" >&2; }
+
+# ------------------------------------------------------------------ build
+if [ "$build" = 1 ]; then
+    # A no-op when the binaries are fresh; rebuilds what is stale.
+    log "building (cargo build --release -p actor -p learner -p replay-server)"
+    (cd "$repo" && cargo build --release -q -p actor -p learner -p replay-server) || {
+        echo "local.sh: build failed" >&2
+        exit 1
+    }
+fi
+for b in actor learner replay-server; do
+    [ -x "$bin/$b" ] || { echo "local.sh: $bin/$b is missing (run without --no-build, or cargo build --release)" >&2; exit 1; }
+done
+
+# ------------------------------------------------------------------ config
+# The learner's config parser validates the file (unknown keys, bad values:
+# one line naming the file and the key) and prints the values we need.
+if ! values=$("$bin/learner" config-get --config "$config" run.demos run.actors env.task env.image_size); then
+    exit 1
+fi
+{ read -r demos; read -r config_actors; read -r task; read -r image_size; } <<<"$values"
+actors=${actors:-$config_actors}
+run_dir=${run_dir:-runs/$run_id}
+mkdir -p "$run_dir" || exit 1
+run_dir=$(cd "$run_dir" && pwd)
+config=$(cd "$(dirname "$config")" && pwd)/$(basename "$config")
+
+if ! "$bin/learner" cleanup --run-id "$run_id" >/dev/null; then
+    exit 1
+fi
+
+# ------------------------------------------------------------------ demos
+if [ ! -f "$demos" ]; then
+    log "recording $demo_episodes demonstration episodes into $demos (run.demos is missing)"
+    mkdir -p "$(dirname "$demos")"
+    if ! "$bin/actor" record-demos --task "$task" --split train --episodes "$demo_episodes" \
+        --seed 1000 --out "$demos.partial" --image-size "$image_size" >"$run_dir/record-demos.log" 2>&1; then
+        echo "local.sh: recording demonstrations failed; see $run_dir/record-demos.log" >&2
+        rm -f "$demos.partial"
+        exit 1
+    fi
+    mv "$demos.partial" "$demos"
+fi
+
+# ------------------------------------------------------------------ processes
+declare -A pid_of=()     # name -> pid
+declare -A restarts=()   # actor name -> restarts so far
+stopping=0
+exit_status=0
+start_ns=$(date +%s%N)
+
+# start NAME STATS-FILE CMD...: one process, its output in RUN_DIR/NAME.log.
+start() {
+    local name=$1
+    shift
+    "$@" >>"$run_dir/$name.log" 2>&1 &
+    pid_of[$name]=$!
+    log "started $name (pid ${pid_of[$name]})"
+}
+
+start_actor() {
+    local k=$1 r=${restarts[actor-$1]:-0}
+    start "actor-$k" "$bin/actor" run --config "$config" --run-id "$run_id" --actor-id "$k" \
+        --stats "$run_dir/actor-$k.r$r.stats.json"
+}
+
+start_eval() {
+    local r=${restarts[eval]:-0}
+    start eval "$bin/actor" run --config "$config" --run-id "$run_id" --actor-id "$actors" --eval \
+        --stats "$run_dir/eval.r$r.stats.json" --eval-log "$run_dir/eval.jsonl"
+}
+
+alive() { [ -n "${pid_of[$1]:-}" ] && kill -0 "${pid_of[$1]}" 2>/dev/null; }
+
+# stop_group NAME...: SIGTERM, wait up to the grace period, SIGKILL, reap.
+stop_group() {
+    local name deadline
+    for name in "$@"; do alive "$name" && kill -TERM "${pid_of[$name]}" 2>/dev/null; done
+    deadline=$(($(date +%s) + grace_s))
+    for name in "$@"; do
+        while alive "$name" && [ "$(date +%s)" -lt "$deadline" ]; do sleep 0.1; done
+        if alive "$name"; then
+            log "$name did not stop within ${grace_s}s; SIGKILL"
+            kill -KILL "${pid_of[$name]}" 2>/dev/null
+        fi
+        [ -n "${pid_of[$name]:-}" ] && wait "${pid_of[$name]}" 2>/dev/null
+        unset "pid_of[$name]"
+    done
+}
+
+shutdown() {
+    [ "$stopping" = 1 ] && return
+    stopping=1
+    trap '' INT TERM
+    local actor_names=() name
+    for name in "${!pid_of[@]}"; do
+        case "$name" in actor-* | eval) actor_names+=("$name") ;; esac
+    done
+    log "stopping: actors"
+    stop_group "${actor_names[@]}"
+    if [ -n "${pid_of[learner]:-}" ]; then
+        log "stopping: learner"
+        stop_group learner
+    fi
+    log "stopping: replay-server"
+    stop_group replay
+    "$bin/learner" cleanup --run-id "$run_id" >/dev/null || true
+    local elapsed
+    elapsed=$(awk -v a="$start_ns" -v b="$(date +%s%N)" 'BEGIN { printf "%.3f", (b - a) / 1e9 }')
+    restart_total=0
+    for name in "${!restarts[@]}"; do
+        [ "$name" = eval ] || restart_total=$((restart_total + restarts[$name]))
+    done
+    if "$bin/learner" summarize --run-dir "$run_dir" --actor-restarts "$restart_total" \
+        --duration-s "$elapsed" --actors "$actors" >"$run_dir/summarize.log" 2>&1; then
+        log "summary: $run_dir/summary.json"
+    else
+        log "could not write the summary; see $run_dir/summarize.log"
+        exit_status=1
+    fi
+}
+
+on_signal() {
+    log "interrupted"
+    shutdown
+    exit 130
+}
+trap on_signal INT TERM
+trap 'shutdown' EXIT
+
+start replay "$bin/replay-server" --config "$config" --run-id "$run_id" --stats "$run_dir/replay.stats.json"
+learner_args=()
+[ -n "$learner_steps" ] && learner_args+=(--max-steps "$learner_steps")
+if [ "$with_learner" = 1 ]; then
+    start learner "$bin/learner" train --config "$config" --run-id "$run_id" --run-dir "$run_dir" \
+        --stats "$run_dir/learner.stats.json" "${learner_args[@]}"
+fi
+for ((k = 0; k < actors; k++)); do start_actor "$k"; done
+[ "$with_eval" = 1 ] && start_eval
+
+deadline=""
+if [ -n "$minutes" ]; then
+    deadline=$(awk -v now="$(date +%s%N)" -v m="$minutes" 'BEGIN { printf "%.0f", now + m * 60e9 }')
+fi
+
+# ------------------------------------------------------------------ supervise
+reason=""
+while [ -z "$reason" ]; do
+    sleep 0.2
+    if ! alive replay; then
+        wait "${pid_of[replay]}" 2>/dev/null
+        rc=$?
+        unset "pid_of[replay]"
+        reason="replay-server exited with status $rc; see $run_dir/replay.log"
+        exit_status=1
+        break
+    fi
+    if [ "$with_learner" = 1 ] && ! alive learner; then
+        wait "${pid_of[learner]}" 2>/dev/null
+        rc=$?
+        unset "pid_of[learner]"
+        if [ "$rc" = 0 ] && [ -n "$learner_steps" ]; then
+            reason="learner finished $learner_steps steps"
+        else
+            reason="learner exited with status $rc; see $run_dir/learner.log"
+            exit_status=1
+        fi
+        break
+    fi
+    for ((k = 0; k < actors; k++)); do
+        name="actor-$k"
+        if ! alive "$name"; then
+            wait "${pid_of[$name]}" 2>/dev/null
+            rc=$?
+            restarts[$name]=$((${restarts[$name]:-0} + 1))
+            if [ "${restarts[$name]}" -gt "$max_restarts_per_actor" ]; then
+                reason="$name died $max_restarts_per_actor times (last status $rc); see $run_dir/$name.log"
+                exit_status=1
+                break
+            fi
+            log "$name exited with status $rc; restarting it (restart ${restarts[$name]})"
+            start_actor "$k"
+        fi
+    done
+    if [ "$with_eval" = 1 ] && ! alive eval; then
+        wait "${pid_of[eval]}" 2>/dev/null
+        rc=$?
+        restarts[eval]=$((${restarts[eval]:-0} + 1))
+        log "evaluation actor exited with status $rc; restarting it"
+        start_eval
+    fi
+    if [ -n "$deadline" ] && [ "$(date +%s%N)" -ge "$deadline" ]; then
+        reason="time limit of $minutes minutes reached"
+    fi
+done
+
+log "$reason"
+[ "$exit_status" != 0 ] && echo "local.sh: $reason" >&2
+shutdown
+trap - EXIT
+exit "$exit_status"
