@@ -66,10 +66,10 @@ pub fn synthetic_scene(phase: f32) -> Scene {
     });
     // The arm: a chain of links, each a capsule with a joint cylinder and a
     // few small details, bending with the phase.
-    let mut base = [0.0f32, -0.45, 0.4];
+    let mut base = [-0.05f32, -0.3, 0.4];
     let mut heading = 0.0f32;
     for link in 0..9 {
-        let bend = 0.5 + 0.3 * (phase + link as f32).sin();
+        let bend = 0.25 * link as f32 + 0.2 * (phase + link as f32).sin();
         heading += 0.2 * (phase * 0.5).cos();
         let mat = rotation(heading, bend);
         let axis = [mat[2], mat[5], mat[8]];
@@ -130,8 +130,8 @@ pub fn synthetic_scene(phase: f32) -> Scene {
     Scene {
         geoms,
         camera: Some(Camera {
-            pos: [0.0, 0.65, 0.95],
-            forward: [0.0, -0.65, -0.55],
+            pos: [0.0, 0.75, 1.05],
+            forward: [0.0, -0.75, -0.6],
             up: [0.0, 0.0, 1.0],
             fovy_deg: 45.0,
             znear: 0.02,

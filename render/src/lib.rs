@@ -675,24 +675,26 @@ impl Renderer {
                 });
             }
         }
-        {
-            let mapped = self.readback_buffer.get_mapped_range(..).map_err(|error| {
-                RenderError::Readback {
-                    reason: error.to_string(),
+        let copied = match self.readback_buffer.get_mapped_range(..) {
+            Ok(mapped) => {
+                let row_bytes = self.width as usize * 3;
+                for (out_row, padded_row) in out
+                    .chunks_exact_mut(row_bytes)
+                    .zip(mapped.chunks_exact(self.padded_bytes_per_row as usize))
+                {
+                    for (rgb, rgba) in out_row.chunks_exact_mut(3).zip(padded_row.chunks_exact(4)) {
+                        rgb.copy_from_slice(&rgba[..3]);
+                    }
                 }
-            })?;
-            let row_bytes = self.width as usize * 3;
-            for (out_row, padded_row) in out
-                .chunks_exact_mut(row_bytes)
-                .zip(mapped.chunks_exact(self.padded_bytes_per_row as usize))
-            {
-                for (rgb, rgba) in out_row.chunks_exact_mut(3).zip(padded_row.chunks_exact(4)) {
-                    rgb.copy_from_slice(&rgba[..3]);
-                }
+                Ok(())
             }
-        }
+            Err(error) => Err(RenderError::Readback {
+                reason: error.to_string(),
+            }),
+        };
+        // Unmapped on every path, so the next frame can map it again.
         self.readback_buffer.unmap();
-        Ok(())
+        copied
     }
 
     /// The adapter in use: name, backend, device type and driver.

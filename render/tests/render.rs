@@ -81,6 +81,20 @@ fn assert_close(got: [u8; 3], expected: [u8; 3], what: &str) {
     assert!(close, "{what}: got {got:?}, expected {expected:?}");
 }
 
+/// An actor may build its renderer on one thread and use it on another.
+#[test]
+fn renderer_moves_between_threads() {
+    fn assert_send<T: Send>() {}
+    assert_send::<Renderer>();
+    let mut renderer = Renderer::new(32, 32).unwrap();
+    let scene = render::bench::synthetic_scene(0.2);
+    let here = render(&mut renderer, &scene);
+    let there = std::thread::spawn(move || render(&mut renderer, &scene))
+        .join()
+        .unwrap();
+    assert_eq!(here, there);
+}
+
 #[test]
 fn background_and_lit_geoms_land_where_they_project() {
     let mut renderer = Renderer::new(SIZE, SIZE).unwrap();
