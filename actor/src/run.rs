@@ -52,8 +52,8 @@ use agent::ActingNetworks;
 use iceoryx2::prelude::ipc;
 use iceoryx2::service::Service;
 use protocol::actor_to_replay::{ACTION_CAPACITY, TransitionHeader, flags};
-use protocol::learner_to_actor::ParamsHeader;
 use protocol::config::Config;
+use protocol::learner_to_actor::ParamsHeader;
 use protocol::transport::{
     ActorLink, ActorLinkCounters, Delivery, ReplayLink, RunId, TransitionLoan, TransportError,
 };
@@ -227,10 +227,7 @@ pub trait Sink {
     fn send(&mut self, header: TransitionHeader) -> Result<Delivery, RunError>;
     /// Calls `apply` with the newest parameters published since the last
     /// call, if any.
-    fn pull_params(
-        &mut self,
-        apply: &mut dyn FnMut(&ParamsHeader, &[u8]),
-    ) -> Result<(), RunError>;
+    fn pull_params(&mut self, apply: &mut dyn FnMut(&ParamsHeader, &[u8])) -> Result<(), RunError>;
     /// Delivery counters.
     fn counters(&self) -> ActorLinkCounters;
     /// Random per process start (0 where there is none).
@@ -267,10 +264,7 @@ impl<S: Service> Sink for ShmSink<S> {
         Ok(self.link.publish(loan)?)
     }
 
-    fn pull_params(
-        &mut self,
-        apply: &mut dyn FnMut(&ParamsHeader, &[u8]),
-    ) -> Result<(), RunError> {
+    fn pull_params(&mut self, apply: &mut dyn FnMut(&ParamsHeader, &[u8])) -> Result<(), RunError> {
         if let Some(sample) = self.link.latest_params()? {
             apply(sample.header(), sample.blob());
         }
@@ -749,7 +743,8 @@ fn choose_action(
 pub fn run(args: &RunArgs) -> Result<(), RunError> {
     let config = Config::from_file(&args.config)?;
     let run_id = RunId::new(&args.run_id)?;
-    let mut actor = Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, args.actor_id, args.eval)?;
+    let mut actor =
+        Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, args.actor_id, args.eval)?;
     if let Some(path) = &args.stats {
         actor.write_stats_to(path)?;
     }
@@ -948,7 +943,12 @@ pub fn measure_transport_overhead(
             message,
         }));
     }
-    let mut off = Actor::new(config.clone(), NullSink::new(config.env.image_size), 0, false)?;
+    let mut off = Actor::new(
+        config.clone(),
+        NullSink::new(config.env.image_size),
+        0,
+        false,
+    )?;
     let mut on = Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, 0, false)?;
     // Warm up both (renderer creation, page faults in the segments).
     time_steps(&mut off, steps)?;
@@ -991,7 +991,8 @@ mod tests {
         let config = smoke_config();
         let run_id = RunId::new(&format!("actor-test-{}", std::process::id())).unwrap();
         let replay = ReplayLink::<local::Service>::open(&run_id, 1).unwrap();
-        let mut actor = Actor::<ShmSink<local::Service>>::connect(config.clone(), &run_id, 3, false).unwrap();
+        let mut actor =
+            Actor::<ShmSink<local::Service>>::connect(config.clone(), &run_id, 3, false).unwrap();
         let out = actor.run_episode(7, 6, false).unwrap();
         assert_eq!(out.steps, 6);
         let mut seen = Vec::new();
@@ -1013,7 +1014,10 @@ mod tests {
         }
         for h in &seen[1..] {
             assert!(h.action().iter().all(|a| (-1.0..=1.0).contains(a)));
-            assert!(h.action().iter().any(|&a| a != 0.0), "random actions before parameters");
+            assert!(
+                h.action().iter().any(|&a| a != 0.0),
+                "random actions before parameters"
+            );
         }
         assert_eq!(seen[6].flags, flags::LAST | flags::TRUNCATED);
         let s = actor.stats();

@@ -1,0 +1,487 @@
+//! `learner train`: the learner process around the agent's update step.
+//!
+//! One loop, in this order: receive a prioritized batch from the replay
+//! server (shared memory), turn it into the agent's [`Batch`], sample expert
+//! (and goal) frames from the demonstrations, call
+//! [`Learner::update`], send the new priorities back with one more batch
+//! credit, and on schedule publish a parameter blob (written straight into
+//! the loaned shared-memory sample), write a checkpoint and a metrics line.
+//!
+//! - Expert frames come from `run.demos` (frames only: the agent never sees
+//!   the expert's actions), the `train` split.
+//! - Parameter blobs carry the learner step as their version; the first is
+//!   published after `learner.param_publish_interval` updates, or at once
+//!   when the learner resumed from a checkpoint.
+//! - Checkpoints go to `RUN_DIR/checkpoint` every
+//!   `learner.checkpoint_interval` updates and at a clean exit; a learner
+//!   started with a checkpoint there resumes from it (step counter,
+//!   networks, Adam state).
+//! - Metrics: one JSON line per update in `RUN_DIR/metrics.jsonl`
+//!   ([`MetricsLine`]), a tracing summary every 10 s.
+//! - A NaN or infinite loss stops the learner with an error naming the loss;
+//!   no checkpoint is written after it, so the last good one is kept.
+//! - SIGTERM / SIGINT: finish the current update, checkpoint, write the
+//!   `--stats` file, exit 0.
+//!
+//! `--lockstep` runs actor, replay and learner in this one process instead
+//! (see [`crate::lockstep`]).
+
+pub mod batch;
+pub mod summary;
+pub mod tools;
+
+use agent::{BatchBuffers, ExpertFrames, Learner, UpdateMetrics};
+use iceoryx2::prelude::ipc;
+use protocol::Config;
+use protocol::learner_to_replay::PriorityEntry;
+use protocol::replay_to_learner::BatchView;
+use protocol::transport::{LearnerLink, MAX_BATCH_CREDITS, RunId, TransportError};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Arguments of `learner train`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct TrainArgs {
+    /// Run config (TOML).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Run id: prefixes every shared-memory service of the run (not used
+    /// with --lockstep).
+    #[arg(long, required_unless_present = "lockstep")]
+    pub run_id: Option<String>,
+    /// Metrics, checkpoints (default runs/<run-id>, or runs/lockstep-<seed>).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Final counters (JSON), also rewritten every few seconds.
+    #[arg(long)]
+    pub stats: Option<PathBuf>,
+    /// Stop after this many learner steps (overrides learner.max_steps).
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// Actor, replay and learner in this process, in a fixed order.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// Seed of the lockstep run (default run.seed).
+    #[arg(long, requires = "lockstep")]
+    pub seed: Option<u64>,
+    /// Learner steps of the lockstep run.
+    #[arg(long, requires = "lockstep", default_value_t = 20)]
+    pub steps: u64,
+    /// Lockstep: environment steps between learner steps (default
+    /// replay.samples_per_insert / d4pg.batch_size inverted, at least 1).
+    #[arg(long, requires = "lockstep")]
+    pub env_steps_per_update: Option<u64>,
+}
+
+/// Errors of the learner process.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error(transparent)]
+    Config(#[from] protocol::ConfigError),
+    #[error(transparent)]
+    Transport(#[from] TransportError),
+    #[error(transparent)]
+    Batch(#[from] protocol::replay_to_learner::BatchError),
+    #[error(transparent)]
+    Agent(#[from] agent::AgentError),
+    #[error(transparent)]
+    Demos(#[from] demos::DemoError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(
+        "demonstrations {path} hold {got}x{got_h} frames, the config's env.image_size is {expected}"
+    )]
+    DemoFrameSize {
+        path: PathBuf,
+        expected: u32,
+        got: u32,
+        got_h: u32,
+    },
+    #[error("demonstrations {path} hold no episode of the train split")]
+    NoDemos { path: PathBuf },
+    #[error("batch from the replay server has {field} = {got}, the config says {expected}")]
+    BatchShape {
+        field: &'static str,
+        expected: usize,
+        got: usize,
+    },
+    #[error("lockstep: {0}")]
+    Lockstep(String),
+    #[error("environment: {0}")]
+    Sim(#[from] sim::SimError),
+}
+
+pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_owned(),
+        source,
+    }
+}
+
+/// One line of `metrics.jsonl`.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct MetricsLine {
+    #[serde(flatten)]
+    pub update: UpdateMetrics,
+    /// Seconds since the learner started.
+    pub time_s: f64,
+    /// Milliseconds of this update (batch conversion + update).
+    pub update_ms: f64,
+    /// Milliseconds waited for this batch.
+    pub wait_ms: f64,
+    pub batch_seq: u64,
+    pub replay_size: u64,
+    pub replay_inserts: u64,
+}
+
+/// The learner's counters (its `--stats` file).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct LearnerStats {
+    pub pid: u32,
+    /// Learner step now (counting steps before a resume).
+    pub learner_steps: u64,
+    /// Updates done by this process.
+    pub updates_this_run: u64,
+    pub resumed_from_step: u64,
+    pub batches_received: u64,
+    pub param_versions_published: u64,
+    pub last_param_version: u64,
+    pub checkpoints_written: u64,
+    /// Seconds spent in updates and waiting for batches.
+    pub update_s: f64,
+    pub wait_s: f64,
+    pub uptime_s: f64,
+    pub learner_steps_per_s: f64,
+    pub final_record: bool,
+}
+
+/// Loads the frames of the `train` split of a demonstrations file.
+pub fn load_expert_frames(path: &Path, image_size: u32) -> Result<ExpertFrames, TrainError> {
+    let reader = demos::DemoReader::open(path)?;
+    let info = reader.info();
+    if info.width != image_size || info.height != image_size {
+        return Err(TrainError::DemoFrameSize {
+            path: path.to_owned(),
+            expected: image_size,
+            got: info.width,
+            got_h: info.height,
+        });
+    }
+    let mut episodes = Vec::new();
+    for e in reader.episodes() {
+        if e.split == demos::Split::Train && e.length > 0 {
+            episodes.push(reader.load_frames(e.index)?.data);
+        }
+    }
+    if episodes.is_empty() {
+        return Err(TrainError::NoDemos {
+            path: path.to_owned(),
+        });
+    }
+    Ok(ExpertFrames::new(image_size, episodes)?)
+}
+
+/// The agent's learner with what one step needs around it: the batch
+/// buffers, expert frames, the sampling stream, metrics output. Shared by
+/// the learner process and the lockstep mode.
+pub struct Trainer {
+    pub learner: Learner,
+    expert: ExpertFrames,
+    rng: ChaCha8Rng,
+    buffers: BatchBuffers,
+    expert_buf: Vec<u8>,
+    goal_buf: Vec<u8>,
+    entries: Vec<PriorityEntry>,
+    metrics: Option<(BufWriter<std::fs::File>, PathBuf)>,
+    line: Vec<u8>,
+    started: Instant,
+}
+
+impl Trainer {
+    /// Builds the learner of `config`; expert frames from `expert`; the
+    /// expert-sampling stream from `seed`.
+    pub fn new(config: &Config, expert: ExpertFrames, seed: u64) -> Result<Self, TrainError> {
+        let learner = Learner::new(config)?;
+        let b = config.d4pg.batch_size;
+        let frame = agent::learning::frame_len(config);
+        let goal_len = if agent::reward::uses_goal_discriminator(config.imitation.reward) {
+            b * frame
+        } else {
+            0
+        };
+        Ok(Self {
+            learner,
+            expert,
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            buffers: BatchBuffers::zeros(config),
+            expert_buf: vec![0; b * frame],
+            goal_buf: vec![0; goal_len],
+            entries: vec![PriorityEntry::default(); b],
+            metrics: None,
+            line: Vec::with_capacity(1024),
+            started: Instant::now(),
+        })
+    }
+
+    /// Appends one line per update to `path`.
+    pub fn write_metrics_to(&mut self, path: &Path) -> Result<(), TrainError> {
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io_err(path))?;
+        self.metrics = Some((BufWriter::new(f), path.to_owned()));
+        Ok(())
+    }
+
+    /// One update on a replay batch; leaves the new priorities in
+    /// [`Trainer::priority_entries`].
+    pub fn update(&mut self, view: &BatchView<'_>) -> Result<UpdateMetrics, TrainError> {
+        let config = self.learner.config();
+        batch::check_shape(view, config)?;
+        batch::fill(view, config.d4pg.discount, &mut self.buffers);
+        self.expert.sample(&mut self.rng, &mut self.expert_buf);
+        if !self.goal_buf.is_empty() {
+            let m = config.imitation.goal_fraction_m;
+            self.expert
+                .sample_goal(&mut self.rng, m, &mut self.goal_buf);
+        }
+        let metrics =
+            self.learner
+                .update(&self.buffers.as_batch(), &self.expert_buf, &self.goal_buf)?;
+        for ((e, &key), &p) in self
+            .entries
+            .iter_mut()
+            .zip(view.keys)
+            .zip(self.learner.priorities())
+        {
+            *e = PriorityEntry {
+                key,
+                priority: p,
+                reserved: 0,
+            };
+        }
+        Ok(metrics)
+    }
+
+    /// `(key, priority)` of the last update's items.
+    pub fn priority_entries(&self) -> &[PriorityEntry] {
+        &self.entries
+    }
+
+    /// Writes one metrics line (buffered; flushed by [`Trainer::flush_metrics`]).
+    pub fn log_metrics(&mut self, line: &MetricsLine) -> Result<(), TrainError> {
+        if let Some((w, path)) = &mut self.metrics {
+            self.line.clear();
+            serde_json::to_writer(&mut self.line, line).expect("metrics serialise");
+            self.line.push(b'\n');
+            w.write_all(&self.line).map_err(io_err(path))?;
+        }
+        Ok(())
+    }
+
+    pub fn flush_metrics(&mut self) -> Result<(), TrainError> {
+        if let Some((w, path)) = &mut self.metrics {
+            w.flush().map_err(io_err(path))?;
+        }
+        Ok(())
+    }
+
+    /// Seconds since the trainer was built.
+    pub fn elapsed_s(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+}
+
+/// Writes `value` as JSON to `path` atomically (temporary file + rename).
+pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<(), TrainError> {
+    let tmp = path.with_extension("json.tmp");
+    let bytes = serde_json::to_vec_pretty(value).expect("stats serialise");
+    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// `learner train`: the whole process (also the body of `main`).
+pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
+    let mut config = Config::from_file(&args.config)?;
+    if let Some(s) = args.max_steps {
+        config.learner.max_steps = s;
+    }
+    if args.lockstep {
+        let report = crate::lockstep::run(&config, args)?;
+        println!(
+            "{}",
+            serde_json::to_string(&report).expect("report serialises")
+        );
+        return Ok(());
+    }
+    let run_id = RunId::new(args.run_id.as_deref().unwrap_or_default())?;
+    let run_dir = args
+        .run_dir
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("runs").join(run_id.as_str()));
+    std::fs::create_dir_all(&run_dir).map_err(io_err(&run_dir))?;
+    nn::set_threads(config.learner.threads.max(1));
+
+    let expert = load_expert_frames(&config.run.demos, config.env.image_size)?;
+    tracing::info!(
+        demos = %config.run.demos.display(),
+        frames = expert.len(),
+        episodes = expert.episodes(),
+        "expert frames loaded"
+    );
+    let mut trainer = Trainer::new(&config, expert, config.run.seed ^ 0x1EA2)?;
+    let checkpoint_dir = run_dir.join("checkpoint");
+    let mut stats = LearnerStats {
+        pid: std::process::id(),
+        ..LearnerStats::default()
+    };
+    if agent::checkpoint::latest_checkpoint(&checkpoint_dir).is_some() {
+        let step = trainer.learner.restore(&checkpoint_dir)?;
+        stats.resumed_from_step = step;
+        tracing::info!(step, dir = %checkpoint_dir.display(), "resumed from checkpoint");
+    }
+    trainer.write_metrics_to(&run_dir.join("metrics.jsonl"))?;
+
+    let blob_len = trainer.learner.blob_len();
+    let link = LearnerLink::<ipc::Service>::open(&run_id, config.d4pg.batch_size, blob_len)?;
+    tracing::info!(run_id = %run_id, blob_bytes = blob_len, "learner connected");
+
+    let result = train_loop(
+        &mut trainer,
+        &link,
+        &config,
+        &checkpoint_dir,
+        args,
+        &mut stats,
+    );
+    stats.learner_steps = trainer.learner.step();
+    stats.uptime_s = trainer.elapsed_s();
+    trainer.flush_metrics()?;
+    match &result {
+        Ok(()) => {
+            if stats.updates_this_run > 0 {
+                trainer.learner.save_checkpoint(&checkpoint_dir)?;
+                stats.checkpoints_written += 1;
+            }
+            stats.final_record = true;
+        }
+        Err(e) => tracing::error!(error = %e, "learner stopped; the last good checkpoint is kept"),
+    }
+    if let Some(path) = &args.stats {
+        write_json_atomic(path, &stats)?;
+    }
+    tracing::info!(
+        learner_steps = stats.learner_steps,
+        param_versions = stats.param_versions_published,
+        "learner stopped"
+    );
+    result
+}
+
+fn publish_params(
+    trainer: &Trainer,
+    link: &LearnerLink<ipc::Service>,
+    stats: &mut LearnerStats,
+) -> Result<(), TrainError> {
+    let step = trainer.learner.step();
+    let mut loan = link.loan_params(trainer.learner.blob_len())?;
+    trainer.learner.write_blob(loan.blob_mut())?;
+    let reached = link.publish_params(loan, step, agent::PARAM_BLOB_VERSION, step)?;
+    stats.param_versions_published += 1;
+    stats.last_param_version = step;
+    tracing::debug!(version = step, actors = reached, "parameters published");
+    Ok(())
+}
+
+fn train_loop(
+    trainer: &mut Trainer,
+    link: &LearnerLink<ipc::Service>,
+    config: &Config,
+    checkpoint_dir: &Path,
+    args: &TrainArgs,
+    stats: &mut LearnerStats,
+) -> Result<(), TrainError> {
+    let publish_every = config.learner.param_publish_interval.max(1);
+    let checkpoint_every = config.learner.checkpoint_interval;
+    let max_steps = config.learner.max_steps;
+    if trainer.learner.step() > 0 {
+        publish_params(trainer, link, stats)?;
+    }
+    link.request_batches(MAX_BATCH_CREDITS as u32, trainer.learner.step())?;
+    let mut last_log = Instant::now();
+    let mut last_stats = Instant::now();
+    let mut wait_started = Instant::now();
+    while !link.termination_requested() {
+        if max_steps > 0 && trainer.learner.step() >= max_steps {
+            break;
+        }
+        let Some(sample) = link.recv_batch(Duration::from_millis(100))? else {
+            continue;
+        };
+        let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
+        let update_started = Instant::now();
+        let view = sample.view()?;
+        let header = view.header;
+        let metrics = trainer.update(&view)?;
+        drop(sample);
+        let step = trainer.learner.step();
+        link.send_priorities(header.batch_seq, trainer.priority_entries(), 1, step)?;
+        let update_ms = update_started.elapsed().as_secs_f64() * 1e3;
+        stats.batches_received += 1;
+        stats.updates_this_run += 1;
+        stats.update_s += update_ms / 1e3;
+        stats.wait_s += wait_ms / 1e3;
+        trainer.log_metrics(&MetricsLine {
+            update: metrics,
+            time_s: trainer.elapsed_s(),
+            update_ms,
+            wait_ms,
+            batch_seq: header.batch_seq,
+            replay_size: header.replay_size,
+            replay_inserts: header.inserts,
+        })?;
+        if step % publish_every == 0 {
+            publish_params(trainer, link, stats)?;
+        }
+        if checkpoint_every > 0 && step % checkpoint_every == 0 {
+            trainer.learner.save_checkpoint(checkpoint_dir)?;
+            stats.checkpoints_written += 1;
+        }
+        if last_log.elapsed() >= Duration::from_secs(10) {
+            last_log = Instant::now();
+            trainer.flush_metrics()?;
+            tracing::info!(
+                step,
+                critic_loss = metrics.critic_loss,
+                d_loss = metrics.d_loss,
+                d_accuracy_agent = metrics.d_accuracy_agent,
+                d_accuracy_expert = metrics.d_accuracy_expert,
+                mean_imitation_reward = metrics.mean_imitation_reward,
+                update_ms,
+                replay_size = header.replay_size,
+                "learning"
+            );
+        }
+        if last_stats.elapsed() >= Duration::from_secs(2) {
+            last_stats = Instant::now();
+            if let Some(path) = &args.stats {
+                stats.learner_steps = step;
+                stats.uptime_s = trainer.elapsed_s();
+                stats.learner_steps_per_s = stats.updates_this_run as f64 / stats.uptime_s;
+                write_json_atomic(path, stats)?;
+            }
+        }
+        wait_started = Instant::now();
+    }
+    stats.learner_steps_per_s = stats.updates_this_run as f64 / trainer.elapsed_s().max(1e-9);
+    Ok(())
+}

@@ -1,0 +1,381 @@
+//! `learner summarize --run-dir DIR`: merges the stats files the processes
+//! of a `launch/local.sh` run wrote into `DIR/summary.json`.
+//!
+//! Inputs (all in the run directory):
+//! - `actor-K.rR.stats.json`: actor `K`'s `R`-th incarnation (restarts count
+//!   up from 0), kept current while it ran, so a killed one still counts;
+//! - `eval.rR.stats.json` and `eval.jsonl`: the evaluation actor;
+//! - `replay.stats.json`: the replay server's final counters;
+//! - `learner.stats.json`: the learner's.
+//!
+//! Every transition an actor published is either stored by the replay
+//! server or dropped for a named reason; `reconciled` checks
+//! `transitions_published = transitions_stored + transitions_dropped.total`
+//! (equivalently: published = received + the drops before receipt).
+
+use super::TrainError;
+use serde::Serialize;
+use serde_json::{Map, Value};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// Arguments of `learner summarize`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SummarizeArgs {
+    #[arg(long)]
+    pub run_dir: PathBuf,
+    /// Actor restarts the launcher performed.
+    #[arg(long, default_value_t = 0)]
+    pub actor_restarts: u64,
+    /// Wall time of the run.
+    #[arg(long, default_value_t = 0.0)]
+    pub duration_s: f64,
+    /// Training actors the run had.
+    #[arg(long, default_value_t = 0)]
+    pub actors: u64,
+}
+
+/// Drops, each with its reason.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Dropped {
+    pub total: u64,
+    /// Actor side: no replay server was connected when it sent.
+    pub no_receiver: u64,
+    /// Actor side: the replay queue stayed full past the insert timeout.
+    pub backpressure: u64,
+    /// Replay side: sender spoke another protocol version.
+    pub protocol_version: u64,
+    /// Replay side: frame geometry did not match the config.
+    pub malformed: u64,
+    /// Replay side: evaluation transitions (not training data).
+    pub evaluation: u64,
+    /// Replay side: sequence gaps (sent but never arrived).
+    pub lost_in_transit: u64,
+    /// Delivered into the queue of a replay server by an actor incarnation
+    /// that was then killed, and not taken out of the queue: the rest of
+    /// `published - stored - (the reasons above)`; nonzero only for runs with
+    /// killed actors (`actor_restarts > 0`).
+    pub lost_with_killed_actor: u64,
+}
+
+/// `summary.json`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct Summary {
+    pub run_dir: PathBuf,
+    pub duration_s: f64,
+    pub actors: u64,
+    /// Environment steps of the training actors (all incarnations).
+    pub actor_steps: u64,
+    pub eval_env_steps: u64,
+    pub transitions_published: u64,
+    pub transitions_received: u64,
+    pub transitions_stored: u64,
+    pub transitions_dropped: Dropped,
+    /// `published == stored + dropped.total`, with nothing unexplained.
+    pub reconciled: bool,
+    /// `published - stored - dropped.total` (0 when reconciled).
+    pub unaccounted: i64,
+    pub learner_steps: u64,
+    pub param_versions_published: u64,
+    /// Newest parameter version each actor (latest incarnation) acted with.
+    pub param_version_applied_per_actor: BTreeMap<String, u64>,
+    pub actor_restarts: u64,
+    /// Incarnations whose stats file was not final (killed).
+    pub actor_incarnations_killed: u64,
+    /// Fraction of evaluation episodes that ended in success (null: none ran).
+    pub eval_success_rate: Option<f64>,
+    pub eval_episodes: u64,
+    /// Mean highest dense stage reached per evaluation episode.
+    pub eval_mean_dense_stage: Option<f64>,
+    pub env_steps_per_s: f64,
+    pub learner_steps_per_s: f64,
+    /// Transitions stored by the replay server per second of the run.
+    pub transitions_per_s: f64,
+    /// Files that were expected but missing or unreadable.
+    pub missing: Vec<String>,
+    /// The replay server's final counters, as it wrote them.
+    pub replay: Value,
+}
+
+fn read_json(path: &Path) -> Option<Value> {
+    let text = std::fs::read_to_string(path).ok()?;
+    serde_json::from_str(text.trim()).ok()
+}
+
+fn num(v: &Value, key: &str) -> u64 {
+    v.get(key).and_then(Value::as_u64).unwrap_or(0)
+}
+
+/// The replay server's counters, wherever its stats file nests them.
+fn replay_counters(v: &Value) -> Map<String, Value> {
+    for key in ["stats", "replay", "counters"] {
+        if let Some(Value::Object(m)) = v.get(key)
+            && m.contains_key("transitions_received")
+        {
+            return m.clone();
+        }
+    }
+    v.as_object().cloned().unwrap_or_default()
+}
+
+/// Merges the run directory's stats files.
+pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
+    let dir = &args.run_dir;
+    let mut s = Summary {
+        run_dir: dir.clone(),
+        duration_s: args.duration_s,
+        actors: args.actors,
+        actor_restarts: args.actor_restarts,
+        ..Summary::default()
+    };
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(super::io_err(dir))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .collect();
+    entries.sort();
+    // (actor id) -> (incarnation number, param version) of the newest.
+    let mut newest: BTreeMap<u64, (u64, u64)> = BTreeMap::new();
+    let (mut no_receiver, mut backpressure, mut delivered, mut killed_delivered) = (0, 0, 0, 0);
+    for path in &entries {
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let Some(stem) = name.strip_suffix(".stats.json") else {
+            continue;
+        };
+        let (role, incarnation) = match stem.rsplit_once(".r") {
+            Some((role, r)) => match r.parse::<u64>() {
+                Ok(r) => (role, r),
+                Err(_) => continue,
+            },
+            None => continue,
+        };
+        if !(role.starts_with("actor-") || role == "eval") {
+            continue;
+        }
+        let Some(v) = read_json(path) else {
+            s.missing.push(name.to_owned());
+            continue;
+        };
+        s.transitions_published += num(&v, "published");
+        delivered += num(&v, "delivered");
+        no_receiver += num(&v, "dropped_no_receiver");
+        backpressure += num(&v, "dropped_backpressure");
+        if v.get("final_record").and_then(Value::as_bool) != Some(true) {
+            s.actor_incarnations_killed += 1;
+            killed_delivered += num(&v, "delivered");
+        }
+        if role == "eval" {
+            s.eval_env_steps += num(&v, "env_steps");
+            continue;
+        }
+        s.actor_steps += num(&v, "env_steps");
+        let id = num(&v, "actor_id");
+        let version = num(&v, "param_version_applied");
+        let e = newest.entry(id).or_insert((incarnation, version));
+        if incarnation >= e.0 {
+            *e = (incarnation, version);
+        }
+    }
+    s.param_version_applied_per_actor = newest
+        .into_iter()
+        .map(|(id, (_, v))| (id.to_string(), v))
+        .collect();
+
+    match read_json(&dir.join("replay.stats.json")) {
+        Some(v) => {
+            let r = replay_counters(&v);
+            let r = Value::Object(r);
+            s.transitions_received = num(&r, "transitions_received");
+            s.transitions_stored = num(&r, "transitions_stored");
+            s.transitions_dropped.protocol_version = num(&r, "dropped_protocol");
+            s.transitions_dropped.malformed = num(&r, "dropped_malformed");
+            s.transitions_dropped.evaluation = num(&r, "dropped_evaluation");
+            s.transitions_dropped.lost_in_transit = num(&r, "transitions_lost_in_transit");
+            s.replay = v;
+        }
+        None => s.missing.push("replay.stats.json".into()),
+    }
+    match read_json(&dir.join("learner.stats.json")) {
+        Some(v) => {
+            s.learner_steps = num(&v, "learner_steps");
+            s.param_versions_published = num(&v, "param_versions_published");
+            s.learner_steps_per_s = v
+                .get("learner_steps_per_s")
+                .and_then(Value::as_f64)
+                .unwrap_or(0.0);
+        }
+        None if dir.join("learner.log").exists() => s.missing.push("learner.stats.json".into()),
+        None => {}
+    }
+    let d = &mut s.transitions_dropped;
+    d.no_receiver = no_receiver;
+    d.backpressure = backpressure;
+    let explained = s.transitions_stored
+        + d.no_receiver
+        + d.backpressure
+        + d.protocol_version
+        + d.malformed
+        + d.evaluation
+        + d.lost_in_transit;
+    let rest = s.transitions_published as i64 - explained as i64;
+    // Transitions a killed incarnation had delivered but the replay server
+    // never took out of its queue: bounded by what those actors delivered
+    // beyond what was received.
+    let killed_tail = delivered as i64 - s.transitions_received as i64 - d.lost_in_transit as i64;
+    if s.actor_incarnations_killed > 0
+        && rest > 0
+        && rest <= killed_tail.min(killed_delivered as i64)
+    {
+        d.lost_with_killed_actor = rest as u64;
+    }
+    d.total = d.no_receiver
+        + d.backpressure
+        + d.protocol_version
+        + d.malformed
+        + d.evaluation
+        + d.lost_in_transit
+        + d.lost_with_killed_actor;
+    s.unaccounted = s.transitions_published as i64 - (s.transitions_stored + d.total) as i64;
+    s.reconciled = s.unaccounted == 0 && s.missing.is_empty();
+
+    if let Ok(text) = std::fs::read_to_string(dir.join("eval.jsonl")) {
+        let (mut n, mut ok, mut stage) = (0u64, 0u64, 0.0f64);
+        for line in text.lines() {
+            if let Ok(v) = serde_json::from_str::<Value>(line) {
+                n += 1;
+                ok += u64::from(v.get("success").and_then(Value::as_bool) == Some(true));
+                stage += v.get("dense_stage").and_then(Value::as_f64).unwrap_or(0.0);
+            }
+        }
+        s.eval_episodes = n;
+        if n > 0 {
+            s.eval_success_rate = Some(ok as f64 / n as f64);
+            s.eval_mean_dense_stage = Some(stage / n as f64);
+        }
+    }
+    if s.duration_s > 0.0 {
+        s.env_steps_per_s = s.actor_steps as f64 / s.duration_s;
+        s.transitions_per_s = s.transitions_stored as f64 / s.duration_s;
+    }
+    super::write_json_atomic(&dir.join("summary.json"), &s)?;
+    Ok(s)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn put(dir: &Path, name: &str, v: Value) {
+        std::fs::write(dir.join(name), v.to_string()).unwrap();
+    }
+
+    fn args(dir: &Path) -> SummarizeArgs {
+        SummarizeArgs {
+            run_dir: dir.to_owned(),
+            actor_restarts: 0,
+            duration_s: 10.0,
+            actors: 2,
+        }
+    }
+
+    fn replay(dir: &Path, received: u64, stored: u64, eval: u64) {
+        put(
+            dir,
+            "replay.stats.json",
+            json!({"transitions_received": received, "transitions_stored": stored,
+                   "dropped_protocol": 0, "dropped_malformed": 0, "dropped_evaluation": eval,
+                   "transitions_lost_in_transit": 0}),
+        );
+    }
+
+    #[test]
+    fn counters_of_every_incarnation_add_up_and_reconcile() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        put(
+            d,
+            "actor-0.r0.stats.json",
+            json!({"actor_id": 0, "env_steps": 100, "published": 105,
+            "delivered": 100, "dropped_no_receiver": 5, "param_version_applied": 40, "final_record": true}),
+        );
+        put(
+            d,
+            "actor-1.r0.stats.json",
+            json!({"actor_id": 1, "env_steps": 50, "published": 52,
+            "delivered": 52, "param_version_applied": 10, "final_record": true}),
+        );
+        put(
+            d,
+            "actor-1.r1.stats.json",
+            json!({"actor_id": 1, "env_steps": 20, "published": 21,
+            "delivered": 21, "param_version_applied": 30, "final_record": true}),
+        );
+        put(
+            d,
+            "eval.r0.stats.json",
+            json!({"actor_id": 2, "env_steps": 9, "published": 10,
+            "delivered": 10, "final_record": true}),
+        );
+        replay(d, 183, 173, 10);
+        put(
+            d,
+            "learner.stats.json",
+            json!({"learner_steps": 7, "param_versions_published": 3}),
+        );
+        std::fs::write(
+            d.join("eval.jsonl"),
+            "{\"success\":true,\"dense_stage\":1.25}\n{\"success\":false,\"dense_stage\":0.25}\n",
+        )
+        .unwrap();
+        let s = summarize(&args(d)).unwrap();
+        assert_eq!(s.actor_steps, 170);
+        assert_eq!(s.transitions_published, 188);
+        assert_eq!(s.transitions_dropped.no_receiver, 5);
+        assert_eq!(s.transitions_dropped.evaluation, 10);
+        assert!(s.reconciled, "{s:?}");
+        assert_eq!(s.param_version_applied_per_actor["1"], 30);
+        assert_eq!(s.eval_success_rate, Some(0.5));
+        assert_eq!(s.learner_steps, 7);
+        assert!(d.join("summary.json").is_file());
+    }
+
+    #[test]
+    fn a_missing_transition_is_not_reconciled() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        put(
+            d,
+            "actor-0.r0.stats.json",
+            json!({"actor_id": 0, "published": 10, "delivered": 10,
+            "final_record": true}),
+        );
+        replay(d, 9, 9, 0);
+        let s = summarize(&args(d)).unwrap();
+        assert!(!s.reconciled);
+        assert_eq!(s.unaccounted, 1);
+    }
+
+    #[test]
+    fn the_tail_of_a_killed_actor_is_a_named_drop() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        put(
+            d,
+            "actor-0.r0.stats.json",
+            json!({"actor_id": 0, "published": 10, "delivered": 10}),
+        );
+        put(
+            d,
+            "actor-0.r1.stats.json",
+            json!({"actor_id": 0, "published": 5, "delivered": 5,
+            "final_record": true}),
+        );
+        replay(d, 13, 13, 0);
+        let s = summarize(&args(d)).unwrap();
+        assert_eq!(s.actor_incarnations_killed, 1);
+        assert_eq!(s.transitions_dropped.lost_with_killed_actor, 2);
+        assert!(s.reconciled, "{s:?}");
+    }
+}
