@@ -512,3 +512,165 @@ fn random_features_stay_frozen_and_targets_follow_the_period() {
     );
     assert_eq!(snapshot(&learner, "discriminator_encoder."), frozen);
 }
+
+/// Counts heap allocations made on threads that opted in.
+mod counting {
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    pub struct Counting;
+    pub static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+    thread_local! {
+        pub static COUNTING: Cell<bool> = const { Cell::new(false) };
+    }
+
+    // SAFETY: forwards every call to the system allocator unchanged; the
+    // counter is a side effect only.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            if COUNTING.with(|c| c.get()) {
+                ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+            }
+            // SAFETY: the caller's layout contract is passed on as is.
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            // SAFETY: ptr was allocated by System with this layout.
+            unsafe { System.dealloc(ptr, layout) }
+        }
+        unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+            if COUNTING.with(|c| c.get()) {
+                ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+            }
+            // SAFETY: as for alloc and dealloc.
+            unsafe { System.realloc(ptr, layout, new_size) }
+        }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: counting::Counting = counting::Counting;
+
+#[test]
+fn steady_state_update_allocates_nothing() {
+    use std::sync::atomic::Ordering;
+    for (features, reward) in [
+        (FeatureKind::Value, RewardKind::SparseImitation),
+        (FeatureKind::Pixels, RewardKind::GoalImitation),
+    ] {
+        let mut c = tiny_config();
+        c.imitation.features = features;
+        c.imitation.reward = reward;
+        c.d4pg.target_update_period = 1; // the target copy runs every step too
+        nn::set_threads(1);
+        let mut learner = Learner::new(&c).unwrap();
+        let batch = random_batch(&c, 90);
+        let expert = random_frames(&c, 91);
+        let goal = random_frames(&c, 92);
+        learner.update(&batch.as_batch(), &expert, &goal).unwrap();
+        counting::COUNTING.with(|f| f.set(true));
+        let probe = counting::ALLOCATIONS.load(Ordering::Relaxed);
+        drop(std::hint::black_box(Vec::<u8>::with_capacity(8)));
+        assert!(
+            counting::ALLOCATIONS.load(Ordering::Relaxed) > probe,
+            "the counter counts"
+        );
+        let before = counting::ALLOCATIONS.load(Ordering::Relaxed);
+        for _ in 0..3 {
+            learner.update(&batch.as_batch(), &expert, &goal).unwrap();
+        }
+        let allocations = counting::ALLOCATIONS.load(Ordering::Relaxed) - before;
+        counting::COUNTING.with(|f| f.set(false));
+        assert_eq!(
+            allocations, 0,
+            "{features:?}: {allocations} allocations in 3 steady-state updates"
+        );
+    }
+}
+
+/// The full update's losses and gradients against PyTorch (double precision)
+/// on the same parameters and batch: see
+/// `examples/export_update_fixture.rs` and `learner/pytorch/make_update_fixture.py`.
+#[test]
+fn update_matches_pytorch() {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures");
+    let (inputs, meta) = nn::read_tensors(format!("{dir}/update_inputs.safetensors")).unwrap();
+    let (torch, _) = nn::read_tensors(format!("{dir}/update_torch.safetensors")).unwrap();
+    let c: Config = serde_json::from_str(&meta["config"]).unwrap();
+    let mut learner = Learner::new(&c).unwrap();
+    let mut loaded = 0;
+    learner.visit_params_mut(&mut |p| {
+        let t = &inputs[&p.name];
+        assert_eq!(t.shape, p.shape, "{}", p.name);
+        p.value.copy_from_slice(&t.data);
+        loaded += 1;
+    });
+    assert!(loaded > 20);
+    let bytes = |name: &str| {
+        inputs[name]
+            .data
+            .iter()
+            .map(|&x| x as u8)
+            .collect::<Vec<u8>>()
+    };
+    let floats = |name: &str| inputs[name].data.clone();
+    let batch = BatchBuffers {
+        obs: bytes("batch.obs"),
+        actions: floats("batch.actions"),
+        sparse_rewards: floats("batch.sparse_rewards"),
+        dense_rewards: floats("batch.dense_rewards"),
+        next_obs: bytes("batch.next_obs"),
+        steps: inputs["batch.steps"]
+            .data
+            .iter()
+            .map(|&x| x as u32)
+            .collect(),
+        bootstrap_discount: floats("batch.bootstrap_discount"),
+        importance_weights: floats("batch.importance_weights"),
+    };
+    let m = learner
+        .gradients(&batch.as_batch(), &bytes("expert"), &[])
+        .unwrap();
+    let close = |what: &str, ours: f32, theirs: f32| {
+        assert!(
+            (ours - theirs).abs() <= 1e-4 + 1e-3 * theirs.abs(),
+            "{what}: ours {ours}, PyTorch {theirs}"
+        );
+    };
+    close("critic_loss", m.critic_loss, torch["critic_loss"].data[0]);
+    close("policy_loss", m.policy_loss, torch["policy_loss"].data[0]);
+    close("d_loss", m.d_loss, torch["d_loss"].data[0]);
+    for (i, (&o, &t)) in learner
+        .priorities()
+        .iter()
+        .zip(&torch["priorities"].data)
+        .enumerate()
+    {
+        close(&format!("priority {i}"), o, t);
+    }
+    for (i, (&o, &t)) in learner
+        .imitation_rewards()
+        .iter()
+        .zip(&torch["d_next"].data)
+        .enumerate()
+    {
+        close(&format!("D(s') {i}"), o, t);
+    }
+    let mut checked = 0;
+    learner.visit_params(&mut |p| {
+        let Some(t) = torch.get(&format!("grad.{}", p.name)) else {
+            return;
+        };
+        let scale = t.data.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-3);
+        for (i, (&o, &r)) in p.grad.iter().zip(&t.data).enumerate() {
+            assert!(
+                (o - r).abs() <= 2e-3 * scale,
+                "grad {}[{i}]: ours {o}, PyTorch {r} (largest {scale})",
+                p.name
+            );
+        }
+        checked += 1;
+    });
+    assert!(checked > 20, "only {checked} gradients compared");
+}
