@@ -1,1 +1,158 @@
-fn main() {}
+//! Times the cpu profile's encoder (64x64x3, blocks of 16/32/32 channels with
+//! 3 convs each, FC 256 + layer norm, batch 64) and its layers: forward and
+//! forward+backward, per thread count. Prints one JSON line per figure.
+//!
+//! `target/release/examples/bench_conv [batch] [image] [repeats]`
+
+use nn::*;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::time::Instant;
+
+fn encoder(
+    channels: &[usize],
+    convs_per_block: usize,
+    image: usize,
+    features: usize,
+    rng: &mut ChaCha8Rng,
+) -> Sequential {
+    let mut layers: Vec<Box<dyn Module>> = Vec::new();
+    let mut in_ch = 3;
+    let mut side = image;
+    for (b, &ch) in channels.iter().enumerate() {
+        let first =
+            Conv2d::new(format!("block{b}.conv0"), in_ch, ch, 2, rng).with_input_grad(b > 0);
+        layers.push(Box::new(first));
+        layers.push(Box::new(InstanceNorm2d::new(format!("block{b}.norm0"), ch)));
+        layers.push(Box::new(Elu::new()));
+        let mut inner: Vec<Box<dyn Module>> = Vec::new();
+        for c in 1..convs_per_block {
+            inner.push(Box::new(Conv2d::new(
+                format!("block{b}.conv{c}"),
+                ch,
+                ch,
+                1,
+                rng,
+            )));
+            inner.push(Box::new(InstanceNorm2d::new(
+                format!("block{b}.norm{c}"),
+                ch,
+            )));
+            inner.push(Box::new(Elu::new()));
+        }
+        layers.push(Box::new(Residual::new(Box::new(Sequential::new(inner)))));
+        in_ch = ch;
+        side /= 2;
+    }
+    layers.push(Box::new(Flatten::new()));
+    layers.push(Box::new(Linear::new(
+        "fc",
+        in_ch * side * side,
+        features,
+        rng,
+    )));
+    layers.push(Box::new(LayerNorm::new("ln", features)));
+    Sequential::new(layers)
+}
+
+fn time_ms(repeats: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    let start = Instant::now();
+    for _ in 0..repeats {
+        f();
+    }
+    start.elapsed().as_secs_f64() * 1e3 / repeats as f64
+}
+
+fn main() {
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .map(|a| a.parse().expect("numbers"))
+        .collect();
+    let batch = args.first().copied().unwrap_or(64);
+    let image = args.get(1).copied().unwrap_or(64);
+    let repeats = args.get(2).copied().unwrap_or(5);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let x = Tensor::from_vec(
+        [batch, 3, image, image],
+        (0..batch * 3 * image * image)
+            .map(|i| ((i % 251) as f32 / 125.0) - 1.0)
+            .collect(),
+    );
+    for threads in [1, 2] {
+        set_threads(threads);
+        let mut net = encoder(&[16, 32, 32], 3, image, 256, &mut rng);
+        let fwd = time_ms(repeats, || {
+            net.forward(&x);
+        });
+        let g = Tensor::from_vec([batch, 256], vec![0.01; batch * 256]);
+        let fwd_bwd = time_ms(repeats, || {
+            net.forward(&x);
+            net.backward(&g);
+        });
+        println!(
+            "{{\"what\":\"encoder 16/32/32 x3\",\"batch\":{batch},\"image\":{image},\"threads\":{threads},\"forward_ms\":{fwd:.2},\"forward_backward_ms\":{fwd_bwd:.2}}}"
+        );
+        for (what, shape) in [
+            ("[64,16,32,32]", [batch, 16, image / 2, image / 2]),
+            ("[64,32,16,16]", [batch, 32, image / 4, image / 4]),
+        ] {
+            let t = Tensor::from_vec(
+                shape,
+                (0..shape.iter().product::<usize>())
+                    .map(|i| ((i % 97) as f32 / 48.0) - 1.0)
+                    .collect(),
+            );
+            let mut norm = InstanceNorm2d::new("n", shape[1]);
+            let mut elu = Elu::new();
+            let mut res = Residual::new(Box::new(Sequential::new(vec![])));
+            let mut flat = Flatten::new();
+            for (name, m) in [
+                ("instance_norm", &mut norm as &mut dyn Module),
+                ("elu", &mut elu),
+                ("residual(identity)", &mut res),
+                ("flatten", &mut flat),
+            ] {
+                let f = time_ms(repeats, || {
+                    m.forward(&t);
+                });
+                let go = m.forward(&t).clone();
+                let fb = time_ms(repeats, || {
+                    m.forward(&t);
+                    m.backward(&go);
+                });
+                println!(
+                    "{{\"what\":\"{name} {what}\",\"threads\":{threads},\"forward_ms\":{f:.2},\"forward_backward_ms\":{fb:.2}}}"
+                );
+            }
+        }
+        // Single layers at their sizes in this encoder.
+        let mut side = image;
+        let mut in_ch = 3;
+        for &ch in &[16usize, 32, 32] {
+            for (stride, cin) in [(2, in_ch), (1, ch)] {
+                let out_side = side / 2;
+                let input = if stride == 2 {
+                    Tensor::zeros([batch, cin, side, side])
+                } else {
+                    Tensor::zeros([batch, cin, out_side, out_side])
+                };
+                let mut conv = Conv2d::new("c", cin, ch, stride, &mut rng);
+                let f = time_ms(repeats, || {
+                    conv.forward(&input);
+                });
+                let go = Tensor::zeros([batch, ch, out_side, out_side]);
+                let fb = time_ms(repeats, || {
+                    conv.forward(&input);
+                    conv.backward(&go);
+                });
+                println!(
+                    "{{\"what\":\"conv {cin}->{ch} s{stride} at {}x{}\",\"threads\":{threads},\"forward_ms\":{f:.2},\"forward_backward_ms\":{fb:.2}}}",
+                    input.shape[2], input.shape[3]
+                );
+            }
+            in_ch = ch;
+            side /= 2;
+        }
+    }
+}

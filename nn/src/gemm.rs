@@ -16,6 +16,23 @@ pub fn gemm(
     b_t: bool,
     accumulate: bool,
 ) {
+    gemm_with(dst, m, n, k, a, a_t, b, b_t, accumulate, par_for(m * n * k));
+}
+
+/// [`gemm`] with an explicit parallelism.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_with(
+    dst: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    a_t: bool,
+    b: &[f32],
+    b_t: bool,
+    accumulate: bool,
+    par: Par,
+) {
     assert_eq!(dst.len(), m * n, "gemm: dst");
     assert_eq!(a.len(), m * k, "gemm: a");
     assert_eq!(b.len(), k * n, "gemm: b");
@@ -44,7 +61,7 @@ pub fn gemm(
     } else {
         Accum::Replace
     };
-    faer::linalg::matmul::matmul(out, beta, lhs, rhs, 1.0f32, par_for(m * n * k));
+    faer::linalg::matmul::matmul(out, beta, lhs, rhs, 1.0f32, par);
 }
 
 /// Sequential below about a million multiply-adds, else the configured threads.

@@ -3,6 +3,12 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::Path;
 
+/// Tensors by name, as read from a file.
+pub type NamedTensors = BTreeMap<String, Tensor>;
+
+/// A safetensors file's string metadata.
+pub type Metadata = HashMap<String, String>;
+
 /// Writes named f32 tensors (and optional string metadata) as a safetensors
 /// file, atomically: to a temporary file beside it, synced, then renamed, so
 /// a crash mid-write leaves the previous file intact.
@@ -62,9 +68,7 @@ pub fn write_tensors(
 }
 
 /// Reads every tensor of a safetensors file (f32 only) and its metadata.
-pub fn read_tensors(
-    path: impl AsRef<Path>,
-) -> Result<(BTreeMap<String, Tensor>, HashMap<String, String>), NnError> {
+pub fn read_tensors(path: impl AsRef<Path>) -> Result<(NamedTensors, Metadata), NnError> {
     let path = path.as_ref();
     let buffer = std::fs::read(path).map_err(|source| NnError::Io {
         path: path.to_path_buf(),

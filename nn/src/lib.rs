@@ -26,6 +26,7 @@ mod gemm;
 mod gradcheck;
 mod init;
 mod io;
+mod kernels;
 mod layers;
 mod loss;
 mod module;
@@ -36,7 +37,9 @@ pub use error::NnError;
 pub use gemm::gemm;
 pub use gradcheck::grad_check;
 pub use init::{kaiming_uniform, uniform_fan_in};
-pub use io::{load_safetensors, read_tensors, save_safetensors, write_tensors};
+pub use io::{
+    Metadata, NamedTensors, load_safetensors, read_tensors, save_safetensors, write_tensors,
+};
 pub use layers::{
     Conv2d, Elu, Flatten, InstanceNorm2d, LayerNorm, Linear, Residual, Sequential, Sigmoid, Tanh,
 };

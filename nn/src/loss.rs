@@ -27,7 +27,7 @@ pub fn softmax_cross_entropy(
         "softmax_cross_entropy: per_row_loss length"
     );
     grad.resize(&logits.shape);
-    for r in 0..rows {
+    for (r, row_loss) in per_row_loss.iter_mut().enumerate() {
         let z = &logits.data[r * a..(r + 1) * a];
         let t = &target_probs.data[r * a..(r + 1) * a];
         let g = &mut grad.data[r * a..(r + 1) * a];
@@ -45,7 +45,7 @@ pub fn softmax_cross_entropy(
             loss -= ti * (zi - max - log_sum);
             *gi = *gi * inv * total - ti;
         }
-        per_row_loss[r] = loss;
+        *row_loss = loss;
     }
 }
 

@@ -1,4 +1,4 @@
-use crate::{Module, Param, Tensor};
+use crate::{Module, Param, Tensor, kernels};
 
 /// Shared body of the elementwise layers: output cached, input gradient from it.
 #[derive(Default)]
@@ -8,11 +8,16 @@ struct Elementwise {
 }
 
 impl Elementwise {
+    #[inline(always)]
     fn forward(&mut self, input: &Tensor, f: impl Fn(f32) -> f32) -> &Tensor {
         self.out.resize(&input.shape);
-        for (y, &x) in self.out.data.iter_mut().zip(&input.data) {
-            *y = f(x);
-        }
+        let out = &mut self.out.data;
+        let x = &input.data[..];
+        kernels::dispatch(move || {
+            for (y, &x) in out.iter_mut().zip(x) {
+                *y = f(x);
+            }
+        });
         &self.out
     }
 
@@ -67,14 +72,16 @@ impl Default for Elu {
 impl Module for Elu {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
         let a = self.alpha;
-        self.body
-            .forward(input, |x| if x > 0.0 { x } else { a * x.exp_m1() })
+        self.body.forward(input, move |x| kernels::elu(x, a))
     }
 
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
         let a = self.alpha;
-        self.body
-            .backward(grad_output, |y| if y > 0.0 { 1.0 } else { y + a }, "Elu")
+        self.body.backward(
+            grad_output,
+            move |y| if y > 0.0 { 1.0 } else { y + a },
+            "Elu",
+        )
     }
 
     fn visit_params(&self, _: &mut dyn FnMut(&Param)) {}
@@ -125,12 +132,7 @@ impl Sigmoid {
 /// Numerically stable logistic function.
 #[inline]
 pub(crate) fn sigmoid(x: f32) -> f32 {
-    if x >= 0.0 {
-        1.0 / (1.0 + (-x).exp())
-    } else {
-        let e = x.exp();
-        e / (1.0 + e)
-    }
+    kernels::sigmoid(x)
 }
 
 impl Module for Sigmoid {

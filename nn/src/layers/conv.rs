@@ -1,12 +1,15 @@
-use crate::{Module, Param, Tensor, gemm, init};
+use crate::{Module, Param, Tensor, init};
 use rand::Rng;
 
 /// A 3x3 convolution with padding 1 and a stride, on NCHW input.
 ///
-/// The forward pass lays the whole batch out as one im2col matrix
-/// `[C*9, N*Ho*Wo]` and runs a single matrix product with the `[O, C*9]`
-/// weights; the backward pass computes dW with one product against the same
-/// matrix and dX with one product followed by col2im.
+/// The batch is cut into chunks of a few samples whose im2col matrix
+/// `[C*9, S*Ho*Wo]` fits in the L2 cache; each chunk is one matrix product
+/// with the `[O, C*9]` weights. The backward pass rebuilds each chunk's
+/// matrix from a copy of the input and runs one product for dW and one for
+/// the column gradient, which col2im scatters into dX. With
+/// [`crate::set_threads`] above 1 the batch is split across threads, each
+/// with its own scratch and weight-gradient accumulator.
 pub struct Conv2d {
     /// `[out_ch, in_ch, 3, 3]`.
     pub weight: Param,
@@ -17,11 +20,20 @@ pub struct Conv2d {
     stride: usize,
     input_grad: bool,
     geometry: Geometry,
-    cols: Vec<f32>,
-    out_mat: Vec<f32>,
-    grad_cols: Vec<f32>,
+    input: Tensor,
+    scratch: Vec<Scratch>,
     out: Tensor,
     grad_in: Tensor,
+}
+
+/// Per-thread working memory.
+#[derive(Default)]
+struct Scratch {
+    cols: Vec<f32>,
+    mat: Vec<f32>,
+    grad_cols: Vec<f32>,
+    weight_grad: Vec<f32>,
+    bias_grad: Vec<f32>,
 }
 
 #[derive(Clone, Copy, Default, Debug, PartialEq)]
@@ -39,7 +51,19 @@ impl Geometry {
     fn pixels(&self) -> usize {
         self.ho * self.wo
     }
+
+    fn in_plane(&self) -> usize {
+        self.h * self.w
+    }
+
+    /// Samples per chunk: an im2col matrix of about 128K floats (512 KB).
+    fn chunk(&self) -> usize {
+        (CHUNK_FLOATS / (self.c * 9 * self.pixels()).max(1)).clamp(1, self.n.max(1))
+    }
 }
+
+/// Target size of one chunk's im2col matrix, in floats.
+const CHUNK_FLOATS: usize = 128 * 1024;
 
 impl Conv2d {
     /// A convolution with PyTorch's default initialisation; parameters are
@@ -72,9 +96,8 @@ impl Conv2d {
             stride,
             input_grad: true,
             geometry: Geometry::default(),
-            cols: Vec::new(),
-            out_mat: Vec::new(),
-            grad_cols: Vec::new(),
+            input: Tensor::default(),
+            scratch: Vec::new(),
             out: Tensor::default(),
             grad_in: Tensor::default(),
         }
@@ -107,6 +130,40 @@ impl Conv2d {
     pub fn output_size(&self, h: usize, w: usize) -> (usize, usize) {
         ((h - 1) / self.stride + 1, (w - 1) / self.stride + 1)
     }
+
+    /// Threads to use and samples per thread for a batch of `n`.
+    fn split(n: usize) -> (usize, usize) {
+        let threads = crate::threads().min(n).max(1);
+        let per = n.div_ceil(threads).max(1);
+        (n.div_ceil(per).max(1), per)
+    }
+}
+
+/// Runs `f(thread_index, scratch, first_sample, samples, out_part, in_part)`
+/// on each thread's contiguous share of the batch.
+fn for_each_share<F>(
+    scratch: &mut [Scratch],
+    per: usize,
+    n: usize,
+    out: &mut [f32],
+    out_per_sample: usize,
+    f: F,
+) where
+    F: Fn(&mut Scratch, usize, usize, &mut [f32]) + Sync,
+{
+    if scratch.len() == 1 {
+        f(&mut scratch[0], 0, n, out);
+        return;
+    }
+    use rayon::prelude::*;
+    scratch
+        .par_iter_mut()
+        .zip(out.par_chunks_mut(per * out_per_sample))
+        .enumerate()
+        .for_each(|(t, (s, part))| {
+            let first = t * per;
+            f(s, first, per.min(n.saturating_sub(first)), part);
+        });
 }
 
 impl Module for Conv2d {
@@ -133,35 +190,43 @@ impl Module for Conv2d {
             stride: self.stride,
         };
         self.geometry = g;
-        let np = n * g.pixels();
-        let k = c * 9;
-        let o = self.out_ch;
-        self.cols.resize(k * np, 0.0);
-        im2col(&input.data, &g, &mut self.cols);
-        self.out_mat.resize(o * np, 0.0);
-        gemm(
-            &mut self.out_mat,
-            o,
-            np,
-            k,
-            &self.weight.value,
-            false,
-            &self.cols,
-            false,
-            false,
-        );
-        self.out.resize(&[n, o, ho, wo]);
-        let p = g.pixels();
-        for (oi, &b) in self.bias.value.iter().enumerate() {
-            let row = &self.out_mat[oi * np..(oi + 1) * np];
-            for ni in 0..n {
-                let src = &row[ni * p..(ni + 1) * p];
-                let dst = &mut self.out.data[(ni * o + oi) * p..(ni * o + oi + 1) * p];
-                for (d, &s) in dst.iter_mut().zip(src) {
-                    *d = s + b;
+        self.input.copy_from(input);
+        self.out.resize(&[n, self.out_ch, ho, wo]);
+        let (threads, per) = Self::split(n);
+        self.scratch.resize_with(threads, Scratch::default);
+        let (o, k, p) = (self.out_ch, c * 9, g.pixels());
+        let weight = &self.weight.value;
+        let bias = &self.bias.value;
+        let x = &self.input.data;
+        for_each_share(
+            &mut self.scratch,
+            per,
+            n,
+            &mut self.out.data,
+            o * p,
+            |s, first, count, out| {
+                let chunk = g.chunk();
+                let mut done = 0;
+                while done < count {
+                    let m = chunk.min(count - done);
+                    let cols = m * p;
+                    s.cols.resize(k * cols, 0.0);
+                    im2col(x, &g, first + done, m, &mut s.cols);
+                    s.mat.resize(o * cols, 0.0);
+                    gemm_seq(&mut s.mat, o, cols, k, weight, false, &s.cols, false, false);
+                    for (oi, &b) in bias.iter().enumerate() {
+                        let row = &s.mat[oi * cols..(oi + 1) * cols];
+                        for si in 0..m {
+                            let dst = &mut out[((done + si) * o + oi) * p..][..p];
+                            for (d, &v) in dst.iter_mut().zip(&row[si * p..(si + 1) * p]) {
+                                *d = v + b;
+                            }
+                        }
+                    }
+                    done += m;
                 }
-            }
-        }
+            },
+        );
         &self.out
     }
 
@@ -174,49 +239,87 @@ impl Module for Conv2d {
             "{}: grad_output shape",
             self.weight.name
         );
-        let p = g.pixels();
-        let np = g.n * p;
-        let k = g.c * 9;
-        // Gradient as [O, N*P], bias gradient as its row sums.
-        self.out_mat.resize(o * np, 0.0);
-        for oi in 0..o {
-            let row = &mut self.out_mat[oi * np..(oi + 1) * np];
-            for ni in 0..g.n {
-                row[ni * p..(ni + 1) * p]
-                    .copy_from_slice(&grad_output.data[(ni * o + oi) * p..(ni * o + oi + 1) * p]);
-            }
-            self.bias.grad[oi] += row.iter().sum::<f32>();
-        }
-        // dW[O, K] += G[O, NP] * cols^T.
-        gemm(
-            &mut self.weight.grad,
-            o,
-            k,
-            np,
-            &self.out_mat,
-            false,
-            &self.cols,
-            true,
-            true,
-        );
+        let (k, p) = (g.c * 9, g.pixels());
         self.grad_in.resize(&[g.n, g.c, g.h, g.w]);
-        if self.input_grad {
-            // dcols[K, NP] = W^T * G, then scatter-add into dX.
-            self.grad_cols.resize(k * np, 0.0);
-            gemm(
-                &mut self.grad_cols,
-                k,
-                np,
-                o,
-                &self.weight.value,
-                true,
-                &self.out_mat,
-                false,
-                false,
-            );
-            col2im(&self.grad_cols, &g, &mut self.grad_in.data);
-        } else {
-            self.grad_in.fill(0.0);
+        let (_, per) = Self::split(g.n);
+        let weight = &self.weight.value;
+        let x = &self.input.data;
+        let gy = &grad_output.data;
+        let input_grad = self.input_grad;
+        for_each_share(
+            &mut self.scratch,
+            per,
+            g.n,
+            &mut self.grad_in.data,
+            g.c * g.in_plane(),
+            |s, first, count, dx| {
+                s.weight_grad.clear();
+                s.weight_grad.resize(o * k, 0.0);
+                s.bias_grad.clear();
+                s.bias_grad.resize(o, 0.0);
+                let chunk = g.chunk();
+                let mut done = 0;
+                while done < count {
+                    let m = chunk.min(count - done);
+                    let cols = m * p;
+                    s.cols.resize(k * cols, 0.0);
+                    im2col(x, &g, first + done, m, &mut s.cols);
+                    // The chunk's output gradient as [O, m*P]; bias gradient its row sums.
+                    s.mat.resize(o * cols, 0.0);
+                    for oi in 0..o {
+                        let row = &mut s.mat[oi * cols..(oi + 1) * cols];
+                        for si in 0..m {
+                            row[si * p..(si + 1) * p]
+                                .copy_from_slice(&gy[((first + done + si) * o + oi) * p..][..p]);
+                        }
+                        s.bias_grad[oi] += row.iter().sum::<f32>();
+                    }
+                    // dW[O, K] += G[O, mP] * cols^T.
+                    gemm_seq(
+                        &mut s.weight_grad,
+                        o,
+                        k,
+                        cols,
+                        &s.mat,
+                        false,
+                        &s.cols,
+                        true,
+                        true,
+                    );
+                    if input_grad {
+                        // dcols[K, mP] = W^T * G, scattered into dX.
+                        s.grad_cols.resize(k * cols, 0.0);
+                        gemm_seq(
+                            &mut s.grad_cols,
+                            k,
+                            cols,
+                            o,
+                            weight,
+                            true,
+                            &s.mat,
+                            false,
+                            false,
+                        );
+                        col2im(
+                            &s.grad_cols,
+                            &g,
+                            m,
+                            &mut dx[done * g.c * g.in_plane()..][..m * g.c * g.in_plane()],
+                        );
+                    } else {
+                        dx[done * g.c * g.in_plane()..][..m * g.c * g.in_plane()].fill(0.0);
+                    }
+                    done += m;
+                }
+            },
+        );
+        for s in &self.scratch {
+            for (a, &b) in self.weight.grad.iter_mut().zip(&s.weight_grad) {
+                *a += b;
+            }
+            for (a, &b) in self.bias.grad.iter_mut().zip(&s.bias_grad) {
+                *a += b;
+            }
         }
         &self.grad_in
     }
@@ -232,6 +335,23 @@ impl Module for Conv2d {
     }
 }
 
+/// A sequential product (the threads split the batch, not the product).
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn gemm_seq(
+    dst: &mut [f32],
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    a_t: bool,
+    b: &[f32],
+    b_t: bool,
+    accumulate: bool,
+) {
+    crate::gemm::gemm_with(dst, m, n, k, a, a_t, b, b_t, accumulate, faer::Par::Seq);
+}
+
 /// The input column index for output column `o` and kernel offset `kx` (0..3),
 /// or None in the padding.
 #[inline]
@@ -240,17 +360,18 @@ fn source_index(o: usize, kx: usize, stride: usize, w: usize) -> Option<usize> {
     (i < w).then_some(i)
 }
 
-/// Writes the im2col matrix `[C*9, N*Ho*Wo]`, row `(c*3 + ky)*3 + kx`.
-fn im2col(input: &[f32], g: &Geometry, cols: &mut [f32]) {
+/// Writes the im2col matrix `[C*9, m*Ho*Wo]` of samples `first..first+m`,
+/// row `(c*3 + ky)*3 + kx`.
+fn im2col(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [f32]) {
     let p = g.pixels();
-    let np = g.n * p;
+    let width = m * p;
     for ci in 0..g.c {
         for ky in 0..3 {
             for kx in 0..3 {
-                let row = &mut cols[((ci * 3 + ky) * 3 + kx) * np..][..np];
-                for ni in 0..g.n {
-                    let plane = &input[(ni * g.c + ci) * g.h * g.w..][..g.h * g.w];
-                    let dst = &mut row[ni * p..(ni + 1) * p];
+                let row = &mut cols[((ci * 3 + ky) * 3 + kx) * width..][..width];
+                for si in 0..m {
+                    let plane = &input[((first + si) * g.c + ci) * g.in_plane()..][..g.in_plane()];
+                    let dst = &mut row[si * p..(si + 1) * p];
                     for oy in 0..g.ho {
                         let drow = &mut dst[oy * g.wo..(oy + 1) * g.wo];
                         let Some(iy) = source_index(oy, ky, g.stride, g.h) else {
@@ -306,18 +427,19 @@ fn shifted_add(dst: &mut [f32], src: &[f32], kx: usize) {
     }
 }
 
-/// Scatter-adds the column gradient back into an NCHW gradient (overwrites `grad_in`).
-fn col2im(cols: &[f32], g: &Geometry, grad_in: &mut [f32]) {
+/// Scatter-adds the column gradient of `m` samples into their NCHW gradient
+/// (overwrites `grad_in`, which holds exactly those samples).
+fn col2im(cols: &[f32], g: &Geometry, m: usize, grad_in: &mut [f32]) {
     grad_in.fill(0.0);
     let p = g.pixels();
-    let np = g.n * p;
+    let width = m * p;
     for ci in 0..g.c {
         for ky in 0..3 {
             for kx in 0..3 {
-                let row = &cols[((ci * 3 + ky) * 3 + kx) * np..][..np];
-                for ni in 0..g.n {
-                    let plane = &mut grad_in[(ni * g.c + ci) * g.h * g.w..][..g.h * g.w];
-                    let src = &row[ni * p..(ni + 1) * p];
+                let row = &cols[((ci * 3 + ky) * 3 + kx) * width..][..width];
+                for si in 0..m {
+                    let plane = &mut grad_in[(si * g.c + ci) * g.in_plane()..][..g.in_plane()];
+                    let src = &row[si * p..(si + 1) * p];
                     for oy in 0..g.ho {
                         let Some(iy) = source_index(oy, ky, g.stride, g.h) else {
                             continue;

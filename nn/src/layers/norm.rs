@@ -1,4 +1,4 @@
-use crate::{Module, Param, Tensor};
+use crate::{Module, Param, Tensor, kernels};
 
 /// PyTorch's default epsilon for both norms.
 const EPS: f32 = 1e-5;
@@ -6,14 +6,16 @@ const EPS: f32 = 1e-5;
 /// Normalises `x` into `xhat` (mean 0, biased variance 1); returns 1/std.
 #[inline]
 fn normalise(x: &[f32], xhat: &mut [f32]) -> f32 {
-    let n = x.len() as f32;
-    let mean = x.iter().sum::<f32>() / n;
-    let var = x.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>() / n;
-    let rstd = 1.0 / (var + EPS).sqrt();
-    for (h, &v) in xhat.iter_mut().zip(x) {
-        *h = (v - mean) * rstd;
-    }
-    rstd
+    kernels::dispatch(|| {
+        let n = x.len() as f32;
+        let mean = kernels::sum(x) / n;
+        let var = kernels::sum_sq_dev(x, mean) / n;
+        let rstd = 1.0 / (var + EPS).sqrt();
+        for (h, &v) in xhat.iter_mut().zip(x) {
+            *h = (v - mean) * rstd;
+        }
+        rstd
+    })
 }
 
 /// Instance normalisation over each (sample, channel) plane of NCHW input,
@@ -58,18 +60,19 @@ impl Module for InstanceNorm2d {
         self.xhat.resize(input.len(), 0.0);
         self.rstd.resize(n * c, 0.0);
         self.out.resize(&input.shape);
-        for plane in 0..n * c {
-            let ci = plane % c;
-            let range = plane * p..(plane + 1) * p;
-            self.rstd[plane] = normalise(&input.data[range.clone()], &mut self.xhat[range.clone()]);
-            let (gamma, beta) = (self.weight.value[ci], self.bias.value[ci]);
-            for (o, &x) in self.out.data[range.clone()]
-                .iter_mut()
-                .zip(&self.xhat[range])
-            {
-                *o = gamma * x + beta;
+        let (xhat, rstd, out) = (&mut self.xhat, &mut self.rstd, &mut self.out.data);
+        let (gammas, betas) = (&self.weight.value, &self.bias.value);
+        kernels::dispatch(|| {
+            for (plane, plane_rstd) in rstd.iter_mut().enumerate() {
+                let ci = plane % c;
+                let range = plane * p..(plane + 1) * p;
+                *plane_rstd = normalise(&input.data[range.clone()], &mut xhat[range.clone()]);
+                let (gamma, beta) = (gammas[ci], betas[ci]);
+                for (o, &x) in out[range.clone()].iter_mut().zip(&xhat[range]) {
+                    *o = gamma * x + beta;
+                }
             }
-        }
+        });
         &self.out
     }
 
@@ -82,21 +85,29 @@ impl Module for InstanceNorm2d {
         let c = self.weight.len();
         let p = grad_output.shape[2] * grad_output.shape[3];
         self.grad_in.resize(&grad_output.shape);
-        for plane in 0..self.rstd.len() {
-            let ci = plane % c;
-            let range = plane * p..(plane + 1) * p;
-            let g = &grad_output.data[range.clone()];
-            let xhat = &self.xhat[range.clone()];
-            let gsum: f32 = g.iter().sum();
-            let gxsum: f32 = g.iter().zip(xhat).map(|(&g, &x)| g * x).sum();
-            self.weight.grad[ci] += gxsum;
-            self.bias.grad[ci] += gsum;
-            let scale = self.weight.value[ci] * self.rstd[plane];
-            let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
-            for ((d, &g), &x) in self.grad_in.data[range].iter_mut().zip(g).zip(xhat) {
-                *d = scale * (g - mg - x * mgx);
+        let (wgrad, bgrad, gammas) = (
+            &mut self.weight.grad,
+            &mut self.bias.grad,
+            &self.weight.value,
+        );
+        let (xhats, rstd, grad_in) = (&self.xhat, &self.rstd, &mut self.grad_in.data);
+        kernels::dispatch(|| {
+            for (plane, &plane_rstd) in rstd.iter().enumerate() {
+                let ci = plane % c;
+                let range = plane * p..(plane + 1) * p;
+                let g = &grad_output.data[range.clone()];
+                let xhat = &xhats[range.clone()];
+                let gsum = kernels::sum(g);
+                let gxsum = kernels::dot(g, xhat);
+                wgrad[ci] += gxsum;
+                bgrad[ci] += gsum;
+                let scale = gammas[ci] * plane_rstd;
+                let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
+                for ((d, &g), &x) in grad_in[range].iter_mut().zip(g).zip(xhat) {
+                    *d = scale * (g - mg - x * mgx);
+                }
             }
-        }
+        });
         &self.grad_in
     }
 

@@ -152,7 +152,7 @@ fn activation_values() {
         .forward(&Tensor::from_vec([3], vec![-100.0, 0.0, 100.0]))
         .clone();
     assert!(
-        s.data[0] < 1e-40 && s.data[1] == 0.5 && s.data[2] == 1.0,
+        s.data[0] < 1e-37 && s.data[1] == 0.5 && s.data[2] == 1.0,
         "{:?}",
         s.data
     );
@@ -298,5 +298,71 @@ fn bce_with_logits_gradient_and_values() {
     });
     for (a, n) in g.iter().zip(numeric) {
         assert!((f64::from(*a) - n).abs() < 1e-4, "{a} vs {n}");
+    }
+}
+
+#[test]
+fn conv_threads_and_chunks_agree_with_one_thread() {
+    // Batch 5 over 2 threads splits 3 + 2; at 32x32 with 6 channels a chunk
+    // holds 2 samples, so a thread runs several chunks.
+    for (stride, side) in [(1, 32), (2, 32)] {
+        let x = random(&[5, 6, side, side], 30);
+        let out = side / stride;
+        let g = random(&[5, 7, out, out], 31);
+        let run = |threads: usize| {
+            set_threads(threads);
+            let mut m = Conv2d::new("c", 6, 7, stride, &mut rng(32));
+            let y = m.forward(&x).clone();
+            let dx = m.backward(&g).clone();
+            set_threads(1);
+            (y, dx, m.weight.grad.clone(), m.bias.grad.clone())
+        };
+        let one = run(1);
+        let two = run(2);
+        let close = |a: &[f32], b: &[f32]| {
+            a.iter()
+                .zip(b)
+                .all(|(a, b)| (a - b).abs() <= 1e-4 * (1.0 + a.abs()))
+        };
+        assert!(
+            close(&one.0.data, &two.0.data),
+            "stride {stride}: outputs differ"
+        );
+        assert!(
+            close(&one.1.data, &two.1.data),
+            "stride {stride}: input gradients differ"
+        );
+        assert!(
+            close(&one.2, &two.2),
+            "stride {stride}: weight gradients differ"
+        );
+        assert!(
+            close(&one.3, &two.3),
+            "stride {stride}: bias gradients differ"
+        );
+    }
+}
+
+#[test]
+fn conv_matches_direct_convolution_over_many_chunks() {
+    // 3 samples of 64x64: chunks of one sample each.
+    let mut m = Conv2d::new("c", 4, 2, 1, &mut rng(33));
+    let x = random(&[3, 4, 64, 64], 34);
+    let y = m.forward(&x).clone();
+    for &(n, o, oy, ox) in &[(0, 0, 0, 0), (1, 1, 63, 63), (2, 0, 31, 0), (2, 1, 17, 40)] {
+        let mut s = m.bias.value[o];
+        for c in 0..4 {
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    let (iy, ix) = (oy as isize + ky as isize - 1, ox as isize + kx as isize - 1);
+                    if (0..64).contains(&iy) && (0..64).contains(&ix) {
+                        s += m.weight.value[((o * 4 + c) * 3 + ky) * 3 + kx]
+                            * x.data[((n * 4 + c) * 64 + iy as usize) * 64 + ix as usize];
+                    }
+                }
+            }
+        }
+        let got = y.data[((n * 2 + o) * 64 + oy) * 64 + ox];
+        assert!((got - s).abs() < 1e-5, "({n},{o},{oy},{ox}): {got} vs {s}");
     }
 }

@@ -1,0 +1,173 @@
+//! Elementwise and reduction kernels written so the compiler vectorises
+//! them, run under `pulp`'s runtime CPU dispatch (AVX2/AVX-512 where the
+//! CPU has them, though the crate is built for baseline x86-64).
+
+/// Runs `f` compiled for the best instruction set this CPU has.
+#[inline(always)]
+pub(crate) fn dispatch<R>(f: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(f)
+}
+
+/// `exp(x)` to about 1 ulp over the f32 range (Cephes' `expf`), branch-free.
+#[inline(always)]
+pub(crate) fn exp(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    // Round to nearest with the 1.5 * 2^23 trick (vectorises without SSE4.1).
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.0);
+    let v = x * LOG2E + ROUND;
+    let n = v - ROUND;
+    let r = x - n * C1 - n * C2;
+    let mut p = 1.987_569_1e-4f32;
+    p = p * r + 1.398_199_9e-3;
+    p = p * r + 8.333_452e-3;
+    p = p * r + 4.166_579_6e-2;
+    p = p * r + 1.666_666_5e-1;
+    p = p * r + 0.5;
+    let e = p * r * r + r + 1.0;
+    // v's low mantissa bits hold n: 2^n from integer operations only.
+    let exponent = v.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23;
+    e * f32::from_bits(exponent)
+}
+
+/// `alpha * (exp(x) - 1)` for `x <= 0`, `x` above: ELU without a branch.
+#[inline(always)]
+pub(crate) fn elu(x: f32, alpha: f32) -> f32 {
+    x.max(0.0) + alpha * exp_m1(x.min(0.0))
+}
+
+/// The logistic function, stable for large |x|, without a branch.
+#[inline(always)]
+pub(crate) fn sigmoid(x: f32) -> f32 {
+    let e = exp(-x.abs());
+    let inv = 1.0 / (1.0 + e);
+    if x >= 0.0 { inv } else { e * inv }
+}
+
+/// `exp(x) - 1`, accurate near 0 (a Taylor polynomial for |x| < 0.35).
+#[inline(always)]
+pub(crate) fn exp_m1(x: f32) -> f32 {
+    let big = exp(x) - 1.0;
+    let mut p = 1.0f32 / 5040.0;
+    p = p * x + 1.0 / 720.0;
+    p = p * x + 1.0 / 120.0;
+    p = p * x + 1.0 / 24.0;
+    p = p * x + 1.0 / 6.0;
+    p = p * x + 0.5;
+    let small = (p * x + 1.0) * x;
+    if x.abs() < 0.35 { small } else { big }
+}
+
+/// Sum with eight partial sums (vectorises; also more accurate than a chain).
+#[inline(always)]
+pub(crate) fn sum(x: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..8 {
+            acc[i] += c[i];
+        }
+    }
+    acc.iter().sum::<f32>() + rest.iter().sum::<f32>()
+}
+
+/// `sum((x - mean)^2)`.
+#[inline(always)]
+pub(crate) fn sum_sq_dev(x: &[f32], mean: f32) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let chunks = x.chunks_exact(8);
+    let rest = chunks.remainder();
+    for c in chunks {
+        for i in 0..8 {
+            let d = c[i] - mean;
+            acc[i] += d * d;
+        }
+    }
+    acc.iter().sum::<f32>() + rest.iter().map(|&v| (v - mean) * (v - mean)).sum::<f32>()
+}
+
+/// `sum(a * b)`.
+#[inline(always)]
+pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let ca = a.chunks_exact(8);
+    let cb = b.chunks_exact(8);
+    let rest: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    for (x, y) in ca.zip(cb) {
+        for i in 0..8 {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + rest
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn exp_is_accurate() {
+        let mut worst = 0.0f64;
+        for i in -8000..8000 {
+            let x = i as f32 * 0.01;
+            let want = f64::from(x).exp();
+            let got = f64::from(super::exp(x));
+            worst = worst.max((got - want).abs() / want);
+        }
+        assert!(worst < 3e-7, "exp relative error {worst}");
+    }
+
+    #[test]
+    fn exp_m1_is_accurate_near_zero() {
+        let mut worst = 0.0f64;
+        for i in -3000..3000 {
+            let x = i as f32 * 1e-3;
+            let want = f64::from(x).exp_m1();
+            let got = f64::from(super::exp_m1(x));
+            worst = worst.max((got - want).abs() / want.abs().max(1e-30));
+        }
+        assert!(worst < 1e-6, "exp_m1 relative error {worst}");
+    }
+
+    #[test]
+    fn elu_and_sigmoid_values() {
+        for i in -500..500 {
+            let x = i as f32 * 0.02;
+            let elu = if x > 0.0 {
+                f64::from(x)
+            } else {
+                f64::from(x).exp_m1()
+            };
+            assert!(
+                (f64::from(super::elu(x, 1.0)) - elu).abs() < 1e-6,
+                "elu({x})"
+            );
+            let sig = 1.0 / (1.0 + (-f64::from(x)).exp());
+            assert!(
+                (f64::from(super::sigmoid(x)) - sig).abs() < 1e-6,
+                "sigmoid({x})"
+            );
+        }
+        assert!(super::sigmoid(-200.0) < 1e-30);
+        assert_eq!(super::sigmoid(200.0), 1.0);
+    }
+
+    #[test]
+    fn sums_match() {
+        let x: Vec<f32> = (0..37).map(|i| i as f32 * 0.5 - 3.0).collect();
+        let plain: f32 = x.iter().sum();
+        assert!((super::sum(&x) - plain).abs() < 1e-4);
+        assert!((super::dot(&x, &x) - x.iter().map(|v| v * v).sum::<f32>()).abs() < 1e-2);
+        let m = plain / 37.0;
+        assert!(
+            (super::sum_sq_dev(&x, m) - x.iter().map(|v| (v - m) * (v - m)).sum::<f32>()).abs()
+                < 1e-2
+        );
+    }
+}
