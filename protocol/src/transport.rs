@@ -230,10 +230,10 @@ fn open_error<S: Service>(
     ours: u32,
 ) -> TransportError {
     let message = msg(&e);
-    if message.contains("IncompatibleAttributes") || message.contains("IncompatibleTypes") {
-        if let Err(v) = check_version::<S>(name, service, pattern, config, ours) {
-            return v;
-        }
+    if (message.contains("IncompatibleAttributes") || message.contains("IncompatibleTypes"))
+        && let Err(v) = check_version::<S>(name, service, pattern, config, ours)
+    {
+        return v;
     }
     TransportError::OpenService {
         service: service.to_owned(),
@@ -338,6 +338,27 @@ macro_rules! open_pubsub {
 
 type PubSub<S, P, H> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, P, H>;
 type EventFactory<S> = iceoryx2::service::port_factory::event::PortFactory<S>;
+type ActorFactories<S> = (
+    PubSub<S, [u8], TransitionHeader>,
+    PubSub<S, [u8], ParamsHeader>,
+    EventFactory<S>,
+);
+type ReplayFactories<S> = (
+    PubSub<S, [u8], TransitionHeader>,
+    PubSub<S, [PriorityEntry], PriorityHeader>,
+    PubSub<S, [u8], BatchHeader>,
+    PubSub<S, ReplayStats, ()>,
+    EventFactory<S>,
+    EventFactory<S>,
+);
+type LearnerFactories<S> = (
+    PubSub<S, [u8], BatchHeader>,
+    PubSub<S, [PriorityEntry], PriorityHeader>,
+    PubSub<S, [u8], ParamsHeader>,
+    PubSub<S, ReplayStats, ()>,
+    EventFactory<S>,
+    EventFactory<S>,
+);
 
 fn open_transitions<S: Service>(
     node: &Node<S>,
@@ -505,6 +526,21 @@ fn shm_bytes(slice: &mut [MaybeUninit<u8>]) -> &mut [u8] {
     unsafe { &mut *(slice as *mut [MaybeUninit<u8>] as *mut [u8]) }
 }
 
+fn wait_on<S: Service>(
+    listener: &Listener<S>,
+    timeout: Duration,
+    service: &str,
+) -> Result<u64, TransportError> {
+    match listener.timed_wait(|_| {}, timeout) {
+        Ok(n) => Ok(n),
+        Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(0),
+        Err(e) => Err(TransportError::Wait {
+            service: service.to_owned(),
+            message: msg(e),
+        }),
+    }
+}
+
 /// Termination state latched from iceoryx2's signal handler (SIGINT/SIGTERM).
 #[derive(Debug, Default)]
 struct Termination(std::cell::Cell<bool>);
@@ -592,11 +628,7 @@ pub struct ActorLink<S: Service> {
     counters: ActorLinkCounters,
     gave_up: Arc<AtomicU64>,
     termination: Termination,
-    _factories: (
-        PubSub<S, [u8], TransitionHeader>,
-        PubSub<S, [u8], ParamsHeader>,
-        EventFactory<S>,
-    ),
+    _factories: ActorFactories<S>,
     node: Node<S>,
 }
 
@@ -846,14 +878,7 @@ pub struct ReplayLink<S: Service> {
     wake: Listener<S>,
     names: [String; 5],
     termination: Termination,
-    _factories: (
-        PubSub<S, [u8], TransitionHeader>,
-        PubSub<S, [PriorityEntry], PriorityHeader>,
-        PubSub<S, [u8], BatchHeader>,
-        PubSub<S, ReplayStats, ()>,
-        EventFactory<S>,
-        EventFactory<S>,
-    ),
+    _factories: ReplayFactories<S>,
     node: Node<S>,
 }
 
@@ -989,13 +1014,10 @@ impl<S: Service> ReplayLink<S> {
 
     /// Blocks until an actor or the learner notifies, or `timeout` passes.
     /// Returns the number of notifications.
+    /// A signal interrupting the wait is not an error (poll
+    /// [`ReplayLink::termination_requested`]).
     pub fn wait(&self, timeout: Duration) -> Result<u64, TransportError> {
-        self.wake
-            .timed_wait(|_| {}, timeout)
-            .map_err(|e| TransportError::Wait {
-                service: self.names[4].clone(),
-                message: msg(e),
-            })
+        wait_on(&self.wake, timeout, &self.names[4])
     }
 
     /// The listener the server blocks on (to attach to a WaitSet).
@@ -1054,14 +1076,7 @@ pub struct LearnerLink<S: Service> {
     wake: Listener<S>,
     names: [String; 4],
     termination: Termination,
-    _factories: (
-        PubSub<S, [u8], BatchHeader>,
-        PubSub<S, [PriorityEntry], PriorityHeader>,
-        PubSub<S, [u8], ParamsHeader>,
-        PubSub<S, ReplayStats, ()>,
-        EventFactory<S>,
-        EventFactory<S>,
-    ),
+    _factories: LearnerFactories<S>,
     node: Node<S>,
 }
 
@@ -1167,12 +1182,7 @@ impl<S: Service> LearnerLink<S> {
         if let Some(b) = receive()? {
             return Ok(Some(b));
         }
-        self.wake
-            .timed_wait(|_| {}, timeout)
-            .map_err(|e| TransportError::Wait {
-                service: self.names[0].clone(),
-                message: msg(e),
-            })?;
+        wait_on(&self.wake, timeout, &self.names[0])?;
         receive()
     }
 

@@ -48,7 +48,7 @@ impl RateLimiter {
         tolerance: f64,
         batch_size: usize,
     ) -> Result<Self, RateLimiterError> {
-        if !(samples_per_insert > 0.0) {
+        if samples_per_insert.is_nan() || samples_per_insert <= 0.0 {
             return Err(RateLimiterError::NonPositiveRatio(samples_per_insert));
         }
         let needed = (batch_size as f64 + samples_per_insert) / 2.0;

@@ -348,11 +348,7 @@ impl ReplayTable {
             self.counters.dropped_malformed += 1;
             return InsertOutcome::Dropped(DropReason::Malformed);
         }
-        if header.flags & flags::EVALUATION != 0 {
-            self.counters.dropped_evaluation += 1;
-            return InsertOutcome::Dropped(DropReason::Evaluation);
-        }
-        if header.action_dim > 0 {
+        if header.action_dim > 0 && header.flags & flags::EVALUATION == 0 {
             self.action_dim = self.action_dim.max(header.action_dim as usize);
         }
 
@@ -367,17 +363,24 @@ impl ReplayTable {
             stream.counters.incarnations += 1;
             self.counters.actor_incarnations += 1;
             broken = true;
-        } else if let Some(last) = stream.last_sequence {
-            if header.sequence != last + 1 {
-                let lost = header.sequence.saturating_sub(last + 1);
-                stream.counters.lost_in_transit += lost;
-                self.counters.lost_in_transit += lost;
-                broken = true;
-            }
+        } else if let Some(last) = stream.last_sequence
+            && header.sequence != last + 1
+        {
+            let lost = header.sequence.saturating_sub(last + 1);
+            stream.counters.lost_in_transit += lost;
+            self.counters.lost_in_transit += lost;
+            broken = true;
         }
         stream.last_sequence = Some(header.sequence);
         stream.counters.last_sequence = header.sequence;
         stream.counters.received += 1;
+        if header.flags & flags::EVALUATION != 0 {
+            // Counted in the stream's sequence (so no gap appears), but not
+            // training data and no part of any chain.
+            self.streams.insert(header.actor_id, stream);
+            self.counters.dropped_evaluation += 1;
+            return InsertOutcome::Dropped(DropReason::Evaluation);
+        }
         let continues = !broken
             && !header.is_first()
             && stream.last_generation != NONE

@@ -172,8 +172,8 @@ fn n_step_items_inside_and_at_the_end_of_an_episode() {
             "every item is drawn from 64 samples"
         );
         // truncation bootstraps: discount 1 all the way, flags say why it ended
-        for b in 0..64 {
-            let (t0, k) = (items[b].2, items[b].3 as usize);
+        for (b, item) in items.iter().enumerate() {
+            let (t0, k) = (item.2, item.3 as usize);
             assert!(v.discounts[b * 3..b * 3 + k].iter().all(|&d| d == 1.0));
             let ends = t0 as usize + k == 7;
             assert_eq!(v.last_flags[b] & flags::LAST != 0, ends);

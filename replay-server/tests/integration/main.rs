@@ -1,0 +1,315 @@
+//! The real `replay-server` binary as a separate process: serving batches
+//! with reconciled counters, restart after kill -9, bad input.
+
+use iceoryx2::prelude::ipc;
+use protocol::actor_to_replay::{TransitionHeader, flags};
+use protocol::learner_to_replay::PriorityEntry;
+use protocol::transport::{
+    ActorLink, Delivery, LearnerLink, MAX_BATCH_CREDITS, ReplayStatsReader, RunId,
+};
+use std::io::Read;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+const SIDE: u32 = 16;
+
+struct Server(Option<Child>);
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        if let Some(c) = &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn config(dir: &Path) -> std::path::PathBuf {
+    let path = dir.join("replay.toml");
+    std::fs::write(
+        &path,
+        "[env]\nimage_size = 16\n[network]\nencoder_channels = [8, 8]\n\
+         [d4pg]\nbatch_size = 8\nn_step = 3\n\
+         [replay]\ncapacity = 500\nmin_size = 20\nsamples_per_insert = 4.0\n\
+         samples_per_insert_tolerance = 100.0\n",
+    )
+    .unwrap();
+    path
+}
+
+fn run_id(tag: &str) -> RunId {
+    RunId::new(&format!("it{}-{tag}", std::process::id())).unwrap()
+}
+
+fn start(config: &Path, run_id: &RunId, stats: &Path) -> Server {
+    let child = Command::new(env!("CARGO_BIN_EXE_replay-server"))
+        .args([
+            "--config",
+            config.to_str().unwrap(),
+            "--run-id",
+            run_id.as_str(),
+        ])
+        .args([
+            "--stats",
+            stats.to_str().unwrap(),
+            "--stats-interval",
+            "0.1",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    Server(Some(child))
+}
+
+fn wait_ready(run_id: &RunId, role: &str) -> ReplayStatsReader<ipc::Service> {
+    let reader = ReplayStatsReader::<ipc::Service>::open(run_id, role).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while reader.latest().unwrap().is_none() {
+        assert!(Instant::now() < deadline, "replay server did not come up");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    reader
+}
+
+fn wait_exit(server: &mut Server) -> (std::process::ExitStatus, String) {
+    let child = server.0.as_mut().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < deadline, "replay server did not stop");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut out = String::new();
+    child
+        .stdout
+        .take()
+        .unwrap()
+        .read_to_string(&mut out)
+        .unwrap();
+    server.0 = None;
+    (status, out)
+}
+
+fn publish_episode(actor: &mut ActorLink<ipc::Service>, episode: u64, len: u32, eval: bool) -> u64 {
+    let mut delivered = 0;
+    for step in 0..=len {
+        let mut t = actor.loan().unwrap();
+        t.frame_mut().fill((step % 200) as u8 + 1);
+        let h = t.header_mut();
+        *h = TransitionHeader {
+            episode_id: episode,
+            step,
+            flags: if step == 0 { flags::FIRST } else { 0 }
+                | if step == len {
+                    flags::LAST | flags::TRUNCATED
+                } else {
+                    0
+                }
+                | if eval { flags::EVALUATION } else { 0 },
+            action: [0.5; 9],
+            action_dim: 9,
+            sparse_reward: step as f32,
+            ..*h
+        };
+        if actor.publish(t).unwrap() == Delivery::Delivered {
+            delivered += 1;
+        }
+    }
+    delivered
+}
+
+#[test]
+fn serves_prioritized_batches_and_reconciles_counters() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let id = run_id("serve");
+    let stats_path = dir.path().join("replay_stats.json");
+    let mut server = start(&cfg, &id, &stats_path);
+    let _reader = wait_ready(&id, "test-reader");
+
+    // The learner runs beside the actor, as in a real run: the rate limiter
+    // holds the actor back until batches are consumed.
+    let stop = Arc::new(AtomicBool::new(false));
+    let learner_stop = stop.clone();
+    let learner_id = id.clone();
+    let learner = std::thread::spawn(move || {
+        let learner = LearnerLink::<ipc::Service>::open(&learner_id, 8, 64).unwrap();
+        learner
+            .request_batches(MAX_BATCH_CREDITS as u32, 0)
+            .unwrap();
+        let (mut batches, mut updates) = (0u64, 0u64);
+        let deadline = Instant::now() + Duration::from_secs(60);
+        while !(learner_stop.load(Ordering::Relaxed) && batches >= 6) {
+            assert!(Instant::now() < deadline, "only {batches} batches arrived");
+            let Some(batch) = learner.recv_batch(Duration::from_millis(50)).unwrap() else {
+                continue;
+            };
+            let v = batch.view().unwrap();
+            assert_eq!(v.header.batch_size, 8);
+            assert_eq!(v.header.n_step, 3);
+            assert_eq!(v.header.action_dim, 9);
+            assert_eq!(v.header.batch_seq, batches);
+            for b in 0..8 {
+                let k = v.steps[b] as usize;
+                assert!((1..=3).contains(&k));
+                let s0 = v.frame(b, 0)[0];
+                for j in 1..=k {
+                    assert_eq!(v.frame(b, j)[0], s0 + j as u8, "s_(t+{j}) follows s_t");
+                    assert_eq!(v.sparse_rewards[b * 3 + j - 1], f32::from(s0 - 1 + j as u8));
+                }
+                assert!(v.weights[b] > 0.0 && v.weights[b] <= 1.0);
+            }
+            let entries: Vec<_> = v
+                .keys
+                .iter()
+                .map(|&key| PriorityEntry {
+                    key,
+                    priority: 2.0,
+                    reserved: 0,
+                })
+                .collect();
+            learner
+                .send_priorities(v.header.batch_seq, &entries, 1, batches)
+                .unwrap();
+            updates += entries.len() as u64;
+            batches += 1;
+        }
+        (batches, updates)
+    });
+
+    let mut actor =
+        ActorLink::<ipc::Service>::open(&id, 3, SIDE, SIDE, Duration::from_secs(20)).unwrap();
+    let mut wrong_size =
+        ActorLink::<ipc::Service>::open(&id, 9, 8, 8, Duration::from_secs(20)).unwrap();
+    let mut delivered = 0;
+    for ep in 0..3 {
+        delivered += publish_episode(&mut actor, ep, 30, false);
+    }
+    delivered += publish_episode(&mut actor, 3, 0, true); // one evaluation message
+    let t = wrong_size.loan().unwrap();
+    assert_eq!(wrong_size.publish(t).unwrap(), Delivery::Delivered);
+    delivered += 1;
+    assert_eq!(actor.counters().dropped_backpressure, 0);
+    stop.store(true, Ordering::Relaxed);
+    let (_batches, updates) = learner.join().unwrap();
+
+    // let the server apply the last priorities before stopping it
+    std::thread::sleep(Duration::from_millis(300));
+    let pid = server.0.as_ref().unwrap().id() as i32;
+    // SAFETY: sending SIGTERM to the child we spawned.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGTERM) }, 0);
+    let (status, out) = wait_exit(&mut server);
+    assert!(status.success(), "{status}");
+    let last_line = out.lines().last().expect("final stats on stdout");
+    let s: serde_json::Value = serde_json::from_str(last_line).unwrap();
+    let file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&stats_path).unwrap()).unwrap();
+    assert_eq!(s, file, "stdout and the stats file agree");
+    let get = |k: &str| {
+        s[k].as_u64()
+            .unwrap_or_else(|| panic!("{k} missing in {s}"))
+    };
+    assert_eq!(get("transitions_received"), delivered);
+    assert_eq!(
+        get("transitions_received"),
+        get("transitions_stored") + get("transitions_dropped")
+    );
+    assert_eq!(s["dropped_by_reason"]["evaluation"], 1);
+    assert_eq!(s["dropped_by_reason"]["malformed"], 1);
+    assert_eq!(get("transitions_lost_in_transit"), 0);
+    assert_eq!(get("items_inserted"), 90, "3 episodes of 30 steps");
+    assert!(get("batches_sampled") >= 6);
+    assert_eq!(
+        get("priority_updates") + get("priority_updates_stale"),
+        updates
+    );
+    assert!(get("priority_updates") > 0);
+    assert!(s["bytes_per_stored_transition"].as_f64().unwrap() > 0.0);
+    assert_eq!(s["per_actor"]["3"]["received"], 93 + 1);
+}
+
+#[test]
+fn restarts_on_the_same_run_id_after_kill_9() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let id = run_id("kill");
+    let stats = dir.path().join("s.json");
+    let mut first = start(&cfg, &id, &stats);
+    drop(wait_ready(&id, "reader-1"));
+    let pid = first.0.as_ref().unwrap().id() as i32;
+    // SAFETY: sending SIGKILL to the child we spawned.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    let (status, _) = wait_exit(&mut first);
+    assert!(!status.success());
+
+    let mut second = start(&cfg, &id, &stats);
+    let reader = wait_ready(&id, "reader-2");
+    let mut actor =
+        ActorLink::<ipc::Service>::open(&id, 0, SIDE, SIDE, Duration::from_secs(10)).unwrap();
+    let delivered = publish_episode(&mut actor, 0, 5, false);
+    assert_eq!(delivered, 6);
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if reader
+            .latest()
+            .unwrap()
+            .is_some_and(|s| s.transitions_stored == 6)
+        {
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "restarted server did not store the episode"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    drop(second.0.take().map(|mut c| {
+        let _ = c.kill();
+        c.wait()
+    }));
+}
+
+fn run_bad(args: &[&str]) -> (i32, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_replay-server"))
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn bad_config_is_a_one_line_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("bad.toml");
+    std::fs::write(&path, "[replay]\ncapasity = 10\n").unwrap();
+    let (code, err) = run_bad(&["--config", path.to_str().unwrap(), "--run-id", "bad-cfg"]);
+    assert_ne!(code, 0);
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("capasity") && err.contains("bad.toml"),
+        "{err}"
+    );
+
+    let (code, err) = run_bad(&["--config", "/nonexistent/x.toml", "--run-id", "bad-cfg"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("/nonexistent/x.toml"), "{err}");
+
+    let good = config(dir.path());
+    let (code, err) = run_bad(&["--config", good.to_str().unwrap(), "--run-id", "a/b"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("run id"), "{err}");
+
+    std::fs::write(&path, "[replay]\nsamples_per_insert_tolerance = 1.0\n").unwrap();
+    let (code, err) = run_bad(&["--config", path.to_str().unwrap(), "--run-id", "bad-tol"]);
+    assert_ne!(code, 0);
+    assert!(err.contains("samples_per_insert_tolerance"), "{err}");
+}
