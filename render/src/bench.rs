@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use crate::{Camera, Geom, RenderError, Renderer, Scene, Shape};
+use crate::{Camera, FrameStats, Geom, RenderError, Renderer, Scene, Shape};
 
 const IDENTITY: [f32; 9] = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
 
@@ -145,6 +145,10 @@ pub fn synthetic_scene(phase: f32) -> Scene {
 pub struct BenchFigures {
     /// Mean milliseconds per 128x128 frame, readback to the CPU included.
     pub render_ms_128: f64,
+    /// CPU milliseconds (all threads of the process, the software
+    /// rasteriser's included) per 128x128 frame; NaN where not measurable.
+    /// Less sensitive than the wall time to other load on the machine.
+    pub cpu_ms_128: f64,
     /// Mean milliseconds per 64x64 frame, readback included.
     pub render_ms_64: f64,
     /// Mean milliseconds per 128x128 frame with no geoms: the fixed cost of
@@ -152,6 +156,8 @@ pub struct BenchFigures {
     pub empty_ms_128: f64,
     /// Geoms in the synthetic scene.
     pub geoms: usize,
+    /// Triangles drawn in the last 128x128 frame.
+    pub triangles_128: u32,
     /// Frames timed at each size.
     pub frames: u32,
     /// [`Renderer::adapter_info`].
@@ -171,19 +177,46 @@ impl BenchFigures {
                 c => vec![c],
             })
             .collect();
+        // JSON has no NaN.
+        let cpu = if self.cpu_ms_128.is_finite() {
+            format!("{:.4}", self.cpu_ms_128)
+        } else {
+            "null".into()
+        };
         format!(
-            "{{\"render_ms_128\":{:.4},\"render_ms_64\":{:.4},\"empty_ms_128\":{:.4},\"geoms\":{},\"frames\":{},\"adapter\":\"{}\"}}",
+            "{{\"render_ms_128\":{:.4},\"cpu_ms_128\":{},\"render_ms_64\":{:.4},\"empty_ms_128\":{:.4},\"geoms\":{},\"triangles_128\":{},\"frames\":{},\"adapter\":\"{}\"}}",
             self.render_ms_128,
+            cpu,
             self.render_ms_64,
             self.empty_ms_128,
             self.geoms,
+            self.triangles_128,
             self.frames,
             adapter
         )
     }
 }
 
-fn time_frames(size: u32, frames: u32, empty: bool) -> Result<(f64, String), RenderError> {
+/// CPU seconds this process has used, all threads (driver threads
+/// included), from `/proc/self/stat`; `None` where that is not readable.
+fn process_cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the parenthesised command name; utime and stime are the
+    // 14th and 15th fields of the line, in clock ticks (100 per second on
+    // Linux).
+    let after_name = &stat[stat.rfind(')')? + 2..];
+    let mut fields = after_name.split_whitespace().skip(11);
+    let user: f64 = fields.next()?.parse().ok()?;
+    let system: f64 = fields.next()?.parse().ok()?;
+    Some((user + system) / 100.0)
+}
+
+/// (wall ms per frame, CPU ms per frame, adapter, last frame's stats).
+fn time_frames(
+    size: u32,
+    frames: u32,
+    empty: bool,
+) -> Result<(f64, Option<f64>, String, FrameStats), RenderError> {
     let mut renderer = Renderer::new(size, size)?;
     let mut out = vec![0u8; size as usize * size as usize * 3];
     let mut scenes: Vec<Scene> = (0..16).map(|i| synthetic_scene(i as f32 * 0.1)).collect();
@@ -194,28 +227,37 @@ fn time_frames(size: u32, frames: u32, empty: bool) -> Result<(f64, String), Ren
     for scene in &scenes {
         renderer.render(scene, &mut out)?;
     }
+    let cpu_start = process_cpu_seconds();
     let start = Instant::now();
     for frame in 0..frames {
         renderer.render(&scenes[frame as usize % scenes.len()], &mut out)?;
     }
     let seconds = start.elapsed().as_secs_f64();
+    let per_frame = |s: f64| 1e3 * s / f64::from(frames.max(1));
+    let cpu = cpu_start
+        .zip(process_cpu_seconds())
+        .map(|(start, end)| per_frame(end - start));
     Ok((
-        1e3 * seconds / f64::from(frames.max(1)),
+        per_frame(seconds),
+        cpu,
         renderer.adapter_info(),
+        renderer.last_frame_stats(),
     ))
 }
 
 /// Renders the synthetic scene `frames` times at 128x128 and at 64x64 and
 /// reports the mean time per frame.
 pub fn run(frames: u32) -> Result<BenchFigures, RenderError> {
-    let (render_ms_128, adapter) = time_frames(128, frames, false)?;
-    let (render_ms_64, _) = time_frames(64, frames, false)?;
-    let (empty_ms_128, _) = time_frames(128, frames, true)?;
+    let (render_ms_128, cpu_ms_128, adapter, stats) = time_frames(128, frames, false)?;
+    let (render_ms_64, _, _, _) = time_frames(64, frames, false)?;
+    let (empty_ms_128, _, _, _) = time_frames(128, frames, true)?;
     Ok(BenchFigures {
         render_ms_128,
+        cpu_ms_128: cpu_ms_128.unwrap_or(f64::NAN),
         render_ms_64,
         empty_ms_128,
         geoms: synthetic_scene(0.0).geoms.len(),
+        triangles_128: stats.triangles,
         frames,
         adapter,
     })

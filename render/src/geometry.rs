@@ -158,6 +158,71 @@ fn instance(mat: &[f32; 9], pos: [f32; 3], scale: [f32; 3], rgba: [f32; 4]) -> I
     }
 }
 
+/// Round geoms whose radius on screen is below this many pixels are drawn
+/// with the coarse meshes (see `mesh::COARSE`).
+pub(crate) const COARSE_BELOW_PIXELS: f32 = 6.0;
+
+/// What the camera sees, for culling and choosing the level of detail.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct View {
+    pos: [f32; 3],
+    right: [f32; 3],
+    up: [f32; 3],
+    forward: [f32; 3],
+    /// Tangents of the half fields of view.
+    tan_x: f32,
+    tan_y: f32,
+    /// 1 / cos of the half fields of view: distance scale of the side planes.
+    sec_x: f32,
+    sec_y: f32,
+    znear: f32,
+    zfar: f32,
+    /// Pixels per metre at a depth of 1 m.
+    pixels_per_unit: f32,
+}
+
+impl View {
+    /// `None` when the camera's direction is zero or not finite.
+    pub(crate) fn new(camera: &Camera, width: u32, height: u32) -> Option<View> {
+        let (right, up, forward) = camera_basis(camera)?;
+        let tan_y = (camera.fovy_deg.to_radians() * 0.5).tan();
+        let tan_x = tan_y * width as f32 / height as f32;
+        Some(View {
+            pos: camera.pos,
+            right,
+            up,
+            forward,
+            tan_x,
+            tan_y,
+            sec_x: (1.0 + tan_x * tan_x).sqrt(),
+            sec_y: (1.0 + tan_y * tan_y).sqrt(),
+            znear: camera.znear,
+            zfar: camera.zfar,
+            pixels_per_unit: height as f32 / (2.0 * tan_y),
+        })
+    }
+
+    /// Whether a sphere of `radius` around `centre` can be in view
+    /// (conservative), and if so its radius in pixels at its nearest point.
+    fn screen_radius(&self, centre: [f32; 3], radius: f32, round_radius: f32) -> Option<f32> {
+        let offset = sub(centre, self.pos);
+        let (x, y, z) = (
+            dot(offset, self.right),
+            dot(offset, self.up),
+            dot(offset, self.forward),
+        );
+        let outside = z + radius < self.znear
+            || z - radius > self.zfar
+            || (x.abs() - self.tan_x * z) > radius * self.sec_x
+            || (y.abs() - self.tan_y * z) > radius * self.sec_y;
+        if outside {
+            return None;
+        }
+        let nearest = (z - radius).max(self.znear);
+        Some(round_radius * self.pixels_per_unit / nearest)
+    }
+}
+
 /// Instances per mesh kind, reused from frame to frame.
 #[derive(Default)]
 pub(crate) struct InstanceLists {
@@ -175,9 +240,35 @@ impl InstanceLists {
         self.lists.iter().map(Vec::len).sum()
     }
 
-    /// Appends the instances that draw `geom`. Fully transparent geoms
-    /// (alpha 0) and geoms with non-finite numbers are not drawn.
-    pub(crate) fn push_geom(&mut self, geom: &Geom) {
+    /// Culls one mesh instance against `view` and files it under its mesh,
+    /// coarse when it is small on screen.
+    fn push(&mut self, view: &View, kind: MeshKind, instance: Instance, scale: [f32; 3]) {
+        let [a, b, c] = scale.map(f32::abs);
+        let (bound, round) = match kind {
+            MeshKind::Sphere | MeshKind::Hemisphere => (a.max(b).max(c), a.max(b).max(c)),
+            MeshKind::Cylinder => {
+                let radius = a.max(b);
+                ((radius * radius + c * c).sqrt(), radius)
+            }
+            MeshKind::Cube => ((a * a + b * b + c * c).sqrt(), f32::INFINITY),
+            _ => ((a * a + b * b).sqrt(), f32::INFINITY),
+        };
+        let centre = [0, 1, 2].map(|row| instance.world_from_mesh[row][3]);
+        let Some(pixels) = view.screen_radius(centre, bound, round) else {
+            return;
+        };
+        let kind = if pixels < COARSE_BELOW_PIXELS {
+            kind.coarse()
+        } else {
+            kind
+        };
+        self.lists[kind as usize].push(instance);
+    }
+
+    /// Appends the instances that draw `geom`, leaving out those `view`
+    /// cannot see. Fully transparent geoms (alpha 0) and geoms with
+    /// non-finite numbers are not drawn.
+    pub(crate) fn push_geom(&mut self, geom: &Geom, view: &View) {
         let finite = geom
             .size
             .iter()
@@ -190,41 +281,32 @@ impl InstanceLists {
         }
         let [a, b, c] = geom.size;
         let rgba = geom.rgba;
-        let mut push = |kind: MeshKind, pos: [f32; 3], scale: [f32; 3]| {
-            self.lists[kind as usize].push(instance(&geom.mat, pos, scale, rgba));
+        let mut push = |kind: MeshKind, mat: &[f32; 9], pos: [f32; 3], scale: [f32; 3]| {
+            self.push(view, kind, instance(mat, pos, scale, rgba), scale);
         };
+        let mat = &geom.mat;
         match geom.shape {
             Shape::Plane => {
                 let half = |s: f32| if s > 0.0 { s } else { LARGE_PLANE_HALF_EXTENT };
-                push(MeshKind::Quad, geom.pos, [half(a), half(b), 1.0]);
+                push(MeshKind::Quad, mat, geom.pos, [half(a), half(b), 1.0]);
             }
-            Shape::Sphere => push(MeshKind::Sphere, geom.pos, [a, a, a]),
-            Shape::Ellipsoid => push(MeshKind::Sphere, geom.pos, [a, b, c]),
-            Shape::Cylinder => push(MeshKind::Cylinder, geom.pos, [a, a, b]),
-            Shape::Box => push(MeshKind::Cube, geom.pos, [a, b, c]),
+            Shape::Sphere => push(MeshKind::Sphere, mat, geom.pos, [a, a, a]),
+            Shape::Ellipsoid => push(MeshKind::Sphere, mat, geom.pos, [a, b, c]),
+            Shape::Cylinder => push(MeshKind::Cylinder, mat, geom.pos, [a, a, b]),
+            Shape::Box => push(MeshKind::Cube, mat, geom.pos, [a, b, c]),
             Shape::Capsule => {
-                push(MeshKind::Cylinder, geom.pos, [a, a, b]);
-                let axis = [geom.mat[2], geom.mat[5], geom.mat[8]];
+                push(MeshKind::Cylinder, mat, geom.pos, [a, a, b]);
+                let axis = [mat[2], mat[5], mat[8]];
                 let offset = axis.map(|x| x * b);
                 let top = [0, 1, 2].map(|k| geom.pos[k] + offset[k]);
                 let bottom = sub(geom.pos, offset);
-                self.lists[MeshKind::Hemisphere as usize].push(instance(
-                    &geom.mat,
-                    top,
-                    [a, a, a],
-                    rgba,
-                ));
+                push(MeshKind::Hemisphere, mat, top, [a, a, a]);
                 // The bottom cap: the hemisphere turned upside down by half a
                 // turn about the geom's x axis (a rotation, so the winding and
                 // the culling stay right).
-                let m = &geom.mat;
+                let m = mat;
                 let flipped = [m[0], -m[1], -m[2], m[3], -m[4], -m[5], m[6], -m[7], -m[8]];
-                self.lists[MeshKind::Hemisphere as usize].push(instance(
-                    &flipped,
-                    bottom,
-                    [a, a, a],
-                    rgba,
-                ));
+                push(MeshKind::Hemisphere, &flipped, bottom, [a, a, a]);
             }
         }
     }
@@ -277,20 +359,84 @@ mod tests {
         assert!(camera_basis(&camera).is_none());
     }
 
+    /// Looks down at the origin from 10 m, 90 degrees, 128 x 128 pixels.
+    fn overhead_view() -> View {
+        let camera = Camera {
+            pos: [0.0, 0.0, 10.0],
+            forward: [0.0, 0.0, -1.0],
+            up: [0.0, 1.0, 0.0],
+            fovy_deg: 90.0,
+            znear: 0.1,
+            zfar: 100.0,
+        };
+        View::new(&camera, 128, 128).unwrap()
+    }
+
+    /// The instances of `kind`, fine and coarse.
+    fn of(lists: &InstanceLists, kind: MeshKind) -> Vec<Instance> {
+        let mut all = lists.lists[kind as usize].clone();
+        if kind.coarse() != kind {
+            all.extend_from_slice(&lists.lists[kind.coarse() as usize]);
+        }
+        all
+    }
+
+    fn sphere_at(pos: [f32; 3], radius: f32) -> Geom {
+        Geom {
+            shape: Shape::Sphere,
+            size: [radius, 0.0, 0.0],
+            pos,
+            mat: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+            rgba: [1.0; 4],
+        }
+    }
+
+    #[test]
+    fn small_round_geoms_get_the_coarse_mesh() {
+        let view = overhead_view();
+        let mut lists = InstanceLists::default();
+        // 64 pixels per metre at 1 m depth: a 0.5 m sphere at 10 m is 3.2
+        // pixels, a 2 m one 12.8 (nearest point at 8 m: 16).
+        lists.push_geom(&sphere_at([0.0; 3], 0.5), &view);
+        lists.push_geom(&sphere_at([0.0; 3], 2.0), &view);
+        assert_eq!(lists.lists[MeshKind::CoarseSphere as usize].len(), 1);
+        assert_eq!(lists.lists[MeshKind::Sphere as usize].len(), 1);
+        assert!(lists.lists[MeshKind::Sphere as usize][0].world_from_mesh[0][0] == 2.0);
+    }
+
+    #[test]
+    fn geoms_out_of_view_are_culled_and_those_overlapping_the_edge_kept() {
+        let view = overhead_view();
+        let mut lists = InstanceLists::default();
+        // The view spans |x| <= 10 m at depth 10 m (z = 0).
+        lists.push_geom(&sphere_at([0.0, 0.0, 11.0], 0.5), &view); // behind
+        lists.push_geom(&sphere_at([0.0, 0.0, -95.0], 1.0), &view); // beyond zfar
+        lists.push_geom(&sphere_at([12.0, 0.0, 0.0], 1.0), &view); // right of view
+        lists.push_geom(&sphere_at([0.0, -12.0, 0.0], 1.0), &view); // below view
+        assert_eq!(lists.len(), 0);
+        // Centre outside the edge, but the sphere reaches in.
+        lists.push_geom(&sphere_at([10.5, 0.0, 0.0], 1.0), &view);
+        lists.push_geom(&sphere_at([0.0, 0.0, 10.05], 0.5), &view); // around znear
+        assert_eq!(lists.len(), 2);
+    }
+
     #[test]
     fn capsule_is_a_cylinder_and_two_caps_along_its_axis() {
         let mut lists = InstanceLists::default();
         // Rotated 90 degrees about x: the local z axis points along world -y.
         let mat = [1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 1.0, 0.0];
-        lists.push_geom(&Geom {
-            shape: Shape::Capsule,
-            size: [0.1, 0.3, 0.0],
-            pos: [1.0, 2.0, 3.0],
-            mat,
-            rgba: [1.0, 0.0, 0.0, 1.0],
-        });
-        assert_eq!(lists.lists[MeshKind::Cylinder as usize].len(), 1);
-        let caps = &lists.lists[MeshKind::Hemisphere as usize];
+        lists.push_geom(
+            &Geom {
+                shape: Shape::Capsule,
+                size: [0.1, 0.3, 0.0],
+                pos: [1.0, 2.0, 3.0],
+                mat,
+                rgba: [1.0, 0.0, 0.0, 1.0],
+            },
+            &overhead_view(),
+        );
+        assert_eq!(of(&lists, MeshKind::Cylinder).len(), 1);
+        let caps = &of(&lists, MeshKind::Hemisphere);
         assert_eq!(caps.len(), 2);
         let centres: Vec<[f32; 3]> = caps
             .iter()
@@ -312,30 +458,39 @@ mod tests {
     fn zero_sized_plane_is_large_and_invisible_geoms_are_skipped() {
         let mut lists = InstanceLists::default();
         let identity = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0];
-        lists.push_geom(&Geom {
-            shape: Shape::Plane,
-            size: [0.0, 2.0, 0.1],
-            pos: [0.0; 3],
-            mat: identity,
-            rgba: [0.5, 0.5, 0.5, 1.0],
-        });
+        lists.push_geom(
+            &Geom {
+                shape: Shape::Plane,
+                size: [0.0, 2.0, 0.1],
+                pos: [0.0; 3],
+                mat: identity,
+                rgba: [0.5, 0.5, 0.5, 1.0],
+            },
+            &overhead_view(),
+        );
         let plane = lists.lists[MeshKind::Quad as usize][0];
         assert_eq!(plane.world_from_mesh[0][0], LARGE_PLANE_HALF_EXTENT);
         assert_eq!(plane.world_from_mesh[1][1], 2.0);
-        lists.push_geom(&Geom {
-            shape: Shape::Box,
-            size: [1.0; 3],
-            pos: [0.0; 3],
-            mat: identity,
-            rgba: [0.5, 0.5, 0.5, 0.0],
-        });
-        lists.push_geom(&Geom {
-            shape: Shape::Box,
-            size: [1.0; 3],
-            pos: [f32::NAN, 0.0, 0.0],
-            mat: identity,
-            rgba: [0.5, 0.5, 0.5, 1.0],
-        });
+        lists.push_geom(
+            &Geom {
+                shape: Shape::Box,
+                size: [1.0; 3],
+                pos: [0.0; 3],
+                mat: identity,
+                rgba: [0.5, 0.5, 0.5, 0.0],
+            },
+            &overhead_view(),
+        );
+        lists.push_geom(
+            &Geom {
+                shape: Shape::Box,
+                size: [1.0; 3],
+                pos: [f32::NAN, 0.0, 0.0],
+                mat: identity,
+                rgba: [0.5, 0.5, 0.5, 1.0],
+            },
+            &overhead_view(),
+        );
         assert_eq!(lists.len(), 1);
     }
 }

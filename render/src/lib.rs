@@ -80,6 +80,7 @@ pub use geometry::{
     AMBIENT, HEADLIGHT_DIFFUSE, LARGE_PLANE_HALF_EXTENT, SUN_DIFFUSE, TO_SUN, default_camera,
 };
 use geometry::{Instance, InstanceLists, Uniforms};
+
 use mesh::{MESH_KINDS, MeshSet, Vertex};
 
 /// The colour of pixels no geom covers.
@@ -124,6 +125,15 @@ pub enum RenderError {
     Readback { reason: String },
 }
 
+/// What the last frame drew, after culling and the choice of detail.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct FrameStats {
+    /// Mesh instances drawn (a capsule counts three).
+    pub instances: u32,
+    /// Triangles submitted (before back-face culling).
+    pub triangles: u32,
+}
+
 /// Map state shared with the `map_async` callback.
 const MAP_PENDING: u8 = 0;
 const MAP_OK: u8 = 1;
@@ -143,21 +153,25 @@ pub struct Renderer {
     device: wgpu::Device,
     queue: wgpu::Queue,
     pipeline: wgpu::RenderPipeline,
+    bind_group_layout: wgpu::BindGroupLayout,
     bind_group: wgpu::BindGroup,
-    uniform_buffer: wgpu::Buffer,
     vertex_buffer: wgpu::Buffer,
     index_buffer: wgpu::Buffer,
     mesh_ranges: [mesh::MeshRange; MESH_KINDS],
-    instance_buffer: wgpu::Buffer,
+    /// Per-frame data: the uniforms, then the instances from
+    /// [`INSTANCES_OFFSET`].
+    frame_buffer: wgpu::Buffer,
     instance_capacity: usize,
+    /// CPU image of the frame buffer, written with one `write_buffer`.
+    frame_bytes: Vec<u8>,
     color_texture: wgpu::Texture,
     color_view: wgpu::TextureView,
     depth_view: wgpu::TextureView,
     readback_buffer: wgpu::Buffer,
     padded_bytes_per_row: u32,
     instance_lists: InstanceLists,
-    instances: Vec<Instance>,
     map_state: Arc<AtomicU8>,
+    last_frame: FrameStats,
 }
 
 impl std::fmt::Debug for Renderer {
@@ -184,13 +198,38 @@ fn describe_adapter(info: &wgpu::AdapterInfo) -> String {
     text
 }
 
-fn instance_buffer(device: &wgpu::Device, capacity: usize) -> wgpu::Buffer {
-    device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("render instances"),
-        size: (capacity * std::mem::size_of::<Instance>()) as u64,
-        usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
+/// Where the instances start in the frame buffer: after the uniforms, at
+/// an offset every device accepts for a uniform binding.
+const INSTANCES_OFFSET: usize = 256;
+const _: () = assert!(std::mem::size_of::<Uniforms>() <= INSTANCES_OFFSET);
+
+/// The per-frame buffer for `capacity` instances and its bind group.
+fn frame_buffer(
+    device: &wgpu::Device,
+    layout: &wgpu::BindGroupLayout,
+    capacity: usize,
+) -> (wgpu::Buffer, wgpu::BindGroup) {
+    let buffer = device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("render frame data"),
+        size: (INSTANCES_OFFSET + capacity * std::mem::size_of::<Instance>()) as u64,
+        usage: wgpu::BufferUsages::UNIFORM
+            | wgpu::BufferUsages::VERTEX
+            | wgpu::BufferUsages::COPY_DST,
         mapped_at_creation: false,
-    })
+    });
+    let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: Some("render uniforms"),
+        layout,
+        entries: &[wgpu::BindGroupEntry {
+            binding: 0,
+            resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                buffer: &buffer,
+                offset: 0,
+                size: wgpu::BufferSize::new(std::mem::size_of::<Uniforms>() as u64),
+            }),
+        }],
+    });
+    (buffer, bind_group)
 }
 
 /// Whether this machine could have a hardware GPU at all: Linux GPU drivers
@@ -323,12 +362,6 @@ impl Renderer {
             label: Some("render shader"),
             source: wgpu::ShaderSource::Wgsl(include_str!("shader.wgsl").into()),
         });
-        let uniform_buffer = device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("render uniforms"),
-            size: std::mem::size_of::<Uniforms>() as u64,
-            usage: wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
-            mapped_at_creation: false,
-        });
         let bind_group_layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("render uniforms"),
             entries: &[wgpu::BindGroupLayoutEntry {
@@ -340,14 +373,6 @@ impl Renderer {
                     min_binding_size: None,
                 },
                 count: None,
-            }],
-        });
-        let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("render uniforms"),
-            layout: &bind_group_layout,
-            entries: &[wgpu::BindGroupEntry {
-                binding: 0,
-                resource: uniform_buffer.as_entire_binding(),
             }],
         });
         let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
@@ -468,18 +493,23 @@ impl Renderer {
             mapped_at_creation: false,
         });
 
+        let (frame_buffer, bind_group) =
+            frame_buffer(&device, &bind_group_layout, INITIAL_INSTANCE_CAPACITY);
         Ok(Renderer {
             width,
             height,
             adapter_info,
             _instance: instance,
-            instance_buffer: instance_buffer(&device, INITIAL_INSTANCE_CAPACITY),
+            frame_buffer,
             instance_capacity: INITIAL_INSTANCE_CAPACITY,
+            frame_bytes: Vec::with_capacity(
+                INSTANCES_OFFSET + INITIAL_INSTANCE_CAPACITY * std::mem::size_of::<Instance>(),
+            ),
             device,
             queue,
             pipeline,
+            bind_group_layout,
             bind_group,
-            uniform_buffer,
             vertex_buffer,
             index_buffer,
             mesh_ranges: meshes.ranges,
@@ -489,8 +519,8 @@ impl Renderer {
             readback_buffer,
             padded_bytes_per_row,
             instance_lists: InstanceLists::default(),
-            instances: Vec::with_capacity(INITIAL_INSTANCE_CAPACITY),
             map_state: Arc::new(AtomicU8::new(MAP_PENDING)),
+            last_frame: FrameStats::default(),
         })
     }
 
@@ -508,32 +538,49 @@ impl Renderer {
         }
         let camera = scene.camera.unwrap_or_else(default_camera);
         let uniforms = self.camera_uniforms(&camera)?;
+        let view = geometry::View::new(&camera, self.width, self.height).ok_or(
+            RenderError::InvalidCamera {
+                reason: "forward is zero",
+                camera,
+            },
+        )?;
 
         self.instance_lists.clear();
         for geom in &scene.geoms {
-            self.instance_lists.push_geom(geom);
+            self.instance_lists.push_geom(geom, &view);
         }
         let mut instance_ranges: [std::ops::Range<u32>; MESH_KINDS] = Default::default();
-        self.instances.clear();
+        let instance_size = std::mem::size_of::<Instance>();
+        self.frame_bytes.clear();
+        self.frame_bytes
+            .extend_from_slice(bytemuck::bytes_of(&uniforms));
+        self.frame_bytes.resize(INSTANCES_OFFSET, 0);
         for (range, list) in instance_ranges.iter_mut().zip(&self.instance_lists.lists) {
-            let start = self.instances.len() as u32;
-            self.instances.extend_from_slice(list);
-            *range = start..self.instances.len() as u32;
+            let start = ((self.frame_bytes.len() - INSTANCES_OFFSET) / instance_size) as u32;
+            self.frame_bytes
+                .extend_from_slice(bytemuck::cast_slice(list));
+            *range = start..start + list.len() as u32;
         }
-        if self.instances.len() > self.instance_capacity {
-            self.instance_capacity = self.instances.len().next_power_of_two();
-            self.instance_buffer = instance_buffer(&self.device, self.instance_capacity);
-        }
-
-        self.queue
-            .write_buffer(&self.uniform_buffer, 0, bytemuck::bytes_of(&uniforms));
-        if !self.instances.is_empty() {
-            self.queue.write_buffer(
-                &self.instance_buffer,
-                0,
-                bytemuck::cast_slice(&self.instances),
+        let instance_count = (self.frame_bytes.len() - INSTANCES_OFFSET) / instance_size;
+        self.last_frame = FrameStats {
+            instances: instance_count as u32,
+            triangles: self
+                .mesh_ranges
+                .iter()
+                .zip(&instance_ranges)
+                .map(|(mesh, instances)| mesh.index_count / 3 * instances.len() as u32)
+                .sum(),
+        };
+        if instance_count > self.instance_capacity {
+            self.instance_capacity = instance_count.next_power_of_two();
+            (self.frame_buffer, self.bind_group) = frame_buffer(
+                &self.device,
+                &self.bind_group_layout,
+                self.instance_capacity,
             );
         }
+        self.queue
+            .write_buffer(&self.frame_buffer, 0, &self.frame_bytes);
 
         let mut encoder = self
             .device
@@ -565,11 +612,11 @@ impl Renderer {
                 occlusion_query_set: None,
                 multiview_mask: None,
             });
-            if !self.instances.is_empty() {
+            if instance_count > 0 {
                 pass.set_pipeline(&self.pipeline);
                 pass.set_bind_group(0, &self.bind_group, &[]);
                 pass.set_vertex_buffer(0, self.vertex_buffer.slice(..));
-                pass.set_vertex_buffer(1, self.instance_buffer.slice(..));
+                pass.set_vertex_buffer(1, self.frame_buffer.slice(INSTANCES_OFFSET as u64..));
                 pass.set_index_buffer(self.index_buffer.slice(..), wgpu::IndexFormat::Uint16);
                 for (mesh, instances) in
                     self.mesh_ranges.iter().zip(instance_ranges.iter().cloned())
@@ -695,6 +742,11 @@ impl Renderer {
         // Unmapped on every path, so the next frame can map it again.
         self.readback_buffer.unmap();
         copied
+    }
+
+    /// What the last [`Renderer::render`] drew.
+    pub fn last_frame_stats(&self) -> FrameStats {
+        self.last_frame
     }
 
     /// The adapter in use: name, backend, device type and driver.

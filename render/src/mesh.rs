@@ -6,12 +6,28 @@
 
 use std::f32::consts::PI;
 
-/// Longitudes of the sphere and sides of the cylinder. At 128x128 pixels a
-/// Jaco link is about a dozen pixels across, so a few more facets would not
-/// show, and every triangle costs time on a software rasteriser.
-const SEGMENTS: u16 = 12;
-/// Latitude bands of the sphere (even, so the hemisphere is half of it).
-const RINGS: u16 = 8;
+/// Tessellation of the round meshes: longitudes of the sphere and sides of
+/// the cylinder, and latitude bands of the sphere (even, so a hemisphere is
+/// half of it). Every triangle costs time on a software rasteriser, so
+/// small (far or thin) geoms use the coarse level; see
+/// [`crate::geometry::COARSE_BELOW_PIXELS`].
+#[derive(Debug, Clone, Copy)]
+struct Tessellation {
+    segments: u16,
+    rings: u16,
+}
+
+/// Edges stray at most r (1 - cos(pi / 8)) = 0.08 r from the true circle:
+/// under half a pixel for a radius under 6 pixels.
+const COARSE: Tessellation = Tessellation {
+    segments: 8,
+    rings: 6,
+};
+/// 0.02 r: under half a pixel up to a radius of 25 pixels.
+const FINE: Tessellation = Tessellation {
+    segments: 16,
+    rings: 10,
+};
 
 /// One mesh vertex: position and outward unit normal, both local.
 #[repr(C)]
@@ -26,20 +42,38 @@ pub(crate) struct Vertex {
 pub(crate) enum MeshKind {
     /// Unit sphere (radius 1).
     Sphere = 0,
+    /// [`MeshKind::Sphere`] with fewer triangles.
+    CoarseSphere = 1,
     /// The z >= 0 half of the unit sphere, open at the equator (a capsule's
     /// cap; the cylinder closes it).
-    Hemisphere = 1,
+    Hemisphere = 2,
+    /// [`MeshKind::Hemisphere`] with fewer triangles.
+    CoarseHemisphere = 3,
     /// Radius 1, z from -1 to 1, with caps.
-    Cylinder = 2,
+    Cylinder = 4,
+    /// [`MeshKind::Cylinder`] with fewer triangles.
+    CoarseCylinder = 5,
     /// The cube [-1, 1]^3.
-    Cube = 3,
+    Cube = 6,
     /// The square [-1, 1]^2 at z = 0, facing +z.
-    Quad = 4,
+    Quad = 7,
+}
+
+impl MeshKind {
+    /// The coarse version of a round mesh; other meshes are unchanged.
+    pub(crate) fn coarse(self) -> MeshKind {
+        match self {
+            MeshKind::Sphere => MeshKind::CoarseSphere,
+            MeshKind::Hemisphere => MeshKind::CoarseHemisphere,
+            MeshKind::Cylinder => MeshKind::CoarseCylinder,
+            other => other,
+        }
+    }
 }
 
 /// How many mesh kinds there are. Drawn in this order: the large, flat ones
 /// last, so the depth test spares them the pixels already covered.
-pub(crate) const MESH_KINDS: usize = 5;
+pub(crate) const MESH_KINDS: usize = 8;
 
 /// Where one mesh lies in the shared vertex and index buffers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -67,9 +101,12 @@ impl MeshSet {
                 index_count: 0,
             }; MESH_KINDS],
         };
-        set.append(MeshKind::Sphere, sphere(RINGS));
-        set.append(MeshKind::Hemisphere, sphere(RINGS / 2));
-        set.append(MeshKind::Cylinder, cylinder());
+        set.append(MeshKind::Sphere, sphere(FINE, FINE.rings));
+        set.append(MeshKind::CoarseSphere, sphere(COARSE, COARSE.rings));
+        set.append(MeshKind::Hemisphere, sphere(FINE, FINE.rings / 2));
+        set.append(MeshKind::CoarseHemisphere, sphere(COARSE, COARSE.rings / 2));
+        set.append(MeshKind::Cylinder, cylinder(FINE));
+        set.append(MeshKind::CoarseCylinder, cylinder(COARSE));
         set.append(MeshKind::Cube, cube());
         set.append(MeshKind::Quad, quad());
         set
@@ -90,16 +127,17 @@ fn vertex(position: [f32; 3], normal: [f32; 3]) -> Vertex {
     Vertex { position, normal }
 }
 
-/// The unit sphere from the +z pole down through `bands` of the `RINGS`
-/// latitude bands (`RINGS` for a whole sphere, `RINGS / 2` for the upper
-/// hemisphere).
-fn sphere(bands: u16) -> (Vec<Vertex>, Vec<u16>) {
+/// The unit sphere from the +z pole down through `bands` of the
+/// tessellation's latitude bands (all of them for a whole sphere, half for
+/// the upper hemisphere).
+fn sphere(tessellation: Tessellation, bands: u16) -> (Vec<Vertex>, Vec<u16>) {
+    let Tessellation { segments, rings } = tessellation;
     let mut vertices = Vec::new();
     let mut indices = Vec::new();
     for ring in 0..=bands {
-        let polar = PI * f32::from(ring) / f32::from(RINGS);
-        for segment in 0..=SEGMENTS {
-            let azimuth = 2.0 * PI * f32::from(segment) / f32::from(SEGMENTS);
+        let polar = PI * f32::from(ring) / f32::from(rings);
+        for segment in 0..=segments {
+            let azimuth = 2.0 * PI * f32::from(segment) / f32::from(segments);
             let p = [
                 polar.sin() * azimuth.cos(),
                 polar.sin() * azimuth.sin(),
@@ -108,9 +146,9 @@ fn sphere(bands: u16) -> (Vec<Vertex>, Vec<u16>) {
             vertices.push(vertex(p, p));
         }
     }
-    let row = SEGMENTS + 1;
+    let row = segments + 1;
     for ring in 0..bands {
-        for segment in 0..SEGMENTS {
+        for segment in 0..segments {
             let a = ring * row + segment;
             let b = a + row;
             let c = b + 1;
@@ -120,7 +158,7 @@ fn sphere(bands: u16) -> (Vec<Vertex>, Vec<u16>) {
             if ring != 0 {
                 indices.extend_from_slice(&[a, b, d]);
             }
-            if ring != RINGS - 1 {
+            if ring != rings - 1 {
                 indices.extend_from_slice(&[d, b, c]);
             }
         }
@@ -128,17 +166,18 @@ fn sphere(bands: u16) -> (Vec<Vertex>, Vec<u16>) {
     (vertices, indices)
 }
 
-fn cylinder() -> (Vec<Vertex>, Vec<u16>) {
+fn cylinder(tessellation: Tessellation) -> (Vec<Vertex>, Vec<u16>) {
+    let Tessellation { segments, .. } = tessellation;
     let mut vertices = Vec::new();
     let mut indices = Vec::new();
-    let angle = |segment: u16| 2.0 * PI * f32::from(segment) / f32::from(SEGMENTS);
+    let angle = |segment: u16| 2.0 * PI * f32::from(segment) / f32::from(segments);
     // Side: pairs (bottom, top) per segment boundary.
-    for segment in 0..=SEGMENTS {
+    for segment in 0..=segments {
         let (s, c) = angle(segment).sin_cos();
         vertices.push(vertex([c, s, -1.0], [c, s, 0.0]));
         vertices.push(vertex([c, s, 1.0], [c, s, 0.0]));
     }
-    for segment in 0..SEGMENTS {
+    for segment in 0..segments {
         let bottom = 2 * segment;
         let top = bottom + 1;
         let next_bottom = bottom + 2;
@@ -149,13 +188,13 @@ fn cylinder() -> (Vec<Vertex>, Vec<u16>) {
     for (z, normal) in [(1.0f32, [0.0, 0.0, 1.0]), (-1.0, [0.0, 0.0, -1.0])] {
         let centre = vertices.len() as u16;
         vertices.push(vertex([0.0, 0.0, z], normal));
-        for segment in 0..SEGMENTS {
+        for segment in 0..segments {
             let (s, c) = angle(segment).sin_cos();
             vertices.push(vertex([c, s, z], normal));
         }
-        for segment in 0..SEGMENTS {
+        for segment in 0..segments {
             let here = centre + 1 + segment;
-            let next = centre + 1 + (segment + 1) % SEGMENTS;
+            let next = centre + 1 + (segment + 1) % segments;
             if z > 0.0 {
                 indices.extend_from_slice(&[centre, here, next]);
             } else {
