@@ -91,7 +91,7 @@ def mlp(inp, hidden, out, tanh):
 
 def frames_to_tensor(frames):
     # [B, S, S, 3] uint8 -> [B, 3, S, S] float in [0, 1]
-    return frames.permute(0, 3, 1, 2).float().mul_(1.0 / 255.0)
+    return frames.permute(0, 3, 1, 2).contiguous().float().mul_(1.0 / 255.0)
 
 
 def project(probs, returns, discounts, z, v_min, v_max):
