@@ -318,7 +318,12 @@ async fn select_adapter() -> Result<(wgpu::Instance, wgpu::Adapter), RenderError
             return Ok((instance, adapter));
         }
     }
-    Err(no_adapter(tried, "no adapter enumerated".into()))
+    Err(no_adapter(
+        tried,
+        "none enumerated; without a GPU this needs Mesa's llvmpipe (Debian libegl-mesa0, \
+         libgl1-mesa-dri) or lavapipe (mesa-vulkan-drivers)"
+            .into(),
+    ))
 }
 
 impl Renderer {
