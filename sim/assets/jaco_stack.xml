@@ -61,8 +61,8 @@
     <geom name="table_apron" type="box" pos="0.35 0 -0.03" size="0.65 0.6 0.03"
           rgba="0.5 0.44 0.37 1"/>
 
-    <camera name="agent" pos="1.05 0.55 0.65" fovy="45"
-            xyaxes="-0.6345 0.7729 0 -0.4032 -0.3310 0.8532"/>
+    <camera name="agent" pos="1.25 0.62 0.85" fovy="45"
+            xyaxes="-0.5589 0.8293 0 -0.4192 -0.2825 0.8628"/>
     <camera name="side" pos="0.45 -0.9 0.55" fovy="45"
             xyaxes="0.9994 0.0333 0 -0.0149 0.4468 0.8945"/>
 

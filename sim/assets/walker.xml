@@ -26,7 +26,7 @@
     <geom name="stripe_4" type="box" pos="-2 0 0.001" size="0.25 2 0.001" contype="0" rgba="0.25 0.3 0.35 1"/>
     <body name="torso" pos="0 0 1.3">
       <light name="light" pos="0 0 2" mode="trackcom"/>
-      <camera name="side" pos="0 -2.8 0" quat="0.7071 0.7071 0 0" mode="trackcom" fovy="45"/>
+      <camera name="side" pos="0 -2.6 0.1" xyaxes="1 0 0 0 0.21 0.98" mode="trackcom" fovy="45"/>
       <joint name="rootz" axis="0 0 1" type="slide" limited="false" armature="0" damping="0"/>
       <joint name="rootx" axis="1 0 0" type="slide" limited="false" armature="0" damping="0"/>
       <joint name="rooty" axis="0 1 0" type="hinge" limited="false" armature="0" damping="0"/>

@@ -116,9 +116,15 @@ impl SceneBuilder {
                 ffi::mjtGeom__mjGEOM_BOX => render::Shape::Box,
                 _ => continue,
             };
+            // mjvGeom stores capsules and cylinders as (r, r, half length);
+            // render::Shape wants (r, half length) (size[2] repeats it).
+            let size = match shape {
+                render::Shape::Capsule | render::Shape::Cylinder => [g.size[0], g.size[2], g.size[2]],
+                _ => g.size,
+            };
             self.out.geoms.push(render::Geom {
                 shape,
-                size: g.size,
+                size,
                 pos: g.pos,
                 mat: g.mat,
                 rgba: g.rgba,
