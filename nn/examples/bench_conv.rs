@@ -3,6 +3,9 @@
 //! forward+backward, per thread count. Prints one JSON line per figure.
 //!
 //! `target/release/examples/bench_conv [batch] [image] [repeats]`
+//!
+//! One-thread figures are this thread's CPU time (robust on a shared
+//! machine); two-thread figures are wall time.
 
 use nn::*;
 use rand::SeedableRng;
@@ -55,13 +58,29 @@ fn encoder(
     Sequential::new(layers)
 }
 
+/// CPU time of the calling thread in ns (from /proc; the scheduler's own
+/// accounting, so other processes on the machine do not inflate it).
+fn thread_cpu_ns() -> u64 {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()
+        .and_then(|s| s.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0)
+}
+
+/// Mean milliseconds per call: CPU time of this thread with one thread
+/// (robust to a loaded machine), wall time otherwise.
 fn time_ms(repeats: usize, mut f: impl FnMut()) -> f64 {
     f();
-    let start = Instant::now();
+    let single = threads() == 1;
+    let (start, cpu) = (Instant::now(), thread_cpu_ns());
     for _ in 0..repeats {
         f();
     }
-    start.elapsed().as_secs_f64() * 1e3 / repeats as f64
+    if single {
+        (thread_cpu_ns() - cpu) as f64 / 1e6 / repeats as f64
+    } else {
+        start.elapsed().as_secs_f64() * 1e3 / repeats as f64
+    }
 }
 
 fn main() {
@@ -125,6 +144,28 @@ fn main() {
                     "{{\"what\":\"{name} {what}\",\"threads\":{threads},\"forward_ms\":{f:.2},\"forward_backward_ms\":{fb:.2}}}"
                 );
             }
+        }
+        if threads == 1 {
+            // The three products of a 16->16 stride-1 conv at 32x32, per sample chunk, x batch.
+            let (o, k, cols) = (16usize, 144usize, 1024usize);
+            let w = vec![0.5f32; o * k];
+            let c = vec![0.25f32; k * cols];
+            let gmat = vec![0.1f32; o * cols];
+            let mut out = vec![0.0f32; o * cols];
+            let mut dw = vec![0.0f32; o * k];
+            let mut dcols = vec![0.0f32; k * cols];
+            let fwd = time_ms(repeats, || {
+                (0..batch).for_each(|_| gemm(&mut out, o, cols, k, &w, false, &c, false, false))
+            });
+            let dwt = time_ms(repeats, || {
+                (0..batch).for_each(|_| gemm(&mut dw, o, k, cols, &gmat, false, &c, true, true))
+            });
+            let dct = time_ms(repeats, || {
+                (0..batch).for_each(|_| gemm(&mut dcols, k, cols, o, &w, true, &gmat, false, false))
+            });
+            println!(
+                "{{\"what\":\"conv 16->16 s1 32x32 products x{batch}\",\"forward_ms\":{fwd:.2},\"weight_grad_ms\":{dwt:.2},\"col_grad_ms\":{dct:.2}}}"
+            );
         }
         // Single layers at their sizes in this encoder.
         let mut side = image;

@@ -38,11 +38,14 @@ def encoder(channels, convs_per_block, image, features):
 
 
 def time_ms(f):
+    """Mean ms per call: thread CPU time with one thread (robust to a loaded
+    machine, like examples/bench_conv.rs), wall time otherwise."""
     f()
-    start = time.perf_counter()
+    clock = time.thread_time if torch.get_num_threads() == 1 else time.perf_counter
+    start = clock()
     for _ in range(repeats):
         f()
-    return (time.perf_counter() - start) * 1e3 / repeats
+    return (clock() - start) * 1e3 / repeats
 
 
 x = torch.rand(batch, 3, image, image) * 2 - 1

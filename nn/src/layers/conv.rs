@@ -301,7 +301,7 @@ impl Module for Conv2d {
                             false,
                         );
                         col2im(
-                            &s.grad_cols,
+                            &mut s.grad_cols,
                             &g,
                             m,
                             &mut dx[done * g.c * g.in_plane()..][..m * g.c * g.in_plane()],
@@ -363,101 +363,191 @@ fn source_index(o: usize, kx: usize, stride: usize, w: usize) -> Option<usize> {
 /// Writes the im2col matrix `[C*9, m*Ho*Wo]` of samples `first..first+m`,
 /// row `(c*3 + ky)*3 + kx`.
 fn im2col(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [f32]) {
-    let p = g.pixels();
-    let width = m * p;
-    for ci in 0..g.c {
-        for ky in 0..3 {
-            for kx in 0..3 {
-                let row = &mut cols[((ci * 3 + ky) * 3 + kx) * width..][..width];
-                for si in 0..m {
-                    let plane = &input[((first + si) * g.c + ci) * g.in_plane()..][..g.in_plane()];
-                    let dst = &mut row[si * p..(si + 1) * p];
-                    for oy in 0..g.ho {
-                        let drow = &mut dst[oy * g.wo..(oy + 1) * g.wo];
-                        let Some(iy) = source_index(oy, ky, g.stride, g.h) else {
-                            drow.fill(0.0);
-                            continue;
-                        };
-                        let srow = &plane[iy * g.w..(iy + 1) * g.w];
+    crate::kernels::dispatch(move || {
+        let p = g.pixels();
+        let width = m * p;
+        for ci in 0..g.c {
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    let row = &mut cols[((ci * 3 + ky) * 3 + kx) * width..][..width];
+                    for si in 0..m {
+                        let plane =
+                            &input[((first + si) * g.c + ci) * g.in_plane()..][..g.in_plane()];
+                        let dst = &mut row[si * p..(si + 1) * p];
                         if g.stride == 1 {
-                            shifted_copy(drow, srow, kx);
-                        } else {
-                            for (ox, d) in drow.iter_mut().enumerate() {
-                                *d = match source_index(ox, kx, g.stride, g.w) {
-                                    Some(ix) => srow[ix],
-                                    None => 0.0,
-                                };
+                            shifted_plane_copy(dst, plane, g.w, ky, kx);
+                            continue;
+                        }
+                        for oy in 0..g.ho {
+                            let drow = &mut dst[oy * g.wo..(oy + 1) * g.wo];
+                            match source_index(oy, ky, g.stride, g.h) {
+                                Some(iy) => strided_copy(
+                                    drow,
+                                    &plane[iy * g.w..(iy + 1) * g.w],
+                                    kx,
+                                    g.stride,
+                                ),
+                                None => drow.fill(0.0),
                             }
                         }
                     }
                 }
             }
         }
-    }
+    });
 }
 
-/// Stride 1: `dst[x] = src[x + kx - 1]`, zero outside.
-#[inline]
-fn shifted_copy(dst: &mut [f32], src: &[f32], kx: usize) {
-    let w = dst.len();
+/// Stride 1, a whole plane of width `w`: `dst[y, x] = src[y + ky - 1, x + kx - 1]`,
+/// zero outside. The valid rows are one flat shifted copy; the elements
+/// that wrapped around a row edge are then zeroed.
+#[inline(always)]
+fn shifted_plane_copy(dst: &mut [f32], src: &[f32], w: usize, ky: usize, kx: usize) {
+    let h = dst.len() / w;
+    let (y0, y1) = valid_rows(h, ky);
+    dst[..y0 * w].fill(0.0);
+    dst[y1 * w..].fill(0.0);
+    if y0 >= y1 {
+        return;
+    }
+    let (a, b) = (y0 * w, y1 * w);
+    // Source of dst[j] is src[j + (ky - 1) * w + kx - 1].
+    let base = (a + ky * w) - w;
     match kx {
+        1 => copy(&mut dst[a..b], &src[base..base + (b - a)]),
         0 => {
-            dst[0] = 0.0;
-            dst[1..].copy_from_slice(&src[..w - 1]);
+            copy(&mut dst[a + 1..b], &src[base..base + (b - a) - 1]);
+            for y in y0..y1 {
+                dst[y * w] = 0.0;
+            }
         }
-        1 => dst.copy_from_slice(src),
         _ => {
-            dst[..w - 1].copy_from_slice(&src[1..]);
-            dst[w - 1] = 0.0;
+            copy(&mut dst[a..b - 1], &src[base + 1..base + (b - a)]);
+            for y in y0..y1 {
+                dst[y * w + w - 1] = 0.0;
+            }
         }
     }
 }
 
-/// Stride 1: `dst[x + kx - 1] += src[x]` inside the row.
-#[inline]
-fn shifted_add(dst: &mut [f32], src: &[f32], kx: usize) {
-    let w = dst.len();
-    let (d, s) = match kx {
-        0 => (&mut dst[..w - 1], &src[1..]),
-        1 => (&mut dst[..], src),
-        _ => (&mut dst[1..], &src[..w - 1]),
+/// Output rows `y0..y1` of a stride-1 plane of `h` rows whose input row
+/// `y + ky - 1` exists.
+#[inline(always)]
+fn valid_rows(h: usize, ky: usize) -> (usize, usize) {
+    (
+        usize::from(ky == 0),
+        if ky == 2 { h.saturating_sub(1) } else { h },
+    )
+}
+
+/// An inlined element copy (short rows make a `memcpy` call cost more than the copy).
+#[inline(always)]
+fn copy(dst: &mut [f32], src: &[f32]) {
+    for (d, &s) in dst.iter_mut().zip(src) {
+        *d = s;
+    }
+}
+
+/// Stride 1, the adjoint of [`shifted_plane_copy`]: adds `src[y, x]` into
+/// `dst[y + ky - 1, x + kx - 1]` where that exists. Zeroes the padding
+/// entries of `src` (scratch) so one flat add serves the whole plane.
+#[inline(always)]
+fn shifted_plane_add(dst: &mut [f32], src: &mut [f32], w: usize, ky: usize, kx: usize) {
+    let h = src.len() / w;
+    let (y0, y1) = valid_rows(h, ky);
+    if y0 >= y1 {
+        return;
+    }
+    let (a, b) = (y0 * w, y1 * w);
+    let base = (a + ky * w) - w;
+    let add = |d: &mut [f32], s: &[f32]| {
+        for (d, &s) in d.iter_mut().zip(s) {
+            *d += s;
+        }
     };
-    for (d, &s) in d.iter_mut().zip(s) {
-        *d += s;
+    match kx {
+        1 => add(&mut dst[base..base + (b - a)], &src[a..b]),
+        0 => {
+            for y in y0..y1 {
+                src[y * w] = 0.0;
+            }
+            add(&mut dst[base..base + (b - a) - 1], &src[a + 1..b]);
+        }
+        _ => {
+            for y in y0..y1 {
+                src[y * w + w - 1] = 0.0;
+            }
+            add(&mut dst[base + 1..base + (b - a)], &src[a..b - 1]);
+        }
+    }
+}
+
+/// The output columns `ox` whose input column `ox * stride + kx - 1` lies
+/// inside a row of `w`.
+#[inline]
+fn valid_columns(wo: usize, w: usize, kx: usize, stride: usize) -> std::ops::Range<usize> {
+    let start = usize::from(kx == 0);
+    // ox * stride + kx - 1 <= w - 1  <=>  ox <= (w - kx) / stride (for kx <= w).
+    let end = if kx > w {
+        0
+    } else {
+        ((w - kx) / stride + 1).min(wo)
+    };
+    start..end.max(start)
+}
+
+/// Any stride: `dst[ox] = src[ox * stride + kx - 1]`, zero outside.
+#[inline]
+fn strided_copy(dst: &mut [f32], src: &[f32], kx: usize, stride: usize) {
+    let valid = valid_columns(dst.len(), src.len(), kx, stride);
+    dst[..valid.start].fill(0.0);
+    let end = valid.end;
+    for (ox, d) in dst[valid.clone()].iter_mut().enumerate() {
+        *d = src[(ox + valid.start) * stride + kx - 1];
+    }
+    dst[end..].fill(0.0);
+}
+
+/// Any stride: `dst[ox * stride + kx - 1] += src[ox]` inside the row.
+#[inline]
+fn strided_add(dst: &mut [f32], src: &[f32], kx: usize, stride: usize) {
+    let valid = valid_columns(src.len(), dst.len(), kx, stride);
+    for ox in valid {
+        dst[ox * stride + kx - 1] += src[ox];
     }
 }
 
 /// Scatter-adds the column gradient of `m` samples into their NCHW gradient
-/// (overwrites `grad_in`, which holds exactly those samples).
-fn col2im(cols: &[f32], g: &Geometry, m: usize, grad_in: &mut [f32]) {
-    grad_in.fill(0.0);
-    let p = g.pixels();
-    let width = m * p;
-    for ci in 0..g.c {
-        for ky in 0..3 {
-            for kx in 0..3 {
-                let row = &cols[((ci * 3 + ky) * 3 + kx) * width..][..width];
-                for si in 0..m {
-                    let plane = &mut grad_in[(si * g.c + ci) * g.in_plane()..][..g.in_plane()];
-                    let src = &row[si * p..(si + 1) * p];
-                    for oy in 0..g.ho {
-                        let Some(iy) = source_index(oy, ky, g.stride, g.h) else {
-                            continue;
-                        };
-                        let srow = &src[oy * g.wo..(oy + 1) * g.wo];
-                        let drow = &mut plane[iy * g.w..(iy + 1) * g.w];
+/// (overwrites `grad_in`, which holds exactly those samples). Clobbers the
+/// padding entries of `cols`.
+fn col2im(cols: &mut [f32], g: &Geometry, m: usize, grad_in: &mut [f32]) {
+    crate::kernels::dispatch(move || {
+        grad_in.fill(0.0);
+        let p = g.pixels();
+        let width = m * p;
+        for ci in 0..g.c {
+            for ky in 0..3 {
+                for kx in 0..3 {
+                    let row = &mut cols[((ci * 3 + ky) * 3 + kx) * width..][..width];
+                    for si in 0..m {
+                        let plane = &mut grad_in[(si * g.c + ci) * g.in_plane()..][..g.in_plane()];
+                        let src = &mut row[si * p..(si + 1) * p];
                         if g.stride == 1 {
-                            shifted_add(drow, srow, kx);
-                        } else {
-                            for (ox, &s) in srow.iter().enumerate() {
-                                if let Some(ix) = source_index(ox, kx, g.stride, g.w) {
-                                    drow[ix] += s;
-                                }
+                            shifted_plane_add(plane, src, g.w, ky, kx);
+                            continue;
+                        }
+                        for oy in 0..g.ho {
+                            if let Some(iy) = source_index(oy, ky, g.stride, g.h) {
+                                strided_add(
+                                    &mut plane[iy * g.w..(iy + 1) * g.w],
+                                    &src[oy * g.wo..(oy + 1) * g.wo],
+                                    kx,
+                                    g.stride,
+                                );
                             }
                         }
                     }
                 }
             }
         }
-    }
+    });
 }

@@ -80,8 +80,14 @@ fn conv_without_input_grad_keeps_weight_grads() {
     let dx = b.backward(&g);
     assert!(dx.data.iter().all(|&v| v == 0.0));
     assert_eq!(dx.shape, x.shape);
-    assert_eq!(a.weight.grad, b.weight.grad);
-    assert_eq!(a.bias.grad, b.bias.grad);
+    // Equal up to summation order (another test may switch threads meanwhile).
+    let close = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .all(|(x, y)| (x - y).abs() <= 1e-5 * (1.0 + x.abs()))
+    };
+    assert!(close(&a.weight.grad, &b.weight.grad));
+    assert!(close(&a.bias.grad, &b.bias.grad));
 }
 
 #[test]
@@ -364,5 +370,24 @@ fn conv_matches_direct_convolution_over_many_chunks() {
         }
         let got = y.data[((n * 2 + o) * 64 + oy) * 64 + ox];
         assert!((got - s).abs() < 1e-5, "({n},{o},{oy},{ox}): {got} vs {s}");
+    }
+}
+
+#[test]
+fn conv_gradients_on_tiny_planes() {
+    for (stride, h, w) in [
+        (1, 1, 1),
+        (1, 2, 1),
+        (1, 1, 3),
+        (2, 1, 1),
+        (2, 3, 2),
+        (1, 3, 2),
+    ] {
+        let mut m = Conv2d::new("c", 2, 2, stride, &mut rng(40));
+        let err = grad_check(&mut m, &random(&[2, 2, h, w], 41), 1e-2);
+        assert!(
+            err < TOL,
+            "stride {stride}, {h}x{w}: max relative gradient error {err}"
+        );
     }
 }
