@@ -36,5 +36,8 @@ fn main() {
     let mut enc = png::Encoder::new(BufWriter::new(file), size, size);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
-    enc.write_header().expect("png header").write_image_data(&frame).expect("png data");
+    enc.write_header()
+        .expect("png header")
+        .write_image_data(&frame)
+        .expect("png data");
 }

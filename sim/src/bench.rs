@@ -74,7 +74,7 @@ pub fn physics_steps_per_s(task: Task, seconds: f64) -> Result<f64, SimError> {
     Ok(rate(seconds, || {
         data.step();
         k += 1;
-        if k % 20_000 == 0 {
+        if k.is_multiple_of(20_000) {
             data.reset();
         }
     }))
@@ -164,7 +164,7 @@ pub fn run(task: Task, image_size: u32, seconds_per_figure: f64) -> Result<Bench
             step_result = Err(e);
         }
         k += 1;
-        if k % 200 == 0 {
+        if k.is_multiple_of(200) {
             env.reset(k);
         }
     });

@@ -180,6 +180,8 @@ fn clamp_norm(v: [f64; 3], max: f64) -> [f64; 3] {
 }
 
 /// Solves `(A) x = b` for a 6x6 symmetric positive definite `A` (Cholesky).
+// Index loops read like the textbook algorithm.
+#[allow(clippy::needless_range_loop)]
 fn solve_spd6(a: &mut [[f64; 6]; 6], b: &mut [f64; 6]) {
     for j in 0..6 {
         let mut d = a[j][j];

@@ -119,7 +119,9 @@ impl SceneBuilder {
             // mjvGeom stores capsules and cylinders as (r, r, half length);
             // render::Shape wants (r, half length) (size[2] repeats it).
             let size = match shape {
-                render::Shape::Capsule | render::Shape::Cylinder => [g.size[0], g.size[2], g.size[2]],
+                render::Shape::Capsule | render::Shape::Cylinder => {
+                    [g.size[0], g.size[2], g.size[2]]
+                }
                 _ => g.size,
             };
             self.out.geoms.push(render::Geom {

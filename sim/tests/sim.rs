@@ -47,7 +47,10 @@ fn invalid_xml_reports_mujoco_message() {
     let err = Model::from_xml_str("broken.xml", "<mujoco><worldbody><body></mujoco>").unwrap_err();
     let text = err.to_string();
     assert!(text.contains("broken.xml"), "{text}");
-    assert!(text.to_lowercase().contains("xml"), "MuJoCo's XML parser message: {text}");
+    assert!(
+        text.to_lowercase().contains("xml"),
+        "MuJoCo's XML parser message: {text}"
+    );
 
     let err = Model::from_xml_str(
         "bad_attr.xml",
@@ -82,7 +85,10 @@ fn model_loads_from_a_user_path_and_names_resolve() {
     assert!(model.id(ObjKind::Camera, "agent").is_ok());
     assert!(model.id(ObjKind::Actuator, "act_finger_3").is_ok());
     let err = model.id(ObjKind::Body, "no_such_body").unwrap_err();
-    assert!(matches!(err, SimError::NameNotFound { kind: "body", .. }), "{err:?}");
+    assert!(
+        matches!(err, SimError::NameNotFound { kind: "body", .. }),
+        "{err:?}"
+    );
     assert_eq!(sim::mujoco::version(), sim::mujoco::EXPECTED_VERSION);
 }
 
@@ -94,21 +100,33 @@ fn rewards_on_hand_placed_states() {
     // Initial state: nothing achieved.
     env.reset(5);
     let r = env.evaluate();
-    assert_eq!((r.sparse_reward, r.dense_reward, r.success), (0.0, 0.0, false));
+    assert_eq!(
+        (r.sparse_reward, r.dense_reward, r.success),
+        (0.0, 0.0, false)
+    );
 
     // Reaching: grip at the orange block, fingers open.
     let orange = [0.42, 0.12, BLOCK_HALF];
     place(&mut env, orange, pink, orange, -0.4);
     let r = env.evaluate();
     assert!(!env.hand_touches(Block::Orange));
-    assert_eq!((r.sparse_reward, r.dense_reward, r.success), (0.0, 0.125, false));
+    assert_eq!(
+        (r.sparse_reward, r.dense_reward, r.success),
+        (0.0, 0.125, false)
+    );
 
     // Lifting: the orange block held 8 cm above the table.
     let lifted = [0.42, 0.12, 0.11];
     place(&mut env, lifted, pink, lifted, 0.2);
-    assert!(env.hand_touches(Block::Orange), "closed fingers touch the block");
+    assert!(
+        env.hand_touches(Block::Orange),
+        "closed fingers touch the block"
+    );
     let r = env.evaluate();
-    assert_eq!((r.sparse_reward, r.dense_reward, r.success), (0.0, 0.25, false));
+    assert_eq!(
+        (r.sparse_reward, r.dense_reward, r.success),
+        (0.0, 0.25, false)
+    );
 
     // The same block in the air without the hand is not "lifting".
     place(&mut env, lifted, pink, [0.3, 0.0, 0.35], -0.4);
@@ -119,20 +137,47 @@ fn rewards_on_hand_placed_states() {
     place(&mut env, on_pink, pink, on_pink, 0.2);
     assert!(env.hand_touches(Block::Orange));
     let r = env.evaluate();
-    assert_eq!((r.sparse_reward, r.dense_reward, r.success), (1.0, 1.0, false));
+    assert_eq!(
+        (r.sparse_reward, r.dense_reward, r.success),
+        (1.0, 1.0, false)
+    );
 
     // Stacked, released, hand just above: success, but not lifted away.
-    place(&mut env, on_pink, pink, [on_pink[0], on_pink[1], on_pink[2] + 0.06], -0.4);
+    place(
+        &mut env,
+        on_pink,
+        pink,
+        [on_pink[0], on_pink[1], on_pink[2] + 0.06],
+        -0.4,
+    );
     let r = env.evaluate();
-    assert_eq!((r.sparse_reward, r.dense_reward, r.success), (1.0, 1.0, true));
+    assert_eq!(
+        (r.sparse_reward, r.dense_reward, r.success),
+        (1.0, 1.0, true)
+    );
 
     // Stacked, released, arm lifted away: the top stage.
-    place(&mut env, on_pink, pink, [on_pink[0], on_pink[1], on_pink[2] + 0.2], -0.4);
+    place(
+        &mut env,
+        on_pink,
+        pink,
+        [on_pink[0], on_pink[1], on_pink[2] + 0.2],
+        -0.4,
+    );
     let r = env.evaluate();
-    assert_eq!((r.sparse_reward, r.dense_reward, r.success), (1.0, 1.25, true));
+    assert_eq!(
+        (r.sparse_reward, r.dense_reward, r.success),
+        (1.0, 1.25, true)
+    );
 
     // Beside the pink block, and on it but off-centre: not stacked.
-    place(&mut env, [0.45, -0.05, BLOCK_HALF], pink, [0.3, 0.0, 0.35], -0.4);
+    place(
+        &mut env,
+        [0.45, -0.05, BLOCK_HALF],
+        pink,
+        [0.3, 0.0, 0.35],
+        -0.4,
+    );
     assert_eq!(env.evaluate().sparse_reward, 0.0);
     let off = [pink[0] + 0.035, pink[1], pink[2] + 2.0 * BLOCK_HALF];
     place(&mut env, off, pink, [0.3, 0.0, 0.35], -0.4);
@@ -147,7 +192,10 @@ fn stacked_predicate_tolerances() {
     assert!(stacked([0.515, 0.01, 0.078], pink));
     assert!(!stacked([0.53, 0.0, 0.075], pink));
     assert!(!stacked([0.5, 0.0, 0.09], pink));
-    assert!(!stacked(pink, [0.5, 0.0, 0.075]), "pink on orange is not orange on pink");
+    assert!(
+        !stacked(pink, [0.5, 0.0, 0.075]),
+        "pink on orange is not orange on pink"
+    );
 }
 
 #[test]
@@ -306,16 +354,24 @@ fn frames_change_when_a_block_moves_and_repeat_for_a_seed() {
 
     // Move the orange block across the table: pixels change.
     let mut pose = env.block_pose(Block::Orange);
-    pose.pos[1] = if pose.pos[1] > 0.0 { pose.pos[1] - 0.15 } else { pose.pos[1] + 0.15 };
+    pose.pos[1] = if pose.pos[1] > 0.0 {
+        pose.pos[1] - 0.15
+    } else {
+        pose.pos[1] + 0.15
+    };
     env.set_block_pose(Block::Orange, pose);
     env.forward();
     let mut c = vec![0u8; n];
     env.render(&mut c).unwrap();
-    let changed = a.chunks_exact(3).zip(c.chunks_exact(3)).filter(|(x, y)| x != y).count();
+    let changed = a
+        .chunks_exact(3)
+        .zip(c.chunks_exact(3))
+        .filter(|(x, y)| x != y)
+        .count();
     assert!(changed > 5, "{changed} pixels changed");
 
     // Wrong buffer size is an error, not a panic.
-    let err = env.render(&mut vec![0u8; 10]).unwrap_err();
+    let err = env.render(&mut [0u8; 10]).unwrap_err();
     assert!(matches!(err, SimError::BufferSize { expected, got: 10, .. } if expected == n));
 }
 
@@ -334,7 +390,11 @@ fn walker_steps_rewards_and_renders() {
         total += r.dense_reward;
     }
     // Limp, it collapses: the torso drops and the reward is below standing.
-    assert!(env.torso_pos()[2] < start[2] - 0.2, "torso at {:?}", env.torso_pos());
+    assert!(
+        env.torso_pos()[2] < start[2] - 0.2,
+        "torso at {:?}",
+        env.torso_pos()
+    );
     assert!(total < 100.0 * (1.0 / 6.0) + 1e-3);
     let mut frame = vec![0u8; 64 * 64 * 3];
     env.render(&mut frame).unwrap();
@@ -360,4 +420,12 @@ fn make_env_builds_both_tasks() {
         make_env(Task::Stack, 0),
         Err(SimError::ImageSize { size: 0 })
     ));
+}
+
+#[test]
+fn environments_can_move_between_threads() {
+    fn assert_send<T: Send>() {}
+    assert_send::<StackEnv>();
+    assert_send::<WalkerEnv>();
+    assert_send::<sim::Data>();
 }
