@@ -19,8 +19,8 @@ pub const BENCH_EPISODE: u32 = 100;
 /// A frame that looks like a rendered Jaco scene: flat-shaded background,
 /// table and block faces (constant colours, as Lambert shading of flat
 /// faces gives), a cylinder-shaded arm (a gradient across its width), all
-/// moving with `t`. Not real MuJoCo pixels; see the README for the figure on
-/// rendered frames.
+/// moving with `t`. Not real MuJoCo pixels: pass demonstration files
+/// (`--frames-mcap`) for figures on rendered frames.
 pub fn synthetic_frame(size: u32, t: u32, out: &mut [u8]) {
     let s = size as f32;
     let phase = t as f32 * 0.05;
@@ -68,6 +68,52 @@ pub fn synthetic_frame(size: u32, t: u32, out: &mut [u8]) {
     }
 }
 
+/// Frames to feed the bench with: rendered ones from demonstration MCAP
+/// files when given (one per frame size), else [`synthetic_frame`]s.
+#[derive(Debug, Clone)]
+pub struct FrameSet {
+    pub frames: Vec<Vec<u8>>,
+    pub source: String,
+}
+
+impl FrameSet {
+    /// Frames of side `size`: from the first file in `mcaps` with that frame
+    /// size, else 64 synthetic ones.
+    pub fn load(size: u32, mcaps: &[std::path::PathBuf]) -> anyhow::Result<Self> {
+        for path in mcaps {
+            let reader = demos::DemoReader::open(path)?;
+            if reader.info().width != size || reader.info().height != size {
+                continue;
+            }
+            let mut frames = Vec::new();
+            for episode in reader.load_all_frames()? {
+                frames.extend((0..episode.count).map(|i| episode.frame(i).to_vec()));
+            }
+            anyhow::ensure!(!frames.is_empty(), "{} holds no frames", path.display());
+            return Ok(Self {
+                source: format!("rendered ({}, {} frames)", path.display(), frames.len()),
+                frames,
+            });
+        }
+        let fb = (size * size * 3) as usize;
+        let frames = (0..64)
+            .map(|t| {
+                let mut f = vec![0; fb];
+                synthetic_frame(size, t * 3, &mut f);
+                f
+            })
+            .collect();
+        Ok(Self {
+            frames,
+            source: "synthetic (flat-shaded scene stand-in)".into(),
+        })
+    }
+
+    pub fn get(&self, i: u64) -> &[u8] {
+        &self.frames[(i % self.frames.len() as u64) as usize]
+    }
+}
+
 /// The figures of one bench run.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchFigures {
@@ -79,6 +125,9 @@ pub struct BenchFigures {
     pub n_step: usize,
     pub batch_ms_64: f64,
     pub batch_ms_128: f64,
+    /// The same with the frames decoded by 2 threads.
+    pub batch_ms_64_2_threads: f64,
+    pub batch_ms_128_2_threads: f64,
     pub param_blob_mb: f64,
     pub param_subscribers: usize,
     pub param_broadcast_ms: f64,
@@ -88,7 +137,8 @@ pub struct BenchFigures {
     pub bytes_per_stored_transition_128: f64,
     pub compression_ratio_128: f64,
     pub projected_gib_for_1e6_128: f64,
-    pub frames: &'static str,
+    pub frames_128: String,
+    pub frames_64: String,
 }
 
 /// Bench sizes.
@@ -101,6 +151,8 @@ pub struct BenchOptions {
     pub blob_bytes: usize,
     pub subscribers: usize,
     pub repetitions: usize,
+    /// Demonstration files whose rendered frames replace the synthetic ones.
+    pub frames_mcap: Vec<std::path::PathBuf>,
 }
 
 impl Default for BenchOptions {
@@ -113,6 +165,7 @@ impl Default for BenchOptions {
             blob_bytes: 50 * 1024 * 1024,
             subscribers: 4,
             repetitions: 20,
+            frames_mcap: Vec::new(),
         }
     }
 }
@@ -158,21 +211,21 @@ fn header_for(step: u64, episode_steps: u32) -> TransitionHeader {
 
 /// Hidden subcommand: publishes `count` synthetic transitions as actor
 /// `actor_id`, then prints its link counters as JSON.
-pub fn bench_publisher(run_id: &str, actor_id: u32, count: u64, size: u32) -> anyhow::Result<()> {
+pub fn bench_publisher(
+    run_id: &str,
+    actor_id: u32,
+    count: u64,
+    size: u32,
+    frames_mcap: &[std::path::PathBuf],
+) -> anyhow::Result<()> {
     let run_id = RunId::new(run_id)?;
     let mut link =
         ActorLink::<ipc::Service>::open(&run_id, actor_id, size, size, Duration::from_secs(60))?;
-    let fb = (size * size * 3) as usize;
-    let frames: Vec<Vec<u8>> = (0..32)
-        .map(|t| {
-            let mut f = vec![0; fb];
-            synthetic_frame(size, t * 3 + actor_id * 7, &mut f);
-            f
-        })
-        .collect();
+    let frames = FrameSet::load(size, frames_mcap)?;
     for i in 0..count {
         let mut loan = link.loan()?;
-        loan.frame_mut().copy_from_slice(&frames[(i % 32) as usize]);
+        loan.frame_mut()
+            .copy_from_slice(frames.get(i + u64::from(actor_id) * 7));
         let h = header_for(i, BENCH_EPISODE);
         let lh = loan.header_mut();
         *lh = TransitionHeader {
@@ -250,6 +303,11 @@ fn ingest(exe: &Path, o: &BenchOptions, size: u32) -> anyhow::Result<(u64, f64)>
                     "--size",
                     &size.to_string(),
                 ])
+                .args(
+                    o.frames_mcap
+                        .iter()
+                        .flat_map(|p| [std::ffi::OsStr::new("--frames-mcap"), p.as_os_str()]),
+                )
                 .stdout(Stdio::null())
                 .spawn()?,
         );
@@ -277,29 +335,32 @@ fn ingest(exe: &Path, o: &BenchOptions, size: u32) -> anyhow::Result<(u64, f64)>
     Ok((received, received as f64 / elapsed))
 }
 
-fn filled_table(size: u32, frames: usize, n_step: usize) -> ReplayTable {
-    let mut t = table(size, frames, n_step);
-    let fb = (size * size * 3) as usize;
-    let mut frame = vec![0; fb];
+fn filled_table(frames: &FrameSet, size: u32, count: usize, n_step: usize) -> ReplayTable {
+    let mut t = table(size, count, n_step);
     let mut seq = Sequencer::new(0, 1);
-    for i in 0..frames as u64 {
-        synthetic_frame(size, i as u32, &mut frame);
+    for i in 0..count as u64 {
         let mut h = TransitionHeader {
             frame_width: size,
             frame_height: size,
             ..header_for(i, BENCH_EPISODE)
         };
         seq.stamp(&mut h);
-        t.insert(&h, &frame);
+        t.insert(&h, frames.get(i));
     }
     t
 }
 
 /// Median milliseconds to sample one batch into a loaned shared-memory
 /// sample (loan + sample + send to a connected learner).
-fn batch_assembly(o: &BenchOptions, size: u32) -> anyhow::Result<(f64, ReplayTable)> {
-    let run_id = bench_run_id(&format!("batch{size}"));
-    let mut t = filled_table(size, 20_000, o.n_step);
+fn batch_assembly(
+    o: &BenchOptions,
+    size: u32,
+    threads: usize,
+) -> anyhow::Result<(f64, ReplayTable, String)> {
+    let run_id = bench_run_id(&format!("batch{size}-{threads}"));
+    let frames = FrameSet::load(size, &o.frames_mcap)?;
+    let mut t = filled_table(&frames, size, 20_000, o.n_step);
+    t.set_decode_threads(threads);
     let header = t.batch_header(o.batch_size, 0);
     let link = ReplayLink::<ipc::Service>::open(&run_id, header.payload_bytes as usize)?;
     let learner = LearnerLink::<ipc::Service>::open(&run_id, o.batch_size, 1)?;
@@ -326,7 +387,7 @@ fn batch_assembly(o: &BenchOptions, size: u32) -> anyhow::Result<(f64, ReplayTab
             times.push(ms); // the first two touch fresh shared memory pages
         }
     }
-    Ok((median(&mut times), t))
+    Ok((median(&mut times), t, frames.source))
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -410,8 +471,10 @@ fn broadcast(exe: &Path, o: &BenchOptions) -> anyhow::Result<(f64, f64)> {
 pub fn run(exe: &Path, o: &BenchOptions) -> anyhow::Result<BenchFigures> {
     let (ingested, rate) = ingest(exe, o, 128)?;
     tracing::info!(ingested, rate, "ingest done");
-    let (batch_ms_64, _) = batch_assembly(o, 64)?;
-    let (batch_ms_128, t128) = batch_assembly(o, 128)?;
+    let (batch_ms_64, _, frames_64) = batch_assembly(o, 64, 1)?;
+    let (batch_ms_128, t128, frames_128) = batch_assembly(o, 128, 1)?;
+    let (batch_ms_64_2_threads, _, _) = batch_assembly(o, 64, 2)?;
+    let (batch_ms_128_2_threads, _, _) = batch_assembly(o, 128, 2)?;
     tracing::info!(batch_ms_64, batch_ms_128, "batch assembly done");
     let (param_broadcast_ms, memcpy_ms) = broadcast(exe, o)?;
     let fb = 128 * 128 * 3;
@@ -425,6 +488,8 @@ pub fn run(exe: &Path, o: &BenchOptions) -> anyhow::Result<BenchFigures> {
         n_step: o.n_step,
         batch_ms_64,
         batch_ms_128,
+        batch_ms_64_2_threads,
+        batch_ms_128_2_threads,
         param_blob_mb: o.blob_bytes as f64 / (1024.0 * 1024.0),
         param_subscribers: o.subscribers,
         param_broadcast_ms,
@@ -434,6 +499,7 @@ pub fn run(exe: &Path, o: &BenchOptions) -> anyhow::Result<BenchFigures> {
         bytes_per_stored_transition_128: bpt,
         compression_ratio_128: fb as f64 * t128.frames() as f64 / t128.frame_bytes_stored() as f64,
         projected_gib_for_1e6_128: bpt * 1e6 / (1u64 << 30) as f64,
-        frames: "synthetic (flat-shaded scene stand-in)",
+        frames_128,
+        frames_64,
     })
 }

@@ -39,6 +39,9 @@ struct ServeArgs {
     /// Stop after this many seconds (default: until SIGINT/SIGTERM).
     #[arg(long)]
     max_seconds: Option<f64>,
+    /// Threads decompressing the frames of a batch (1: on the server thread).
+    #[arg(long, default_value_t = 1)]
+    decode_threads: usize,
 }
 
 #[derive(Subcommand, Debug)]
@@ -54,6 +57,10 @@ enum Cmd {
         /// Timed repetitions of the batch assembly.
         #[arg(long, default_value_t = 20)]
         repetitions: usize,
+        /// Demonstration MCAP files (e.g. from `actor record-demos`) whose
+        /// rendered frames replace the synthetic ones, one per frame size.
+        #[arg(long)]
+        frames_mcap: Vec<PathBuf>,
     },
     #[command(hide = true)]
     BenchPublisher {
@@ -65,6 +72,8 @@ enum Cmd {
         count: u64,
         #[arg(long)]
         size: u32,
+        #[arg(long)]
+        frames_mcap: Vec<PathBuf>,
     },
     #[command(hide = true)]
     BenchSubscriber {
@@ -96,6 +105,7 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         stats_path: args.stats,
         stats_interval: Duration::from_secs_f64(args.stats_interval.max(0.01)),
         max_duration: args.max_seconds.map(Duration::from_secs_f64),
+        decode_threads: args.decode_threads,
     };
     let stats = replay_server::run::<ipc::Service>(&config, &run_id, &options)?;
     println!("{}", serde_json::to_string(&stats)?);
@@ -116,11 +126,13 @@ fn main() {
             json,
             transitions,
             repetitions,
+            frames_mcap,
         }) => (|| {
             let exe = std::env::current_exe()?;
             let options = replay_server::bench::BenchOptions {
                 transitions_per_publisher: transitions,
                 repetitions,
+                frames_mcap,
                 ..Default::default()
             };
             let figures = replay_server::bench::run(&exe, &options)?;
@@ -135,7 +147,8 @@ fn main() {
             actor_id,
             count,
             size,
-        }) => replay_server::bench::bench_publisher(&run_id, actor_id, count, size),
+            frames_mcap,
+        }) => replay_server::bench::bench_publisher(&run_id, actor_id, count, size, &frames_mcap),
         Some(Cmd::BenchSubscriber {
             run_id,
             id,

@@ -40,6 +40,8 @@ pub struct ServerOptions {
     pub stats_interval: Duration,
     /// Stop after this long (None: until SIGINT/SIGTERM).
     pub max_duration: Option<Duration>,
+    /// Threads decompressing a batch's frames (1: none spawned).
+    pub decode_threads: usize,
 }
 
 impl Default for ServerOptions {
@@ -48,6 +50,7 @@ impl Default for ServerOptions {
             stats_path: None,
             stats_interval: Duration::from_secs(1),
             max_duration: None,
+            decode_threads: 1,
         }
     }
 }
@@ -244,6 +247,7 @@ pub fn run<S: Service>(
         );
     }
     let mut server = ReplayServer::new(config)?;
+    server.table.set_decode_threads(options.decode_threads);
     let frame_bytes = server.table.config().frame_bytes();
     let max_batch = protocol::replay_to_learner::BatchLayout::new(
         server.batch_size,
@@ -347,6 +351,11 @@ pub fn run<S: Service>(
         if !progress {
             link.wait(Duration::from_millis(20))?;
         }
+    }
+    // Whatever actors already handed over is accounted for: drain the
+    // queues past the rate limiter, so that published = received + lost.
+    while let Some(t) = link.recv_transition()? {
+        server.insert(t.header(), t.frame());
     }
     let final_stats = server.final_stats();
     let _ = link.publish_stats(&final_stats.stats);

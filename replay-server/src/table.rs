@@ -228,7 +228,12 @@ pub struct ReplayTable {
     frame_bytes_stored: u64,
     frames_in_store: u64,
     picks: Vec<(usize, f64)>,
+    /// Source slot of every frame of a batch, item-major (`NO_FRAME`: pad).
+    frame_sources: Vec<u32>,
+    decode_threads: usize,
 }
+
+const NO_FRAME: u32 = u32::MAX;
 
 impl ReplayTable {
     /// An empty table. Slots are allocated up front (metadata only; frame
@@ -278,12 +283,20 @@ impl ReplayTable {
             frame_bytes_stored: 0,
             frames_in_store: 0,
             picks: Vec::new(),
+            frame_sources: Vec::new(),
+            decode_threads: 1,
             config,
         })
     }
 
     pub fn config(&self) -> &TableConfig {
         &self.config
+    }
+    /// Threads that decompress a batch's frames (default 1: no thread is
+    /// spawned and sampling allocates nothing; more spawn scoped threads per
+    /// batch, which pays off for large batches of large frames).
+    pub fn set_decode_threads(&mut self, threads: usize) {
+        self.decode_threads = threads.max(1);
     }
     pub fn counters(&self) -> TableCounters {
         self.counters
@@ -582,51 +595,85 @@ impl ReplayTable {
             picks.push((i, w));
         }
         let ad = self.action_dim;
-        let result = (|| {
-            for (k, &(i, w)) in picks.iter().enumerate() {
-                let slot = &self.slots[i];
-                let steps = slot.item_steps as usize;
-                out.keys[k] = slot.generation;
-                out.weights[k] = (w / max_w) as f32;
-                out.steps[k] = steps as u32;
-                self.decode(i, out.frame_mut(k, 0))?;
-                let mut cur = slot.next;
-                let mut last_flags = 0;
-                for j in 0..n_step {
-                    let r = k * n_step + j;
-                    if j < steps {
-                        let si = (cur % self.config.capacity as u64) as usize;
-                        let s = &self.slots[si];
-                        debug_assert_eq!(s.generation, cur, "successor of a live item is live");
-                        if j == 0 {
-                            out.actions[k * ad..(k + 1) * ad].copy_from_slice(&s.meta.action[..ad]);
-                        }
-                        out.sparse_rewards[r] = s.meta.sparse_reward;
-                        out.dense_rewards[r] = s.meta.dense_reward;
-                        out.discounts[r] = s.meta.discount;
-                        out.d_scores[r] = s.meta.d_score;
-                        last_flags = s.meta.flags;
-                        self.decode(si, out.frame_mut(k, j + 1))?;
-                        cur = s.next;
-                    } else {
-                        out.sparse_rewards[r] = 0.0;
-                        out.dense_rewards[r] = 0.0;
-                        out.discounts[r] = 0.0;
-                        out.d_scores[r] = 0.0;
-                        out.frame_mut(k, j + 1).fill(0);
+        let per_item = n_step + 1;
+        let mut sources = std::mem::take(&mut self.frame_sources);
+        sources.clear();
+        sources.resize(b * per_item, NO_FRAME);
+        for (k, &(i, w)) in picks.iter().enumerate() {
+            let slot = &self.slots[i];
+            let steps = slot.item_steps as usize;
+            out.keys[k] = slot.generation;
+            out.weights[k] = (w / max_w) as f32;
+            out.steps[k] = steps as u32;
+            sources[k * per_item] = i as u32;
+            let mut cur = slot.next;
+            let mut last_flags = 0;
+            for j in 0..n_step {
+                let r = k * n_step + j;
+                if j < steps {
+                    let si = (cur % self.config.capacity as u64) as usize;
+                    let s = &self.slots[si];
+                    debug_assert_eq!(s.generation, cur, "successor of a live item is live");
+                    if j == 0 {
+                        out.actions[k * ad..(k + 1) * ad].copy_from_slice(&s.meta.action[..ad]);
                     }
+                    out.sparse_rewards[r] = s.meta.sparse_reward;
+                    out.dense_rewards[r] = s.meta.dense_reward;
+                    out.discounts[r] = s.meta.discount;
+                    out.d_scores[r] = s.meta.d_score;
+                    last_flags = s.meta.flags;
+                    sources[k * per_item + j + 1] = si as u32;
+                    cur = s.next;
+                } else {
+                    out.sparse_rewards[r] = 0.0;
+                    out.dense_rewards[r] = 0.0;
+                    out.discounts[r] = 0.0;
+                    out.d_scores[r] = 0.0;
                 }
-                out.last_flags[k] = last_flags;
             }
-            Ok(())
-        })();
+            out.last_flags[k] = last_flags;
+        }
+        let fb = self.config.frame_bytes();
+        let result = if self.decode_threads <= 1 {
+            self.decode_all(&sources, out.frames, fb)
+        } else {
+            let threads = self.decode_threads.min(b);
+            let items_per_thread = b.div_ceil(threads);
+            let this = &*self;
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = out
+                    .frames
+                    .chunks_mut(items_per_thread * per_item * fb)
+                    .zip(sources.chunks(items_per_thread * per_item))
+                    .map(|(frames, sources)| {
+                        scope.spawn(move || this.decode_all(sources, frames, fb))
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .try_for_each(|h| h.join().expect("decode thread panicked"))
+            })
+        };
         self.picks = picks;
+        self.frame_sources = sources;
         result?;
         self.counters.items_sampled += b as u64;
         Ok(SampleInfo {
             items: b,
             max_weight_before_normalisation: max_w,
         })
+    }
+
+    /// Decodes `sources[f]` into frame `f` of `frames` (zero for padding).
+    fn decode_all(&self, sources: &[u32], frames: &mut [u8], fb: usize) -> Result<(), TableError> {
+        for (&src, frame) in sources.iter().zip(frames.chunks_exact_mut(fb)) {
+            if src == NO_FRAME {
+                frame.fill(0);
+            } else {
+                self.decode(src as usize, frame)?;
+            }
+        }
+        Ok(())
     }
 
     fn decode(&self, i: usize, out: &mut [u8]) -> Result<(), TableError> {

@@ -474,7 +474,12 @@ fn same_seed_same_batch() {
         t
     };
     let (mut t1, mut t2) = (build(), build());
+    t2.set_decode_threads(3);
     let (_, b1) = sample(&mut t1, 16, 42);
     let (_, b2) = sample(&mut t2, 16, 42);
-    assert_eq!(b1.as_bytes(), b2.as_bytes());
+    assert_eq!(
+        b1.as_bytes(),
+        b2.as_bytes(),
+        "threads change nothing but speed"
+    );
 }
