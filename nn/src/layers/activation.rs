@@ -13,11 +13,14 @@ impl Elementwise {
         self.out.resize(&input.shape);
         let out = &mut self.out.data;
         let x = &input.data[..];
-        kernels::dispatch(move || {
-            for (y, &x) in out.iter_mut().zip(x) {
-                *y = f(x);
-            }
-        });
+        kernels::dispatch(
+            #[inline(always)]
+            move || {
+                for (y, &x) in out.iter_mut().zip(x) {
+                    *y = f(x);
+                }
+            },
+        );
         &self.out
     }
 

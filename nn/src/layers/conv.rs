@@ -363,7 +363,15 @@ fn source_index(o: usize, kx: usize, stride: usize, w: usize) -> Option<usize> {
 /// Writes the im2col matrix `[C*9, m*Ho*Wo]` of samples `first..first+m`,
 /// row `(c*3 + ky)*3 + kx`.
 fn im2col(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [f32]) {
-    crate::kernels::dispatch(move || {
+    crate::kernels::dispatch(
+        #[inline(always)]
+        move || im2col_impl(input, g, first, m, cols),
+    );
+}
+
+#[inline(always)]
+fn im2col_impl(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [f32]) {
+    {
         let p = g.pixels();
         let width = m * p;
         for ci in 0..g.c {
@@ -381,6 +389,10 @@ fn im2col(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [f32])
                         for oy in 0..g.ho {
                             let drow = &mut dst[oy * g.wo..(oy + 1) * g.wo];
                             match source_index(oy, ky, g.stride, g.h) {
+                                // A constant stride 2 lets the compiler vectorise the gather.
+                                Some(iy) if g.stride == 2 => {
+                                    strided_copy(drow, &plane[iy * g.w..(iy + 1) * g.w], kx, 2)
+                                }
                                 Some(iy) => strided_copy(
                                     drow,
                                     &plane[iy * g.w..(iy + 1) * g.w],
@@ -394,7 +406,7 @@ fn im2col(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [f32])
                 }
             }
         }
-    });
+    }
 }
 
 /// Stride 1, a whole plane of width `w`: `dst[y, x] = src[y + ky - 1, x + kx - 1]`,
@@ -483,7 +495,7 @@ fn shifted_plane_add(dst: &mut [f32], src: &mut [f32], w: usize, ky: usize, kx: 
 
 /// The output columns `ox` whose input column `ox * stride + kx - 1` lies
 /// inside a row of `w`.
-#[inline]
+#[inline(always)]
 fn valid_columns(wo: usize, w: usize, kx: usize, stride: usize) -> std::ops::Range<usize> {
     let start = usize::from(kx == 0);
     // ox * stride + kx - 1 <= w - 1  <=>  ox <= (w - kx) / stride (for kx <= w).
@@ -496,7 +508,7 @@ fn valid_columns(wo: usize, w: usize, kx: usize, stride: usize) -> std::ops::Ran
 }
 
 /// Any stride: `dst[ox] = src[ox * stride + kx - 1]`, zero outside.
-#[inline]
+#[inline(always)]
 fn strided_copy(dst: &mut [f32], src: &[f32], kx: usize, stride: usize) {
     let valid = valid_columns(dst.len(), src.len(), kx, stride);
     dst[..valid.start].fill(0.0);
@@ -508,7 +520,7 @@ fn strided_copy(dst: &mut [f32], src: &[f32], kx: usize, stride: usize) {
 }
 
 /// Any stride: `dst[ox * stride + kx - 1] += src[ox]` inside the row.
-#[inline]
+#[inline(always)]
 fn strided_add(dst: &mut [f32], src: &[f32], kx: usize, stride: usize) {
     let valid = valid_columns(src.len(), dst.len(), kx, stride);
     for ox in valid {
@@ -520,7 +532,15 @@ fn strided_add(dst: &mut [f32], src: &[f32], kx: usize, stride: usize) {
 /// (overwrites `grad_in`, which holds exactly those samples). Clobbers the
 /// padding entries of `cols`.
 fn col2im(cols: &mut [f32], g: &Geometry, m: usize, grad_in: &mut [f32]) {
-    crate::kernels::dispatch(move || {
+    crate::kernels::dispatch(
+        #[inline(always)]
+        move || col2im_impl(cols, g, m, grad_in),
+    );
+}
+
+#[inline(always)]
+fn col2im_impl(cols: &mut [f32], g: &Geometry, m: usize, grad_in: &mut [f32]) {
+    {
         grad_in.fill(0.0);
         let p = g.pixels();
         let width = m * p;
@@ -549,5 +569,5 @@ fn col2im(cols: &mut [f32], g: &Geometry, m: usize, grad_in: &mut [f32]) {
                 }
             }
         }
-    });
+    }
 }

@@ -6,16 +6,19 @@ const EPS: f32 = 1e-5;
 /// Normalises `x` into `xhat` (mean 0, biased variance 1); returns 1/std.
 #[inline]
 fn normalise(x: &[f32], xhat: &mut [f32]) -> f32 {
-    kernels::dispatch(|| {
-        let n = x.len() as f32;
-        let mean = kernels::sum(x) / n;
-        let var = kernels::sum_sq_dev(x, mean) / n;
-        let rstd = 1.0 / (var + EPS).sqrt();
-        for (h, &v) in xhat.iter_mut().zip(x) {
-            *h = (v - mean) * rstd;
-        }
-        rstd
-    })
+    kernels::dispatch(
+        #[inline(always)]
+        || {
+            let n = x.len() as f32;
+            let mean = kernels::sum(x) / n;
+            let var = kernels::sum_sq_dev(x, mean) / n;
+            let rstd = 1.0 / (var + EPS).sqrt();
+            for (h, &v) in xhat.iter_mut().zip(x) {
+                *h = (v - mean) * rstd;
+            }
+            rstd
+        },
+    )
 }
 
 /// Instance normalisation over each (sample, channel) plane of NCHW input,
@@ -62,17 +65,20 @@ impl Module for InstanceNorm2d {
         self.out.resize(&input.shape);
         let (xhat, rstd, out) = (&mut self.xhat, &mut self.rstd, &mut self.out.data);
         let (gammas, betas) = (&self.weight.value, &self.bias.value);
-        kernels::dispatch(|| {
-            for (plane, plane_rstd) in rstd.iter_mut().enumerate() {
-                let ci = plane % c;
-                let range = plane * p..(plane + 1) * p;
-                *plane_rstd = normalise(&input.data[range.clone()], &mut xhat[range.clone()]);
-                let (gamma, beta) = (gammas[ci], betas[ci]);
-                for (o, &x) in out[range.clone()].iter_mut().zip(&xhat[range]) {
-                    *o = gamma * x + beta;
+        kernels::dispatch(
+            #[inline(always)]
+            || {
+                for (plane, plane_rstd) in rstd.iter_mut().enumerate() {
+                    let ci = plane % c;
+                    let range = plane * p..(plane + 1) * p;
+                    *plane_rstd = normalise(&input.data[range.clone()], &mut xhat[range.clone()]);
+                    let (gamma, beta) = (gammas[ci], betas[ci]);
+                    for (o, &x) in out[range.clone()].iter_mut().zip(&xhat[range]) {
+                        *o = gamma * x + beta;
+                    }
                 }
-            }
-        });
+            },
+        );
         &self.out
     }
 
@@ -91,23 +97,26 @@ impl Module for InstanceNorm2d {
             &self.weight.value,
         );
         let (xhats, rstd, grad_in) = (&self.xhat, &self.rstd, &mut self.grad_in.data);
-        kernels::dispatch(|| {
-            for (plane, &plane_rstd) in rstd.iter().enumerate() {
-                let ci = plane % c;
-                let range = plane * p..(plane + 1) * p;
-                let g = &grad_output.data[range.clone()];
-                let xhat = &xhats[range.clone()];
-                let gsum = kernels::sum(g);
-                let gxsum = kernels::dot(g, xhat);
-                wgrad[ci] += gxsum;
-                bgrad[ci] += gsum;
-                let scale = gammas[ci] * plane_rstd;
-                let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
-                for ((d, &g), &x) in grad_in[range].iter_mut().zip(g).zip(xhat) {
-                    *d = scale * (g - mg - x * mgx);
+        kernels::dispatch(
+            #[inline(always)]
+            || {
+                for (plane, &plane_rstd) in rstd.iter().enumerate() {
+                    let ci = plane % c;
+                    let range = plane * p..(plane + 1) * p;
+                    let g = &grad_output.data[range.clone()];
+                    let xhat = &xhats[range.clone()];
+                    let gsum = kernels::sum(g);
+                    let gxsum = kernels::dot(g, xhat);
+                    wgrad[ci] += gxsum;
+                    bgrad[ci] += gsum;
+                    let scale = gammas[ci] * plane_rstd;
+                    let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
+                    for ((d, &g), &x) in grad_in[range].iter_mut().zip(g).zip(xhat) {
+                        *d = scale * (g - mg - x * mgx);
+                    }
                 }
-            }
-        });
+            },
+        );
         &self.grad_in
     }
 
