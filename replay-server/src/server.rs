@@ -175,6 +175,28 @@ impl ReplayServer {
         self.credits = (self.credits + u64::from(credits)).min(MAX_BATCH_CREDITS as u64);
     }
 
+    /// For the single-process lockstep mode: samples one batch into `buf`
+    /// if the rate limiter allows it (no credits involved), with the
+    /// server's seeded generator. Read it with
+    /// `BatchView::new(&header, buf.as_bytes())`.
+    pub fn try_sample(
+        &mut self,
+        buf: &mut protocol::replay_to_learner::AlignedBuffer,
+    ) -> Result<Option<protocol::replay_to_learner::BatchHeader>, TableError> {
+        if !self.limiter.can_sample(self.batch_size as u64, self.size())
+            || self.table.action_dim() == 0
+        {
+            return Ok(None);
+        }
+        let header =
+            self.table
+                .sample_batch(&mut self.rng, self.batch_size, self.batch_seq, buf)?;
+        self.limiter.record_samples(self.batch_size as u64);
+        self.batch_seq += 1;
+        self.stats.batches_sampled += 1;
+        Ok(Some(header))
+    }
+
     /// The counters as published.
     pub fn stats(&mut self) -> ReplayStats {
         let c = self.table.counters();

@@ -313,3 +313,56 @@ fn bad_config_is_a_one_line_error() {
     assert_ne!(code, 0);
     assert!(err.contains("samples_per_insert_tolerance"), "{err}");
 }
+
+#[test]
+fn lockstep_server_without_transport_is_deterministic() {
+    use protocol::replay_to_learner::{AlignedBuffer, BatchView};
+    use replay_server::{ReplayServer, Sequencer};
+    let dir = tempfile::tempdir().unwrap();
+    let config = protocol::Config::from_file(config(dir.path())).unwrap();
+    let run = || {
+        let mut server = ReplayServer::new(&config).unwrap();
+        let mut seq = Sequencer::new(0, 7);
+        let mut buf = AlignedBuffer::default();
+        let mut keys = Vec::new();
+        let frame = vec![3u8; (SIDE * SIDE * 3) as usize];
+        for step in 0..200u32 {
+            let t = step % 41;
+            let mut h = TransitionHeader {
+                episode_id: u64::from(step / 41),
+                step: t,
+                flags: if t == 0 { flags::FIRST } else { 0 }
+                    | if t == 40 {
+                        flags::LAST | flags::TRUNCATED
+                    } else {
+                        0
+                    },
+                action_dim: 9,
+                frame_width: SIDE,
+                frame_height: SIDE,
+                ..Default::default()
+            };
+            seq.stamp(&mut h);
+            assert!(server.insert_allowed());
+            server.insert(&h, &frame);
+            if let Some(header) = server.try_sample(&mut buf).unwrap() {
+                let v = BatchView::new(&header, buf.as_bytes()).unwrap();
+                keys.extend_from_slice(v.keys);
+                let entries: Vec<_> = v
+                    .keys
+                    .iter()
+                    .map(|&key| PriorityEntry {
+                        key,
+                        priority: (key % 5) as f32,
+                        reserved: 0,
+                    })
+                    .collect();
+                server.apply_priorities(&entries, 0);
+            }
+        }
+        keys
+    };
+    let (a, b) = (run(), run());
+    assert!(!a.is_empty(), "the limiter let batches through");
+    assert_eq!(a, b, "same config and seed, same samples");
+}
