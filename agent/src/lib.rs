@@ -12,6 +12,27 @@
 //! - [`blob`]: the parameter blob layout ([`PARAM_BLOB_VERSION`]).
 //! - [`checkpoint`]: atomic checkpoints of the whole learner state.
 //! - [`expert`]: sampling expert and goal frames from demonstrations.
+//!
+//! # Using it
+//!
+//! ```text
+//! learner:  let mut l = Learner::new(&config)?;               // or Learner::restore(dir) after new
+//!           let m = l.update(&batch, &expert_frames, &goal_frames)?;   // UpdateMetrics
+//!           send(l.priorities());  l.write_blob(loaned_slice)?;  l.save_checkpoint(dir)?;
+//! actor:    let mut p = ActingNetworks::from_blob(blob, &config)?;
+//!           let a = p.act(frame)?;  let d = p.discriminator_score(next_frame)?;  p.load(newer_blob)?;
+//! ```
+//!
+//! # Tests and fixtures
+//!
+//! `cargo test --release -p agent` runs the unit tests (projection, N-step
+//! returns, reward mixing, blob) and `tests/learning.rs` (gradient checks of
+//! the full critic, policy and discriminator losses; one full update matched
+//! against PyTorch; D on a separable toy set; D_goal; checkpoint restore;
+//! the NaN stop; the acting blob; no allocation in a steady-state update).
+//! The PyTorch fixture is regenerated with
+//! `cargo run --release -p agent --example export_update_fixture` then
+//! `python learner/pytorch/make_update_fixture.py`.
 
 pub mod acting;
 pub mod blob;

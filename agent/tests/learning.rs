@@ -674,3 +674,46 @@ fn update_matches_pytorch() {
     });
     assert!(checked > 20, "only {checked} gradients compared");
 }
+
+/// End to end through the distributional critic: one-step terminal
+/// transitions rewarded when the first action coordinate is positive. The
+/// critic learns Q(s, a) ~ [a_0 > 0], and the deterministic policy gradient
+/// through it moves the policy's first action coordinate positive.
+#[test]
+fn policy_learns_the_rewarded_action_through_the_critic() {
+    let mut c = tiny_config();
+    c.imitation.reward = RewardKind::Sparse;
+    c.d4pg.batch_size = 32;
+    c.d4pg.n_step = 1;
+    c.d4pg.v_max = 2.0;
+    c.d4pg.critic_lr = 3e-3;
+    c.d4pg.actor_lr = 3e-3;
+    c.d4pg.target_update_period = 10;
+    let mut learner = Learner::new(&c).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(100);
+    let expert = random_frames(&c, 101);
+    let frames = random_frames(&c, 102);
+    let mut batch = BatchBuffers::zeros(&c);
+    batch.obs.copy_from_slice(&frames);
+    batch.bootstrap_discount.iter_mut().for_each(|d| *d = 0.0);
+    let mut actions = vec![0.0; 32 * 9];
+    learner.policy_actions(&frames, &mut actions).unwrap();
+    let start: f32 = actions.chunks(9).map(|a| a[0]).sum::<f32>() / 32.0;
+    let mut last = Default::default();
+    for _ in 0..400 {
+        batch
+            .actions
+            .iter_mut()
+            .for_each(|x| *x = rng.random_range(-1.0..1.0));
+        for (s, a) in batch.actions.chunks(9).enumerate() {
+            batch.sparse_rewards[s] = f32::from(u8::from(a[0] > 0.0));
+        }
+        last = learner.update(&batch.as_batch(), &expert, &[]).unwrap();
+    }
+    let last: agent::UpdateMetrics = last;
+    learner.policy_actions(&frames, &mut actions).unwrap();
+    let end: f32 = actions.chunks(9).map(|a| a[0]).sum::<f32>() / 32.0;
+    assert!(end > 0.5 && end > start, "mean a_0: {start} -> {end}");
+    // Q(s, pi(s)) is then close to the reward 1 of the positive half.
+    assert!(last.mean_q > 0.7, "{last:?}");
+}
