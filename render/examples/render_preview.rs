@@ -1,8 +1,8 @@
-//! Writes the synthetic bench scene as a PNG: `preview OUT.png [SIZE]`.
+//! Writes the synthetic bench scene as a PNG: `render_preview OUT.png [SIZE]`.
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut args = std::env::args().skip(1);
-    let path = args.next().ok_or("usage: preview OUT.png [SIZE]")?;
+    let path = args.next().ok_or("usage: render_preview OUT.png [SIZE]")?;
     let size: u32 = match args.next() {
         Some(text) => text.parse()?,
         None => 128,

@@ -1,8 +1,9 @@
 //! Frame time of the renderer on a synthetic ~60-geom scene.
 //!
-//! `bench [FRAMES]` (default 2000) prints one JSON line:
-//! `{"render_ms_128":..,"render_ms_64":..,"empty_ms_128":..,"geoms":..,
-//! "frames":..,"adapter":"..","heap_allocations_per_frame":..}`. The last
+//! `render_bench [FRAMES]` (default 2000) prints one JSON line:
+//! `{"render_ms_128":..,"cpu_ms_128":..,"render_ms_64":..,"empty_ms_128":..,
+//! "geoms":..,"triangles_128":..,"frames":..,"adapter":"..",
+//! "heap_allocations_per_frame":..}`. The last
 //! figure counts every heap allocation in the process during steady-state
 //! frames (this crate's own code makes none; wgpu's command encoding and
 //! mapping make some).
