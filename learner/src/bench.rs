@@ -135,3 +135,32 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
     }
     Ok(report)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bench_runs_a_tiny_profile_and_reports_it() {
+        let mut c = Config::default();
+        c.env.image_size = 8;
+        c.network.encoder_channels = vec![4];
+        c.network.feature_dim = 8;
+        c.network.head_hidden = vec![8];
+        c.d4pg.batch_size = 2;
+        c.learner.threads = 1;
+        let options = BenchOptions {
+            profile: "tiny".into(),
+            json: false,
+            iters: Some(2),
+        };
+        let report = run_bench_with(&c, &options).unwrap();
+        assert_eq!(report.profile, "tiny");
+        assert_eq!(report.updates, 2);
+        assert_eq!(report.batch_size, 2);
+        assert!(report.update_ms > 0.0 && report.update_ms_min <= report.update_ms);
+        assert!(report.last_critic_loss.is_finite());
+        let json = serde_json::to_value(&report).unwrap();
+        assert!(json.get("update_ms").is_some());
+    }
+}
