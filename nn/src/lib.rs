@@ -9,6 +9,44 @@
 //! [`sigmoid_bce_with_logits`]), [`Adam`], gradient clipping, safetensors I/O
 //! and a finite-difference [`grad_check`].
 //!
+//! # Example
+//! ```
+//! use nn::*;
+//! use rand::SeedableRng;
+//!
+//! let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+//! let mut net = Sequential::new(vec![
+//!     Box::new(Conv2d::new("enc.conv0", 3, 8, 2, &mut rng).with_input_grad(false)),
+//!     Box::new(InstanceNorm2d::new("enc.norm0", 8)),
+//!     Box::new(Elu::new()),
+//!     Box::new(Flatten::new()),
+//!     Box::new(Linear::new("enc.fc", 8 * 4 * 4, 5, &mut rng)),
+//! ]);
+//! let frames = Tensor::zeros([2, 3, 8, 8]);
+//! let target = Tensor::from_vec([2, 5], vec![0.2; 10]);
+//! let mut adam = Adam::new(1e-3, 0.9, 0.999, 1e-8);
+//! let (mut grad, mut row_loss) = (Tensor::default(), [0.0f32; 2]);
+//!
+//! zero_grad(&mut net);
+//! let logits = net.forward(&frames);
+//! softmax_cross_entropy(logits, &target, &mut grad, &mut row_loss);
+//! grad.data.iter_mut().for_each(|g| *g /= 2.0); // mean over the batch
+//! net.backward(&grad);
+//! let norm_before = clip_grad_global_norm(&mut net, 40.0);
+//! adam.step(&mut net);
+//! # let dir = tempfile::tempdir().unwrap();
+//! # let path = dir.path().join("enc.safetensors");
+//! save_safetensors(&path, &[&net]).unwrap();
+//! load_safetensors(&path, &mut [&mut net]).unwrap();
+//! # assert!(norm_before.is_finite());
+//! ```
+//!
+//! # Threads
+//! [`set_threads`] (default 1) sets how many threads the math uses: a
+//! convolution splits its batch across them, a large linear layer's matrix
+//! product is parallel inside faer. Elementwise layers run on one thread,
+//! compiled for the CPU's widest vector unit at run time.
+//!
 //! # Memory
 //! Every module owns its output and input-gradient buffers and reuses them:
 //! once a network has seen one batch of a given size, further forward and
