@@ -262,6 +262,7 @@ pub fn open_node<S: Service>(run_id: &RunId, role: &str) -> Result<Node<S>, Tran
 /// Removes the resources of dead nodes of this run (a crashed earlier run
 /// with the same id, or a killed process). Returns how many were cleaned.
 pub fn cleanup_stale<S: Service>(run_id: &RunId) -> Result<u64, TransportError> {
+    set_log_level_from_env_or(LogLevel::Error);
     let prefix = format!("{}/", run_id.as_str());
     let mut cleaned = 0;
     let mut failure = None;

@@ -125,6 +125,8 @@ pub struct BenchFigures {
     pub n_step: usize,
     pub batch_ms_64: f64,
     pub batch_ms_128: f64,
+    /// 64x64 with `frame_codec = "none"` (raw frames, memcpy instead of lz4).
+    pub batch_ms_64_raw: f64,
     /// The same with the frames decoded by 2 threads.
     pub batch_ms_64_2_threads: f64,
     pub batch_ms_128_2_threads: f64,
@@ -175,12 +177,16 @@ fn bench_run_id(tag: &str) -> RunId {
 }
 
 fn table(size: u32, capacity: usize, n_step: usize) -> ReplayTable {
+    table_with(size, capacity, n_step, FrameCodec::Lz4)
+}
+
+fn table_with(size: u32, capacity: usize, n_step: usize, codec: FrameCodec) -> ReplayTable {
     ReplayTable::new(TableConfig {
         capacity,
         n_step,
         priority_exponent: 0.6,
         importance_exponent: 0.4,
-        codec: FrameCodec::Lz4,
+        codec,
         frame_width: size,
         frame_height: size,
         frame_channels: 3,
@@ -335,8 +341,14 @@ fn ingest(exe: &Path, o: &BenchOptions, size: u32) -> anyhow::Result<(u64, f64)>
     Ok((received, received as f64 / elapsed))
 }
 
-fn filled_table(frames: &FrameSet, size: u32, count: usize, n_step: usize) -> ReplayTable {
-    let mut t = table(size, count, n_step);
+fn filled_table(
+    frames: &FrameSet,
+    size: u32,
+    count: usize,
+    n_step: usize,
+    codec: FrameCodec,
+) -> ReplayTable {
+    let mut t = table_with(size, count, n_step, codec);
     let mut seq = Sequencer::new(0, 1);
     for i in 0..count as u64 {
         let mut h = TransitionHeader {
@@ -356,10 +368,11 @@ fn batch_assembly(
     o: &BenchOptions,
     size: u32,
     threads: usize,
+    codec: FrameCodec,
 ) -> anyhow::Result<(f64, ReplayTable, String)> {
-    let run_id = bench_run_id(&format!("batch{size}-{threads}"));
+    let run_id = bench_run_id(&format!("batch{size}-{threads}-{codec:?}"));
     let frames = FrameSet::load(size, &o.frames_mcap)?;
-    let mut t = filled_table(&frames, size, 20_000, o.n_step);
+    let mut t = filled_table(&frames, size, 20_000, o.n_step, codec);
     t.set_decode_threads(threads);
     let header = t.batch_header(o.batch_size, 0);
     let link = ReplayLink::<ipc::Service>::open(&run_id, header.payload_bytes as usize)?;
@@ -471,10 +484,12 @@ fn broadcast(exe: &Path, o: &BenchOptions) -> anyhow::Result<(f64, f64)> {
 pub fn run(exe: &Path, o: &BenchOptions) -> anyhow::Result<BenchFigures> {
     let (ingested, rate) = ingest(exe, o, 128)?;
     tracing::info!(ingested, rate, "ingest done");
-    let (batch_ms_64, _, frames_64) = batch_assembly(o, 64, 1)?;
-    let (batch_ms_128, t128, frames_128) = batch_assembly(o, 128, 1)?;
-    let (batch_ms_64_2_threads, _, _) = batch_assembly(o, 64, 2)?;
-    let (batch_ms_128_2_threads, _, _) = batch_assembly(o, 128, 2)?;
+    let lz4 = FrameCodec::Lz4;
+    let (batch_ms_64, _, frames_64) = batch_assembly(o, 64, 1, lz4)?;
+    let (batch_ms_128, t128, frames_128) = batch_assembly(o, 128, 1, lz4)?;
+    let (batch_ms_64_raw, _, _) = batch_assembly(o, 64, 1, FrameCodec::None)?;
+    let (batch_ms_64_2_threads, _, _) = batch_assembly(o, 64, 2, lz4)?;
+    let (batch_ms_128_2_threads, _, _) = batch_assembly(o, 128, 2, lz4)?;
     tracing::info!(batch_ms_64, batch_ms_128, "batch assembly done");
     let (param_broadcast_ms, memcpy_ms) = broadcast(exe, o)?;
     let fb = 128 * 128 * 3;
@@ -488,6 +503,7 @@ pub fn run(exe: &Path, o: &BenchOptions) -> anyhow::Result<BenchFigures> {
         n_step: o.n_step,
         batch_ms_64,
         batch_ms_128,
+        batch_ms_64_raw,
         batch_ms_64_2_threads,
         batch_ms_128_2_threads,
         param_blob_mb: o.blob_bytes as f64 / (1024.0 * 1024.0),

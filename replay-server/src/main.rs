@@ -62,6 +62,12 @@ enum Cmd {
         #[arg(long)]
         frames_mcap: Vec<PathBuf>,
     },
+    /// Remove the shared memory left by dead processes of a run (for the
+    /// launcher, at start and after a crash); prints {"cleaned": N}.
+    Cleanup {
+        #[arg(long)]
+        run_id: String,
+    },
     #[command(hide = true)]
     BenchPublisher {
         #[arg(long)]
@@ -140,6 +146,12 @@ fn main() {
                 eprintln!("{figures:#?}");
             }
             println!("{}", serde_json::to_string(&figures)?);
+            Ok(())
+        })(),
+        Some(Cmd::Cleanup { run_id }) => (|| {
+            let run_id = RunId::new(&run_id)?;
+            let cleaned = protocol::transport::cleanup_stale::<ipc::Service>(&run_id)?;
+            println!("{}", serde_json::json!({ "cleaned": cleaned }));
             Ok(())
         })(),
         Some(Cmd::BenchPublisher {

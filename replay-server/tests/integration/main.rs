@@ -247,6 +247,21 @@ fn restarts_on_the_same_run_id_after_kill_9() {
     assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
     let (status, _) = wait_exit(&mut first);
     assert!(!status.success());
+    // What the launcher runs before restarting a run: the dead server's
+    // node is found by its run id and its shared memory removed. (Another
+    // test's new node may have cleaned it already, so the first count is 0
+    // or 1; afterwards nothing of this run is left.)
+    let cleanup = || {
+        let out = Command::new(env!("CARGO_BIN_EXE_replay-server"))
+            .args(["cleanup", "--run-id", id.as_str()])
+            .output()
+            .unwrap();
+        assert!(out.status.success());
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        report["cleaned"].as_u64().unwrap()
+    };
+    assert!(cleanup() <= 1);
+    assert_eq!(cleanup(), 0);
 
     let mut second = start(&cfg, &id, &stats);
     let reader = wait_ready(&id, "reader-2");
