@@ -8,7 +8,8 @@
 //! Drawing: one unit mesh per primitive (sphere, cylinder, cube, plane
 //! quad), instanced; a capsule is a cylinder and two spheres, an ellipsoid a
 //! scaled sphere. One render pass with a depth test and back-face culling,
-//! Lambert shading from a headlight and a fixed overhead light plus ambient.
+//! Lambert shading (per vertex) from a headlight and a fixed overhead light
+//! plus ambient.
 //! Colours are written as given (linear, like MuJoCo's renderer), alpha is
 //! ignored (opaque), except that alpha 0 geoms are not drawn.
 //!
@@ -371,7 +372,7 @@ impl Renderer {
             label: Some("render uniforms"),
             entries: &[wgpu::BindGroupLayoutEntry {
                 binding: 0,
-                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+                visibility: wgpu::ShaderStages::VERTEX,
                 ty: wgpu::BindingType::Buffer {
                     ty: wgpu::BufferBindingType::Uniform,
                     has_dynamic_offset: false,

@@ -1,5 +1,7 @@
 // Instanced unit meshes with Lambert lighting from a headlight and a fixed
-// overhead light, plus ambient. Colours are used as given (no sRGB
+// overhead light, plus ambient, evaluated per vertex (Gouraud): on a software
+// rasteriser the per-pixel work is most of the frame, and at 128x128 pixels
+// per-pixel lighting would look the same. Colours are used as given (no sRGB
 // conversion), as MuJoCo's own renderer does.
 
 struct Uniforms {
@@ -26,8 +28,7 @@ struct VertexInput {
 
 struct VertexOutput {
     @builtin(position) clip_position: vec4<f32>,
-    @location(0) normal: vec3<f32>,
-    @location(1) rgb: vec3<f32>,
+    @location(0) rgb: vec3<f32>,
 };
 
 @vertex
@@ -43,19 +44,18 @@ fn vs_main(input: VertexInput) -> VertexOutput {
         dot(input.normal_row1.xyz, input.normal),
         dot(input.normal_row2.xyz, input.normal),
     );
+    let n = normalize(normal);
+    let w = uniforms.light_weights;
+    let light = w.x
+        + w.y * max(dot(n, uniforms.to_headlight.xyz), 0.0)
+        + w.z * max(dot(n, uniforms.to_sun.xyz), 0.0);
     var output: VertexOutput;
     output.clip_position = uniforms.clip_from_world * vec4<f32>(world, 1.0);
-    output.normal = normal;
-    output.rgb = input.rgba.rgb;
+    output.rgb = min(input.rgba.rgb * light, vec3<f32>(1.0));
     return output;
 }
 
 @fragment
 fn fs_main(input: VertexOutput) -> @location(0) vec4<f32> {
-    let n = normalize(input.normal);
-    let w = uniforms.light_weights;
-    let light = w.x
-        + w.y * max(dot(n, uniforms.to_headlight.xyz), 0.0)
-        + w.z * max(dot(n, uniforms.to_sun.xyz), 0.0);
-    return vec4<f32>(min(input.rgb * light, vec3<f32>(1.0)), 1.0);
+    return vec4<f32>(input.rgb, 1.0);
 }

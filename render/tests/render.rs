@@ -74,10 +74,14 @@ fn shaded(rgb: [f32; 3], normal: [f32; 3]) -> [u8; 3] {
 }
 
 fn assert_close(got: [u8; 3], expected: [u8; 3], what: &str) {
+    assert_within(got, expected, 2, what);
+}
+
+fn assert_within(got: [u8; 3], expected: [u8; 3], tolerance: i32, what: &str) {
     let close = got
         .iter()
         .zip(expected)
-        .all(|(&g, e)| (i32::from(g) - i32::from(e)).abs() <= 2);
+        .all(|(&g, e)| (i32::from(g) - i32::from(e)).abs() <= tolerance);
     assert!(close, "{what}: got {got:?}, expected {expected:?}");
 }
 
@@ -252,9 +256,13 @@ fn every_shape_is_drawn_and_oriented() {
     let frame = render(&mut renderer, &scene(shapes.to_vec()));
     for shape in &shapes {
         let (x, y) = project(shape.pos[0], shape.pos[1]);
-        assert_close(
+        // Flat faces (box, plane, cylinder cap) have exactly the face
+        // normal; round ones interpolate the light between facet vertices.
+        let flat = matches!(shape.shape, Shape::Box | Shape::Plane | Shape::Cylinder);
+        assert_within(
             pixel(&frame, SIZE, x, y),
             shaded([0.6, 0.6, 0.2], [0.0, 0.0, 1.0]),
+            if flat { 2 } else { 16 },
             &format!("{:?} centre", shape.shape),
         );
     }
