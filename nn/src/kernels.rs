@@ -8,6 +8,22 @@ pub(crate) fn dispatch<R>(f: impl FnOnce() -> R) -> R {
     pulp::Arch::new().dispatch(f)
 }
 
+/// Elements per thread below which splitting work across threads costs
+/// more than it saves.
+const PAR_MIN: usize = 1 << 15;
+
+/// Threads worth using for `len` elements of elementwise work (at most the
+/// configured count, and 1 when that is 1).
+#[inline]
+pub(crate) fn threads_for(len: usize) -> usize {
+    let t = crate::threads();
+    if t <= 1 {
+        1
+    } else {
+        t.min(len / PAR_MIN).max(1)
+    }
+}
+
 /// `exp(x)` to about 1 ulp over the f32 range (Cephes' `expf`), branch-free.
 #[inline(always)]
 pub(crate) fn exp(x: f32) -> f32 {

@@ -1,4 +1,5 @@
 use crate::{Module, Param, Tensor, kernels};
+use rayon::prelude::*;
 
 /// Shared body of the elementwise layers: output cached, input gradient from it.
 #[derive(Default)]
@@ -9,36 +10,68 @@ struct Elementwise {
 
 impl Elementwise {
     #[inline(always)]
-    fn forward(&mut self, input: &Tensor, f: impl Fn(f32) -> f32) -> &Tensor {
+    fn forward(&mut self, input: &Tensor, f: impl Fn(f32) -> f32 + Sync) -> &Tensor {
         self.out.resize(&input.shape);
-        let out = &mut self.out.data;
-        let x = &input.data[..];
-        kernels::dispatch(
-            #[inline(always)]
-            move || {
-                for (y, &x) in out.iter_mut().zip(x) {
-                    *y = f(x);
-                }
-            },
-        );
+        let (out, x) = (&mut self.out.data[..], &input.data[..]);
+        let map = |out: &mut [f32], x: &[f32]| {
+            kernels::dispatch(
+                #[inline(always)]
+                || {
+                    for (y, &x) in out.iter_mut().zip(x) {
+                        *y = f(x);
+                    }
+                },
+            )
+        };
+        let threads = kernels::threads_for(x.len());
+        if threads == 1 {
+            map(out, x);
+        } else {
+            let chunk = x.len().div_ceil(threads);
+            out.par_chunks_mut(chunk)
+                .zip(x.par_chunks(chunk))
+                .for_each(|(o, x)| map(o, x));
+        }
         &self.out
     }
 
     /// `dx = g * d(y)`, the derivative written in terms of the output.
-    fn backward(&mut self, grad_output: &Tensor, d: impl Fn(f32) -> f32, layer: &str) -> &Tensor {
+    #[inline(always)]
+    fn backward(
+        &mut self,
+        grad_output: &Tensor,
+        d: impl Fn(f32) -> f32 + Sync,
+        layer: &str,
+    ) -> &Tensor {
         assert_eq!(
             grad_output.shape, self.out.shape,
             "{layer}: grad_output shape"
         );
         self.grad_in.resize(&grad_output.shape);
-        for ((dx, &g), &y) in self
-            .grad_in
-            .data
-            .iter_mut()
-            .zip(&grad_output.data)
-            .zip(&self.out.data)
-        {
-            *dx = g * d(y);
+        let (dx, g, y) = (
+            &mut self.grad_in.data[..],
+            &grad_output.data[..],
+            &self.out.data[..],
+        );
+        let map = |dx: &mut [f32], g: &[f32], y: &[f32]| {
+            kernels::dispatch(
+                #[inline(always)]
+                || {
+                    for ((dx, &g), &y) in dx.iter_mut().zip(g).zip(y) {
+                        *dx = g * d(y);
+                    }
+                },
+            )
+        };
+        let threads = kernels::threads_for(g.len());
+        if threads == 1 {
+            map(dx, g, y);
+        } else {
+            let chunk = g.len().div_ceil(threads);
+            dx.par_chunks_mut(chunk)
+                .zip(g.par_chunks(chunk))
+                .zip(y.par_chunks(chunk))
+                .for_each(|((dx, g), y)| map(dx, g, y));
         }
         &self.grad_in
     }

@@ -1,4 +1,5 @@
 use crate::{Module, Param, Tensor, kernels};
+use rayon::prelude::*;
 
 /// PyTorch's default epsilon for both norms.
 const EPS: f32 = 1e-5;
@@ -31,6 +32,7 @@ pub struct InstanceNorm2d {
     pub bias: Param,
     xhat: Vec<f32>,
     rstd: Vec<f32>,
+    partial: Vec<f32>,
     out: Tensor,
     grad_in: Tensor,
 }
@@ -44,8 +46,63 @@ impl InstanceNorm2d {
             bias: Param::new(format!("{name}.bias"), [ch], vec![0.0; ch]),
             xhat: Vec::new(),
             rstd: Vec::new(),
+            partial: Vec::new(),
             out: Tensor::default(),
             grad_in: Tensor::default(),
+        }
+    }
+}
+
+/// Forward over whole samples: `x`, `xhat`, `out` hold `rstd.len()` planes
+/// of `p` elements, the first of channel 0.
+#[inline(always)]
+fn instance_forward(
+    x: &[f32],
+    xhat: &mut [f32],
+    out: &mut [f32],
+    rstd: &mut [f32],
+    p: usize,
+    gammas: &[f32],
+    betas: &[f32],
+) {
+    let c = gammas.len();
+    for (plane, plane_rstd) in rstd.iter_mut().enumerate() {
+        let ci = plane % c;
+        let range = plane * p..(plane + 1) * p;
+        *plane_rstd = normalise(&x[range.clone()], &mut xhat[range.clone()]);
+        let (gamma, beta) = (gammas[ci], betas[ci]);
+        for (o, &x) in out[range.clone()].iter_mut().zip(&xhat[range]) {
+            *o = gamma * x + beta;
+        }
+    }
+}
+
+/// Backward over whole samples; adds the scale and shift gradients into
+/// `partial` (`[weight grad; c] ++ [bias grad; c]`).
+#[inline(always)]
+fn instance_backward(
+    g: &[f32],
+    xhat: &[f32],
+    rstd: &[f32],
+    grad_in: &mut [f32],
+    partial: &mut [f32],
+    p: usize,
+    gammas: &[f32],
+) {
+    let c = gammas.len();
+    let (wgrad, bgrad) = partial.split_at_mut(c);
+    for (plane, &plane_rstd) in rstd.iter().enumerate() {
+        let ci = plane % c;
+        let range = plane * p..(plane + 1) * p;
+        let (g, xhat) = (&g[range.clone()], &xhat[range.clone()]);
+        let gsum = kernels::sum(g);
+        let gxsum = kernels::dot(g, xhat);
+        wgrad[ci] += gxsum;
+        bgrad[ci] += gsum;
+        let scale = gammas[ci] * plane_rstd;
+        let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
+        for ((d, &g), &x) in grad_in[range].iter_mut().zip(g).zip(xhat) {
+            *d = scale * (g - mg - x * mgx);
         }
     }
 }
@@ -63,22 +120,31 @@ impl Module for InstanceNorm2d {
         self.xhat.resize(input.len(), 0.0);
         self.rstd.resize(n * c, 0.0);
         self.out.resize(&input.shape);
-        let (xhat, rstd, out) = (&mut self.xhat, &mut self.rstd, &mut self.out.data);
-        let (gammas, betas) = (&self.weight.value, &self.bias.value);
-        kernels::dispatch(
-            #[inline(always)]
-            || {
-                for (plane, plane_rstd) in rstd.iter_mut().enumerate() {
-                    let ci = plane % c;
-                    let range = plane * p..(plane + 1) * p;
-                    *plane_rstd = normalise(&input.data[range.clone()], &mut xhat[range.clone()]);
-                    let (gamma, beta) = (gammas[ci], betas[ci]);
-                    for (o, &x) in out[range.clone()].iter_mut().zip(&xhat[range]) {
-                        *o = gamma * x + beta;
-                    }
-                }
-            },
+        let (xhat, rstd, out) = (
+            &mut self.xhat[..],
+            &mut self.rstd[..],
+            &mut self.out.data[..],
         );
+        let (gammas, betas) = (&self.weight.value[..], &self.bias.value[..]);
+        let run = |x: &[f32], xhat: &mut [f32], out: &mut [f32], rstd: &mut [f32]| {
+            kernels::dispatch(
+                #[inline(always)]
+                || instance_forward(x, xhat, out, rstd, p, gammas, betas),
+            )
+        };
+        let threads = kernels::threads_for(input.len()).min(n.max(1));
+        if threads == 1 {
+            run(&input.data, xhat, out, rstd);
+        } else {
+            let planes = n.div_ceil(threads) * c;
+            input
+                .data
+                .par_chunks(planes * p)
+                .zip(xhat.par_chunks_mut(planes * p))
+                .zip(out.par_chunks_mut(planes * p))
+                .zip(rstd.par_chunks_mut(planes))
+                .for_each(|(((x, xh), o), r)| run(x, xh, o, r));
+        }
         &self.out
     }
 
@@ -89,34 +155,45 @@ impl Module for InstanceNorm2d {
             self.weight.name
         );
         let c = self.weight.len();
+        let n = grad_output.shape[0];
         let p = grad_output.shape[2] * grad_output.shape[3];
         self.grad_in.resize(&grad_output.shape);
-        let (wgrad, bgrad, gammas) = (
-            &mut self.weight.grad,
-            &mut self.bias.grad,
-            &self.weight.value,
+        let threads = kernels::threads_for(grad_output.len()).min(n.max(1));
+        let planes = n.div_ceil(threads) * c;
+        let shares = (n * c).div_ceil(planes.max(1)).max(1);
+        self.partial.clear();
+        self.partial.resize(shares * 2 * c, 0.0);
+        let gammas = &self.weight.value[..];
+        let (xhat, rstd, grad_in, partial) = (
+            &self.xhat[..],
+            &self.rstd[..],
+            &mut self.grad_in.data[..],
+            &mut self.partial[..],
         );
-        let (xhats, rstd, grad_in) = (&self.xhat, &self.rstd, &mut self.grad_in.data);
-        kernels::dispatch(
-            #[inline(always)]
-            || {
-                for (plane, &plane_rstd) in rstd.iter().enumerate() {
-                    let ci = plane % c;
-                    let range = plane * p..(plane + 1) * p;
-                    let g = &grad_output.data[range.clone()];
-                    let xhat = &xhats[range.clone()];
-                    let gsum = kernels::sum(g);
-                    let gxsum = kernels::dot(g, xhat);
-                    wgrad[ci] += gxsum;
-                    bgrad[ci] += gsum;
-                    let scale = gammas[ci] * plane_rstd;
-                    let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
-                    for ((d, &g), &x) in grad_in[range].iter_mut().zip(g).zip(xhat) {
-                        *d = scale * (g - mg - x * mgx);
-                    }
-                }
-            },
-        );
+        let run = |g: &[f32], xh: &[f32], r: &[f32], gi: &mut [f32], part: &mut [f32]| {
+            kernels::dispatch(
+                #[inline(always)]
+                || instance_backward(g, xh, r, gi, part, p, gammas),
+            )
+        };
+        if shares == 1 {
+            run(&grad_output.data, xhat, rstd, grad_in, partial);
+        } else {
+            grad_output
+                .data
+                .par_chunks(planes * p)
+                .zip(xhat.par_chunks(planes * p))
+                .zip(rstd.par_chunks(planes))
+                .zip(grad_in.par_chunks_mut(planes * p))
+                .zip(partial.par_chunks_mut(2 * c))
+                .for_each(|((((g, xh), r), gi), part)| run(g, xh, r, gi, part));
+        }
+        for part in self.partial.chunks_exact(2 * c) {
+            for ci in 0..c {
+                self.weight.grad[ci] += part[ci];
+                self.bias.grad[ci] += part[c + ci];
+            }
+        }
         &self.grad_in
     }
 

@@ -391,3 +391,41 @@ fn conv_gradients_on_tiny_planes() {
         );
     }
 }
+
+#[test]
+fn norms_and_activations_agree_across_threads() {
+    // 65536 elements: two threads' worth of elementwise work.
+    let x = random(&[4, 4, 64, 64], 50);
+    let g = random(&[4, 4, 64, 64], 51);
+    let run = |threads: usize, m: &mut dyn Module| {
+        set_threads(threads);
+        zero_grad(m);
+        let y = m.forward(&x).clone();
+        let dx = m.backward(&g).clone();
+        set_threads(1);
+        let mut grads = Vec::new();
+        m.visit_params(&mut |p| grads.extend_from_slice(&p.grad));
+        (y.data, dx.data, grads)
+    };
+    let close = |a: &[f32], b: &[f32]| {
+        a.len() == b.len()
+            && a.iter()
+                .zip(b)
+                .all(|(a, b)| (a - b).abs() <= 1e-4 * (1.0 + a.abs()))
+    };
+    let mut norm = InstanceNorm2d::new("n", 4);
+    norm.weight.value = vec![0.5, 1.0, 1.5, -1.0];
+    let modules: Vec<(&str, Box<dyn Module>)> = vec![
+        ("instance norm", Box::new(norm)),
+        ("elu", Box::new(Elu::new())),
+        ("sigmoid", Box::new(Sigmoid::new())),
+        ("tanh", Box::new(Tanh::new())),
+    ];
+    for (name, mut m) in modules {
+        let one = run(1, m.as_mut());
+        let two = run(2, m.as_mut());
+        assert!(close(&one.0, &two.0), "{name}: outputs differ");
+        assert!(close(&one.1, &two.1), "{name}: input gradients differ");
+        assert!(close(&one.2, &two.2), "{name}: parameter gradients differ");
+    }
+}

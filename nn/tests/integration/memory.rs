@@ -110,14 +110,18 @@ fn steady_state_training_step_allocates_nothing() {
         Box::new(Conv2d::new("stem", 3, 4, 2, &mut r).with_input_grad(false)),
         Box::new(Residual::new(Box::new(block))),
         Box::new(Flatten::new()),
-        Box::new(Linear::new("fc", 4 * 8 * 8, 6, &mut r)),
+        Box::new(Linear::new("fc", 4 * 64 * 64, 6, &mut r)),
         Box::new(LayerNorm::new("ln", 6)),
         Box::new(Tanh::new()),
     ]);
     let mut adam = Adam::new(1e-3, 0.9, 0.999, 1e-8);
+    // 128x128 makes [4, 4, 64, 64] activations: big enough for the
+    // multi-threaded paths of the norms and activations too.
     let x = Tensor::from_vec(
-        [4, 3, 16, 16],
-        (0..3072).map(|i| (i as f32 * 0.11).cos()).collect(),
+        [4, 3, 128, 128],
+        (0..4 * 3 * 128 * 128)
+            .map(|i| (i as f32 * 0.11).cos())
+            .collect(),
     );
     let target = Tensor::from_vec([4, 6], vec![1.0 / 6.0; 24]);
     let mut grad = Tensor::default();
