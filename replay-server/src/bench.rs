@@ -121,6 +121,9 @@ pub struct BenchFigures {
     pub ingest_image_size: u32,
     pub ingest_transitions: u64,
     pub ingest_transitions_per_s: f64,
+    /// CPU cost of one insert (lz4 + bookkeeping) of a 128x128 frame, no
+    /// transport: the single-core ceiling of ingest is `1e6 / insert_us_128`.
+    pub insert_us_128: f64,
     pub batch_size: usize,
     pub n_step: usize,
     pub batch_ms_64: f64,
@@ -369,10 +372,12 @@ fn batch_assembly(
     size: u32,
     threads: usize,
     codec: FrameCodec,
-) -> anyhow::Result<(f64, ReplayTable, String)> {
+) -> anyhow::Result<(f64, ReplayTable, String, f64)> {
     let run_id = bench_run_id(&format!("batch{size}-{threads}-{codec:?}"));
     let frames = FrameSet::load(size, &o.frames_mcap)?;
+    let fill_started = Instant::now();
     let mut t = filled_table(&frames, size, 20_000, o.n_step, codec);
+    let insert_us = fill_started.elapsed().as_secs_f64() * 1e6 / 20_000.0;
     t.set_decode_threads(threads);
     let header = t.batch_header(o.batch_size, 0);
     let link = ReplayLink::<ipc::Service>::open(&run_id, header.payload_bytes as usize)?;
@@ -400,7 +405,7 @@ fn batch_assembly(
             times.push(ms); // the first two touch fresh shared memory pages
         }
     }
-    Ok((median(&mut times), t, frames.source))
+    Ok((median(&mut times), t, frames.source, insert_us))
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -485,11 +490,11 @@ pub fn run(exe: &Path, o: &BenchOptions) -> anyhow::Result<BenchFigures> {
     let (ingested, rate) = ingest(exe, o, 128)?;
     tracing::info!(ingested, rate, "ingest done");
     let lz4 = FrameCodec::Lz4;
-    let (batch_ms_64, _, frames_64) = batch_assembly(o, 64, 1, lz4)?;
-    let (batch_ms_128, t128, frames_128) = batch_assembly(o, 128, 1, lz4)?;
-    let (batch_ms_64_raw, _, _) = batch_assembly(o, 64, 1, FrameCodec::None)?;
-    let (batch_ms_64_2_threads, _, _) = batch_assembly(o, 64, 2, lz4)?;
-    let (batch_ms_128_2_threads, _, _) = batch_assembly(o, 128, 2, lz4)?;
+    let (batch_ms_64, _, frames_64, _) = batch_assembly(o, 64, 1, lz4)?;
+    let (batch_ms_128, t128, frames_128, insert_us_128) = batch_assembly(o, 128, 1, lz4)?;
+    let (batch_ms_64_raw, _, _, _) = batch_assembly(o, 64, 1, FrameCodec::None)?;
+    let (batch_ms_64_2_threads, _, _, _) = batch_assembly(o, 64, 2, lz4)?;
+    let (batch_ms_128_2_threads, _, _, _) = batch_assembly(o, 128, 2, lz4)?;
     tracing::info!(batch_ms_64, batch_ms_128, "batch assembly done");
     let (param_broadcast_ms, memcpy_ms) = broadcast(exe, o)?;
     let fb = 128 * 128 * 3;
@@ -499,6 +504,7 @@ pub fn run(exe: &Path, o: &BenchOptions) -> anyhow::Result<BenchFigures> {
         ingest_image_size: 128,
         ingest_transitions: ingested,
         ingest_transitions_per_s: rate,
+        insert_us_128,
         batch_size: o.batch_size,
         n_step: o.n_step,
         batch_ms_64,
