@@ -270,6 +270,35 @@ fn instance_for(backends: wgpu::Backends) -> wgpu::Instance {
     wgpu::Instance::new(descriptor)
 }
 
+/// Which wgpu backend a [`Renderer`] uses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BackendChoice {
+    /// The best adapter of any backend (see the crate documentation).
+    #[default]
+    Auto,
+    /// Vulkan only (a GPU's driver, or Mesa's lavapipe).
+    Vulkan,
+    /// OpenGL through EGL only (a GPU's driver, or Mesa's llvmpipe).
+    Gl,
+}
+
+/// The best adapter of `backends` by [`adapter_rank`].
+async fn best_adapter_of(
+    backends: wgpu::Backends,
+) -> Result<(wgpu::Instance, wgpu::Adapter), RenderError> {
+    let instance = instance_for(backends);
+    let adapter = instance
+        .enumerate_adapters(backends)
+        .await
+        .into_iter()
+        .min_by_key(|adapter| adapter_rank(&adapter.get_info()))
+        .ok_or_else(|| RenderError::NoAdapter {
+            backends: format!("{backends:?}"),
+            reason: "none enumerated".into(),
+        })?;
+    Ok((instance, adapter))
+}
+
 /// Picks the adapter. `WGPU_ADAPTER_NAME` or `WGPU_BACKEND` (with
 /// `WGPU_POWER_PREF`) decide when set. Otherwise the best of all adapters by
 /// [`adapter_rank`]; on a machine with no GPU device files only GL is asked
@@ -310,13 +339,8 @@ async fn select_adapter() -> Result<(wgpu::Instance, wgpu::Adapter), RenderError
     let mut tried = wgpu::Backends::empty();
     for backends in tries {
         tried |= backends;
-        let instance = instance_for(backends);
-        let adapters = instance.enumerate_adapters(backends).await;
-        if let Some(adapter) = adapters
-            .into_iter()
-            .min_by_key(|adapter| adapter_rank(&adapter.get_info()))
-        {
-            return Ok((instance, adapter));
+        if let Ok(found) = best_adapter_of(backends).await {
+            return Ok(found);
         }
     }
     Err(no_adapter(
@@ -331,10 +355,25 @@ impl Renderer {
     /// Creates a headless renderer (a real GPU if wgpu finds one, else Mesa's
     /// software Vulkan or GL) for frames of `width` x `height` pixels.
     pub fn new(width: u32, height: u32) -> Result<Renderer, RenderError> {
-        pollster::block_on(Self::new_async(width, height))
+        Self::with_backend(width, height, BackendChoice::Auto)
     }
 
-    async fn new_async(width: u32, height: u32) -> Result<Renderer, RenderError> {
+    /// [`Renderer::new`] on a given backend ([`BackendChoice::Auto`] is
+    /// `new`'s choice, environment variables included; the others ignore
+    /// `WGPU_BACKEND`). Mainly for comparing backends.
+    pub fn with_backend(
+        width: u32,
+        height: u32,
+        backend: BackendChoice,
+    ) -> Result<Renderer, RenderError> {
+        pollster::block_on(Self::new_async(width, height, backend))
+    }
+
+    async fn new_async(
+        width: u32,
+        height: u32,
+        backend: BackendChoice,
+    ) -> Result<Renderer, RenderError> {
         if width == 0 || height == 0 {
             return Err(RenderError::InvalidSize {
                 width,
@@ -342,7 +381,11 @@ impl Renderer {
                 max: wgpu::Limits::downlevel_webgl2_defaults().max_texture_dimension_2d,
             });
         }
-        let (instance, adapter) = select_adapter().await?;
+        let (instance, adapter) = match backend {
+            BackendChoice::Auto => select_adapter().await?,
+            BackendChoice::Vulkan => best_adapter_of(wgpu::Backends::VULKAN).await?,
+            BackendChoice::Gl => best_adapter_of(wgpu::Backends::GL).await?,
+        };
         let adapter_info = describe_adapter(&adapter.get_info());
         let limits = wgpu::Limits::downlevel_webgl2_defaults().using_resolution(adapter.limits());
         let max = limits.max_texture_dimension_2d;

@@ -2,8 +2,8 @@
 //! GPU): projected positions, lighting, depth, determinism, bad input.
 
 use render::{
-    AMBIENT, BACKGROUND_RGB, Camera, Geom, HEADLIGHT_DIFFUSE, RenderError, Renderer, SUN_DIFFUSE,
-    Scene, Shape, TO_SUN,
+    AMBIENT, BACKGROUND_RGB, BackendChoice, Camera, Geom, HEADLIGHT_DIFFUSE, RenderError, Renderer,
+    SUN_DIFFUSE, Scene, Shape, TO_SUN,
 };
 
 const SIZE: u32 = 128;
@@ -408,4 +408,31 @@ fn bad_input_is_an_error_not_a_crash() {
     );
     // The renderer still works after refusing bad input.
     renderer.render(&Scene::default(), &mut out).unwrap();
+}
+
+/// Vulkan (lavapipe) and GL (llvmpipe) draw the same picture, to rounding.
+/// A backend this machine lacks is left out; at least one must work.
+#[test]
+fn vulkan_and_gl_agree() {
+    let scene = render::bench::synthetic_scene(0.4);
+    let frames: Vec<Vec<u8>> = [BackendChoice::Vulkan, BackendChoice::Gl]
+        .into_iter()
+        .filter_map(
+            |backend| match Renderer::with_backend(SIZE, SIZE, backend) {
+                Ok(mut renderer) => Some(render(&mut renderer, &scene)),
+                Err(RenderError::NoAdapter { .. }) => None,
+                Err(error) => panic!("{backend:?}: {error}"),
+            },
+        )
+        .collect();
+    assert!(!frames.is_empty(), "neither Vulkan nor GL has an adapter");
+    if let [vulkan, gl] = &frames[..] {
+        let differing = vulkan
+            .iter()
+            .zip(gl)
+            .filter(|(a, b)| (i32::from(**a) - i32::from(**b)).abs() > 2)
+            .count();
+        // Edge pixels may round to the other side of a triangle.
+        assert!(differing * 100 < vulkan.len(), "{differing} bytes differ");
+    }
 }
