@@ -5,18 +5,24 @@
 //! is a tightly packed RGB u8 frame (`width * height * 3` bytes, row 0 at the
 //! top). This crate knows nothing about MuJoCo itself.
 //!
-//! Drawing: one unit mesh per primitive (sphere, cylinder, cube, plane
-//! quad), instanced; a capsule is a cylinder and two spheres, an ellipsoid a
-//! scaled sphere. One render pass with a depth test and back-face culling,
-//! Lambert shading (per vertex) from a headlight and a fixed overhead light
-//! plus ambient.
-//! Colours are written as given (linear, like MuJoCo's renderer), alpha is
-//! ignored (opaque), except that alpha 0 geoms are not drawn.
+//! Drawing: one unit mesh per primitive (sphere, hemisphere, cylinder, cube,
+//! plane quad), instanced; a capsule is a cylinder and two hemispheres, an
+//! ellipsoid a scaled sphere. Geoms outside the view are culled on the CPU,
+//! and round ones smaller than a few pixels use coarser meshes. One render
+//! pass with a depth test and back-face culling; Lambert shading per vertex
+//! (as MuJoCo's fixed-function renderer) from a headlight and a fixed
+//! overhead light plus ambient. Colours are written as given (linear, like
+//! MuJoCo's renderer); alpha is ignored (opaque), except that alpha 0 geoms
+//! are not drawn. The same scene gives the same bytes on the same adapter.
 //!
 //! Adapter: a real GPU first (Vulkan before GL), else Mesa's llvmpipe GL
 //! before lavapipe Vulkan (faster here for small frames); `WGPU_BACKEND`
 //! (`vulkan`, `gl`), `WGPU_ADAPTER_NAME` and `WGPU_POWER_PREF` override the
-//! choice. Nothing is printed by this crate.
+//! choice. Nothing is printed by this crate. (On Vulkan, Mesa's
+//! device-select layer writes "XDG_RUNTIME_DIR is invalid" to stderr when
+//! that variable is unset; setting it, or `NODEVICE_SELECT=1`, silences it.
+//! The default choice on a machine without GPU device files never loads
+//! Vulkan unless GL fails.)
 
 /// Primitive shapes, with MuJoCo's size conventions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
