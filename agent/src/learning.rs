@@ -174,6 +174,33 @@ pub struct UpdateMetrics {
     pub d_grad_norm: f32,
 }
 
+/// Wall time of the phases of the last update, in milliseconds (for
+/// benchmarks; measured with a monotonic clock, no allocation).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+pub struct PhaseTimes {
+    /// Step 1: `D(s')` (and `D_goal(s')`) on the N next states.
+    pub next_state_scores_ms: f64,
+    /// Step 2: the target networks and the projection.
+    pub target_ms: f64,
+    /// Expert (and goal) features computed before the torso pass.
+    pub expert_features_ms: f64,
+    /// Step 3: the torso forward on `s_t` and the policy loss and backward.
+    pub policy_ms: f64,
+    /// Step 4: the critic loss and its backward through the torso.
+    pub critic_ms: f64,
+    /// Step 5: the discriminators' losses and backward passes.
+    pub discriminator_ms: f64,
+    /// Step 6: checks, clipping, Adam steps, target copies.
+    pub apply_ms: f64,
+}
+
+fn lap(clock: &mut std::time::Instant) -> f64 {
+    let now = std::time::Instant::now();
+    let ms = (now - *clock).as_secs_f64() * 1e3;
+    *clock = now;
+    ms
+}
+
 enum DiscFeatures {
     /// The critic torso.
     Value,
@@ -231,6 +258,7 @@ pub struct Learner {
     pub(crate) disc_opt: Adam,
     pub(crate) step: u64,
     buf: Buffers,
+    phases: PhaseTimes,
 }
 
 /// Adam's moment decays and epsilon (PyTorch's and Sonnet's defaults).
@@ -451,6 +479,7 @@ impl Learner {
             disc_opt: Adam::new(im.discriminator_lr, ADAM_BETAS.0, ADAM_BETAS.1, ADAM_EPS),
             step: 0,
             buf,
+            phases: PhaseTimes::default(),
         })
     }
 
@@ -468,6 +497,11 @@ impl Learner {
     /// per-sample critic cross-entropy, in batch order.
     pub fn priorities(&self) -> &[f32] {
         &self.buf.priorities
+    }
+
+    /// How long the phases of the last update took.
+    pub fn phase_times(&self) -> PhaseTimes {
+        self.phases
     }
 
     /// `D(s')` of the last update's next states, `[B, N]`.
@@ -585,7 +619,9 @@ impl Learner {
         goal_frames: &[u8],
     ) -> Result<UpdateMetrics, AgentError> {
         let mut metrics = self.gradients(batch, expert_frames, goal_frames)?;
+        let mut clock = std::time::Instant::now();
         self.apply_gradients();
+        self.phases.apply_ms = lap(&mut clock);
         metrics.step = self.step;
         Ok(metrics)
     }
@@ -632,6 +668,9 @@ impl Learner {
             zero_grad(net.as_mut());
         }
 
+        let mut clock = std::time::Instant::now();
+        let mut phases = PhaseTimes::default();
+
         // 1. D(s') and D_goal(s') on the next states, step by step.
         if use_d {
             for k in 0..n {
@@ -657,6 +696,8 @@ impl Learner {
                 }
             }
         }
+
+        phases.next_state_scores_ms = lap(&mut clock);
 
         // 2. The projected N-step target distribution.
         for s in 0..b {
@@ -708,6 +749,8 @@ impl Learner {
                 .project(&buf.probs, ret, batch.bootstrap_discount[s], row);
         }
 
+        phases.target_ms = lap(&mut clock);
+
         // Expert and goal features that do not need the torso's cache.
         let value_feats = matches!(self.disc_features, DiscFeatures::Value);
         if value_feats {
@@ -721,6 +764,8 @@ impl Learner {
                 buf.goal_feats.copy_from(self.encoder.forward(&buf.frames));
             }
         }
+
+        phases.expert_features_ms = lap(&mut clock);
 
         // 3. The torso on s_t (kept for its backward), then the policy loss.
         frames_to_tensor(batch.obs, b, size, &mut buf.obs);
@@ -756,6 +801,8 @@ impl Learner {
         self.policy.backward(&buf.act_grad);
         zero_grad(&mut self.critic);
 
+        phases.policy_ms = lap(&mut clock);
+
         // 5a. D's agent half on value features (before the torso's backward).
         let mut d_loss = 0.0;
         let mut acc_agent = 0.0;
@@ -774,6 +821,8 @@ impl Learner {
             acc_agent = acc;
             buf.agent_feats.copy_from(&buf.features);
         }
+
+        phases.discriminator_ms = lap(&mut clock);
 
         // 4. The critic loss and its backward into the torso.
         concat_rows(&buf.features.data, f, batch.actions, a, &mut buf.critic_in);
@@ -801,6 +850,8 @@ impl Learner {
             }
         }
         self.encoder.backward(&buf.feat_grad);
+
+        phases.critic_ms = lap(&mut clock);
 
         // 5b. The rest of D (and D_goal).
         match &mut self.disc_features {
@@ -887,6 +938,9 @@ impl Learner {
             goal_loss = l0 + l1;
             goal_acc = acc;
         }
+
+        phases.discriminator_ms += lap(&mut clock);
+        self.phases = phases;
 
         // 6. Checks, clipping, steps.
         check_finite("critic_loss", critic_loss, step)?;

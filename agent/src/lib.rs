@@ -48,4 +48,4 @@ pub use acting::ActingNetworks;
 pub use blob::{PARAM_BLOB_VERSION, ParamBlob};
 pub use error::AgentError;
 pub use expert::ExpertFrames;
-pub use learning::{Batch, BatchBuffers, FeatureExtractor, Learner, UpdateMetrics};
+pub use learning::{Batch, BatchBuffers, FeatureExtractor, Learner, PhaseTimes, UpdateMetrics};

@@ -4,7 +4,7 @@
 //! the figure is the median. `launch/bench-learner.sh` runs it beside the
 //! PyTorch twin `learner/pytorch/bench_update.py`.
 
-use agent::{BatchBuffers, Learner};
+use agent::{BatchBuffers, Learner, PhaseTimes};
 use protocol::Config;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -42,6 +42,8 @@ pub struct BenchReport {
     pub updates: usize,
     /// Critic loss of the last update (a sanity figure).
     pub last_critic_loss: f32,
+    /// Mean time of each phase of the update over the timed updates.
+    pub phases: PhaseTimes,
 }
 
 /// Times the update with the default options (profile `custom`).
@@ -105,10 +107,23 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
     );
     let mut times = Vec::with_capacity(iters);
     let mut last = None;
+    let mut phases = PhaseTimes::default();
     for _ in 0..iters {
         let t = Instant::now();
         last = Some(learner.update(&batch.as_batch(), &expert, &goal)?);
         times.push(t.elapsed().as_secs_f64() * 1e3);
+        let p = learner.phase_times();
+        for (sum, x) in [
+            (&mut phases.next_state_scores_ms, p.next_state_scores_ms),
+            (&mut phases.target_ms, p.target_ms),
+            (&mut phases.expert_features_ms, p.expert_features_ms),
+            (&mut phases.policy_ms, p.policy_ms),
+            (&mut phases.critic_ms, p.critic_ms),
+            (&mut phases.discriminator_ms, p.discriminator_ms),
+            (&mut phases.apply_ms, p.apply_ms),
+        ] {
+            *sum += x / iters as f64;
+        }
     }
     times.sort_by(f64::total_cmp);
     let report = BenchReport {
@@ -125,10 +140,21 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
         update_ms_min: times[0],
         updates: iters,
         last_critic_loss: last.map_or(f32::NAN, |m| m.critic_loss),
+        phases,
     };
     eprintln!(
         "learner bench: update {:.1} ms (median of {iters}, min {:.1} ms)",
         report.update_ms, report.update_ms_min
+    );
+    eprintln!(
+        "learner bench: phases (mean ms): D(s') on next states {:.1}, target {:.1}, expert features {:.1}, policy {:.1}, critic {:.1}, D {:.1}, apply {:.1}",
+        phases.next_state_scores_ms,
+        phases.target_ms,
+        phases.expert_features_ms,
+        phases.policy_ms,
+        phases.critic_ms,
+        phases.discriminator_ms,
+        phases.apply_ms
     );
     if options.json {
         println!("{}", serde_json::to_string(&report)?);
