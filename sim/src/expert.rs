@@ -472,7 +472,9 @@ impl ScriptedExpert {
                 }
             }
             Phase::Release => {
-                target = self.anchor;
+                // Rise 2 cm while opening: pads dragging down on one face
+                // would tip the block (and the pink one under it) over.
+                target = crate::math::add(self.anchor, [0.0, 0.0, 0.02]);
                 yaw = hand_yaw;
                 fingers = -1.0;
                 if self.phase_steps >= s.open_steps {
