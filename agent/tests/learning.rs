@@ -717,3 +717,85 @@ fn policy_learns_the_rewarded_action_through_the_critic() {
     // Q(s, pi(s)) is then close to the reward 1 of the positive half.
     assert!(last.mean_q > 0.7, "{last:?}");
 }
+
+/// A stand-in for the CPC encoder: a frozen network of our own layers.
+struct TinyExtractor(nn::Sequential);
+
+impl nn::Module for TinyExtractor {
+    fn forward(&mut self, input: &nn::Tensor) -> &nn::Tensor {
+        self.0.forward(input)
+    }
+    fn backward(&mut self, grad_output: &nn::Tensor) -> &nn::Tensor {
+        self.0.backward(grad_output)
+    }
+    fn visit_params(&self, f: &mut dyn FnMut(&nn::Param)) {
+        self.0.visit_params(f)
+    }
+    fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut nn::Param)) {
+        self.0.visit_params_mut(f)
+    }
+}
+
+impl agent::FeatureExtractor for TinyExtractor {
+    fn feature_dim(&self) -> usize {
+        5
+    }
+}
+
+fn tiny_extractor(seed: u64) -> Box<TinyExtractor> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    Box::new(TinyExtractor(nn::Sequential::new(vec![
+        Box::new(nn::Flatten::new()),
+        Box::new(nn::Linear::new("cpc.fc", 8 * 8 * 3, 5, &mut rng)),
+        Box::new(nn::Tanh::new()),
+    ])))
+}
+
+#[test]
+fn cpc_features_plug_in_through_the_extension_point() {
+    let mut c = tiny_config();
+    c.imitation.features = FeatureKind::Cpc;
+    assert!(matches!(
+        Learner::new(&c),
+        Err(AgentError::MissingFeatureExtractor)
+    ));
+    let mut learner = Learner::with_feature_extractor(&c, tiny_extractor(1)).unwrap();
+    let frozen = {
+        let mut v = Vec::new();
+        learner.visit_params(&mut |p| {
+            if p.name.starts_with("cpc.") {
+                assert!(!p.trainable);
+                v.extend_from_slice(&p.value);
+            }
+        });
+        v
+    };
+    assert_eq!(frozen.len(), 8 * 8 * 3 * 5 + 5);
+    let expert = random_frames(&c, 110);
+    for i in 0..3 {
+        learner
+            .update(&random_batch(&c, 111 + i).as_batch(), &expert, &[])
+            .unwrap();
+    }
+    let mut after = Vec::new();
+    learner.visit_params(&mut |p| {
+        if p.name.starts_with("cpc.") {
+            after.extend_from_slice(&p.value);
+        }
+    });
+    assert_eq!(
+        after, frozen,
+        "D's loss must not train the pretrained features"
+    );
+    // The actor rebuilds the extractor (other weights) and loads it from the blob.
+    let mut blob = vec![0u8; learner.blob_len()];
+    learner.write_blob(&mut blob).unwrap();
+    let mut acting = ActingNetworks::with_feature_extractor(&blob, &c, tiny_extractor(2)).unwrap();
+    let frames = random_frames(&c, 120);
+    let mut scores = vec![0.0; 4];
+    learner.discriminator_scores(&frames, &mut scores).unwrap();
+    let s = acting
+        .discriminator_score(&frames[..frame_len(&c)])
+        .unwrap();
+    assert!((s - scores[0]).abs() < 1e-5, "{s} vs {}", scores[0]);
+}
