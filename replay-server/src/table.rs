@@ -225,6 +225,8 @@ pub struct ReplayTable {
     action_dim: usize,
     counters: TableCounters,
     scratch: Vec<u8>,
+    /// LZ4's hash table, reused (`compress_into` allocates one per call).
+    lz4_table: lz4_flex::block::CompressTable,
     frame_bytes_stored: u64,
     frames_in_store: u64,
     picks: Vec<(usize, f64)>,
@@ -280,6 +282,11 @@ impl ReplayTable {
             action_dim: 0,
             counters: TableCounters::default(),
             scratch,
+            lz4_table: if config.frame_bytes() >= u16::MAX as usize {
+                lz4_flex::block::CompressTable::large()
+            } else {
+                lz4_flex::block::CompressTable::small()
+            },
             frame_bytes_stored: 0,
             frames_in_store: 0,
             picks: Vec::new(),
@@ -462,8 +469,12 @@ impl ReplayTable {
             }
         }
         let n = match self.config.codec {
-            FrameCodec::Lz4 => lz4_flex::block::compress_into(frame, &mut self.scratch)
-                .expect("scratch holds the worst case"),
+            FrameCodec::Lz4 => lz4_flex::block::compress_into_with_table(
+                frame,
+                &mut self.scratch,
+                &mut self.lz4_table,
+            )
+            .expect("scratch holds the worst case"),
             FrameCodec::None => {
                 self.scratch[..frame.len()].copy_from_slice(frame);
                 frame.len()
@@ -472,12 +483,11 @@ impl ReplayTable {
         let slot = &mut self.slots[i];
         self.frame_bytes_stored -= slot.frame.capacity() as u64;
         slot.frame.clear();
+        // Buffers only grow, and exactly: a slot keeps the size of the
+        // largest frame it has held, so the steady state allocates nothing
+        // (the stats count this capacity, not the frame lengths).
+        slot.frame.reserve_exact(n);
         slot.frame.extend_from_slice(&self.scratch[..n]);
-        if slot.frame.capacity() > 2 * n + 256 {
-            // A frame far smaller than the buffer: give memory back so the
-            // table's footprint follows the data.
-            slot.frame.shrink_to_fit();
-        }
         self.frame_bytes_stored += slot.frame.capacity() as u64;
         self.frames_in_store += 1;
         slot.generation = generation;

@@ -381,3 +381,119 @@ fn lockstep_server_without_transport_is_deterministic() {
     assert!(!a.is_empty(), "the limiter let batches through");
     assert_eq!(a, b, "same config and seed, same samples");
 }
+
+mod counting_alloc {
+    //! Counts heap allocations made by the current thread while enabled.
+    use std::alloc::{GlobalAlloc, Layout, System};
+    use std::cell::Cell;
+
+    thread_local! {
+        static ENABLED: Cell<bool> = const { Cell::new(false) };
+        static COUNT: Cell<u64> = const { Cell::new(0) };
+    }
+
+    pub struct Counting;
+
+    // SAFETY: forwards to the system allocator; the bookkeeping touches only
+    // const-initialised thread-locals, which never allocate.
+    unsafe impl GlobalAlloc for Counting {
+        unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+            if ENABLED.with(Cell::get) {
+                COUNT.with(|c| c.set(c.get() + 1));
+            }
+            // SAFETY: same contract as the caller's.
+            unsafe { System.alloc(layout) }
+        }
+        unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+            // SAFETY: same contract as the caller's.
+            unsafe { System.dealloc(ptr, layout) }
+        }
+        unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+            if ENABLED.with(Cell::get) {
+                COUNT.with(|c| c.set(c.get() + 1));
+            }
+            // SAFETY: same contract as the caller's.
+            unsafe { System.realloc(ptr, layout, new_size) }
+        }
+    }
+
+    /// Allocations made by `f` on this thread.
+    pub fn count(f: impl FnOnce()) -> u64 {
+        COUNT.with(|c| c.set(0));
+        ENABLED.with(|e| e.set(true));
+        f();
+        ENABLED.with(|e| e.set(false));
+        COUNT.with(Cell::get)
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: counting_alloc::Counting = counting_alloc::Counting;
+
+#[test]
+fn steady_state_insert_sample_and_update_allocate_nothing() {
+    use protocol::replay_to_learner::AlignedBuffer;
+    use rand::SeedableRng;
+    use replay_server::bench::FrameSet;
+    use replay_server::{FrameCodec, ReplayTable, Sequencer, TableConfig};
+    let size = 32;
+    let frames = FrameSet::load(size, &[]).unwrap();
+    let mut table = ReplayTable::new(TableConfig {
+        capacity: 300,
+        n_step: 5,
+        priority_exponent: 0.6,
+        importance_exponent: 0.4,
+        codec: FrameCodec::Lz4,
+        frame_width: size,
+        frame_height: size,
+        frame_channels: 3,
+    })
+    .unwrap();
+    let mut seqs = [Sequencer::new(0, 1), Sequencer::new(1, 2)];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut buf = AlignedBuffer::new(table.batch_header(16, 0).payload_bytes as usize);
+    let mut step = 0u64;
+    let mut round = |table: &mut ReplayTable, buf: &mut AlignedBuffer, n: u64| {
+        for _ in 0..n {
+            for (actor, seq) in seqs.iter_mut().enumerate() {
+                let t = (step % 51) as u32;
+                let mut h = TransitionHeader {
+                    episode_id: step / 51,
+                    step: t,
+                    flags: if t == 0 { flags::FIRST } else { 0 }
+                        | if t == 50 {
+                            flags::LAST | flags::TRUNCATED
+                        } else {
+                            0
+                        },
+                    action_dim: 9,
+                    frame_width: size,
+                    frame_height: size,
+                    ..Default::default()
+                };
+                seq.stamp(&mut h);
+                table.insert(&h, frames.get(step + actor as u64 * 13));
+            }
+            step += 1;
+            if table.items() > 0 {
+                let header = table.sample_batch(&mut rng, 16, step, buf).unwrap();
+                let keys: [u64; 4] = {
+                    let v = protocol::replay_to_learner::BatchView::new(&header, buf.as_bytes())
+                        .unwrap();
+                    [v.keys[0], v.keys[1], v.keys[2], v.keys[3]]
+                };
+                for (i, k) in keys.into_iter().enumerate() {
+                    table.update_priority(k, i as f32);
+                }
+            }
+        }
+    };
+    // Warm up: the ring wraps 40 times, so every slot's frame buffer has
+    // held every frame its position in the cycle gets (buffers only grow).
+    round(&mut table, &mut buf, 6000);
+    let allocations = counting_alloc::count(|| round(&mut table, &mut buf, 500));
+    assert_eq!(
+        allocations, 0,
+        "the steady state allocated {allocations} times"
+    );
+}
