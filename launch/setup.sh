@@ -8,7 +8,9 @@ debian_packages=(
     libmujoco-samples   # mujoco-testspeed, the baseline of `actor bench`
     mesa-vulkan-drivers # lavapipe: software Vulkan for the wgpu renderer
     libvulkan1          # the Vulkan loader
-    libegl1             # GL fallback (llvmpipe) for wgpu
+    libegl1             # EGL loader for wgpu's GL backend
+    libegl-mesa0        # Mesa EGL (llvmpipe: the renderer's default without a GPU)
+    libgl1-mesa-dri     # llvmpipe itself
     python3-venv        # the PyTorch reference benchmark's virtual environment
 )
 python_packages=(
