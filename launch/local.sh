@@ -241,8 +241,8 @@ while [ -z "$reason" ]; do
         wait "${pid_of[learner]}" 2>/dev/null
         rc=$?
         unset "pid_of[learner]"
-        if [ "$rc" = 0 ] && [ -n "$learner_steps" ]; then
-            reason="learner finished $learner_steps steps"
+        if [ "$rc" = 0 ]; then
+            reason="learner finished (${learner_steps:-learner.max_steps} steps)"
         else
             reason="learner exited with status $rc; see $run_dir/learner.log"
             exit_status=1

@@ -30,8 +30,15 @@ pub struct BenchArgs {
 /// `env_steps_per_s_publish_on` and `env_steps_per_s_publish_off`),
 /// measured in the same bench run. The fields returned are merged into the
 /// bench's JSON line. None exist until the runtime lands.
-pub fn runtime_figures(_args: &BenchArgs) -> Result<Map<String, Value>, ActorError> {
-    Ok(Map::new())
+pub fn runtime_figures(args: &BenchArgs) -> Result<Map<String, Value>, ActorError> {
+    let size = args
+        .image_size
+        .unwrap_or_else(|| args.task.default_image_size());
+    let figures = crate::run::transport_overhead(args.task.task(), size, args.seconds * 2.0)?;
+    match serde_json::to_value(figures).expect("figures serialise") {
+        Value::Object(m) => Ok(m),
+        _ => unreachable!("TransportOverhead serialises as an object"),
+    }
 }
 
 /// Measures every figure, prints them (one JSON line with `--json`) and

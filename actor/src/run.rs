@@ -155,6 +155,9 @@ pub struct ActorStats {
     pub dropped_no_receiver: u64,
     /// The replay server's queue stayed full past [`INSERT_TIMEOUT`].
     pub dropped_backpressure: u64,
+    /// The send failed (a stop request interrupted a send waiting on a full
+    /// replay queue): `published - delivered - the two above`.
+    pub dropped_send_failed: u64,
     pub params_received: u64,
     /// Parameter blobs refused (other layout version, or not loadable).
     pub params_rejected: u64,
@@ -515,7 +518,7 @@ impl<K: Sink> Actor<K> {
             if episode.done {
                 break;
             }
-            if pull && self.stats.env_steps % pull_interval == 0 {
+            if pull && self.stats.env_steps.is_multiple_of(pull_interval) {
                 self.pull_params()?;
             }
             if self.termination_requested() {
@@ -619,7 +622,24 @@ impl<K: Sink> Actor<K> {
             s.delivered += 1;
             f.write(&s)?;
         }
-        match sink.send(header)? {
+        let delivery = match sink.send(header) {
+            Ok(d) => d,
+            // SIGTERM interrupts a send that waits on a full replay queue:
+            // the transition is counted as `dropped_send_failed` and the
+            // actor stops cleanly.
+            Err(e) if sink.termination_requested() => {
+                tracing::info!(error = %e, "send interrupted by the stop request");
+                ep.done = true;
+                ep.outcome.interrupted = true;
+                self.flush_stats(false)?;
+                return Ok(());
+            }
+            Err(e) => {
+                self.flush_stats(false)?;
+                return Err(e);
+            }
+        };
+        match delivery {
             Delivery::Delivered => {}
             Delivery::NoReceiver => {
                 tracing::trace!("no replay server connected; transition dropped");
@@ -708,6 +728,9 @@ fn with_sink_counters<K: Sink>(mut s: ActorStats, sink: &K, started: &Instant) -
     s.delivered = c.delivered;
     s.dropped_no_receiver = c.dropped_no_receiver;
     s.dropped_backpressure = c.dropped_backpressure;
+    s.dropped_send_failed = c
+        .published
+        .saturating_sub(c.delivered + c.dropped_no_receiver + c.dropped_backpressure);
     s.params_received = c.params_received;
     s.uptime_s = started.elapsed().as_secs_f64();
     s
@@ -828,7 +851,7 @@ fn eval_loop(
     let mut episode = 0u64;
     let base_seed = mix(config.run.seed ^ 0x5EED_E7A1);
     while !actor.termination_requested() {
-        if episode % per_round == 0 || !actor.has_policy() {
+        if episode.is_multiple_of(per_round) || !actor.has_policy() {
             actor.pull_params()?;
         }
         if !actor.has_policy() {
@@ -882,33 +905,45 @@ pub struct TransportOverhead {
     /// Mean step time, rendering into the loaned sample and publishing to a
     /// replay-side subscriber in another thread.
     pub step_ms_publish_on: f64,
-    /// `on / off - 1`.
+    pub env_steps_per_s_publish_off: f64,
+    pub env_steps_per_s_publish_on: f64,
+    /// `on / off - 1` (the target: at most 0.05).
     pub transport_overhead: f64,
-    pub steps_per_round: u64,
     pub rounds: u32,
 }
 
-/// Mean milliseconds per environment step over at least `steps` steps.
-fn time_steps<K: Sink>(a: &mut Actor<K>, steps: u64) -> Result<f64, RunError> {
+/// Mean milliseconds per environment step over `seconds` of acting.
+fn time_steps<K: Sink>(a: &mut Actor<K>, seconds: f64) -> Result<f64, RunError> {
     let before = a.stats.env_steps;
     let episode_steps = a.config.env.episode_steps;
     let started = Instant::now();
-    while a.stats.env_steps - before < steps {
-        let seed = a.next_episode_seed();
-        a.run_episode(seed, episode_steps, false)?;
+    let seed = a.next_episode_seed();
+    let mut episode = a.begin_episode(seed);
+    while started.elapsed().as_secs_f64() < seconds {
+        if episode.done {
+            let seed = a.next_episode_seed();
+            episode = a.begin_episode(seed);
+        }
+        a.step(&mut episode, episode_steps)?;
     }
-    Ok(started.elapsed().as_secs_f64() * 1e3 / (a.stats.env_steps - before) as f64)
+    let steps = (a.stats.env_steps - before).max(1);
+    Ok(started.elapsed().as_secs_f64() * 1e3 / steps as f64)
 }
 
-/// Measures what publishing adds to an actor's step: `rounds` alternating
-/// rounds of `steps` environment steps (random actions: no network, so the
-/// ratio is the worst case) with publishing off, then on, over a private
-/// run id whose receiving side drains the queue in a second thread.
-pub fn measure_transport_overhead(
-    config: &Config,
-    steps: u64,
-    rounds: u32,
+/// Measures what publishing adds to an actor's step on `task` at
+/// `image_size`: alternating rounds (publishing off, then on) filling
+/// `seconds` in all, over a private run id whose receiving side drains the
+/// queue in a second thread (as a replay server would). Actions are random
+/// (no network), so the step is as short as it gets and the ratio is the
+/// worst case. `actor bench` reports it.
+pub fn transport_overhead(
+    task: protocol::config::Task,
+    image_size: u32,
+    seconds: f64,
 ) -> Result<TransportOverhead, RunError> {
+    let mut config = Config::default();
+    config.env.task = task;
+    config.env.image_size = image_size;
     let run_id = RunId::new(&format!("bench-{}", std::process::id()))?;
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
@@ -943,32 +978,33 @@ pub fn measure_transport_overhead(
             message,
         }));
     }
-    let mut off = Actor::new(
-        config.clone(),
-        NullSink::new(config.env.image_size),
-        0,
-        false,
-    )?;
-    let mut on = Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, 0, false)?;
-    // Warm up both (renderer creation, page faults in the segments).
-    time_steps(&mut off, steps)?;
-    time_steps(&mut on, steps)?;
-    let (mut total_off, mut total_on) = (0.0, 0.0);
-    for _ in 0..rounds.max(1) {
-        total_off += time_steps(&mut off, steps)?;
-        total_on += time_steps(&mut on, steps)?;
-    }
+    let result = (|| {
+        let mut off = Actor::new(config.clone(), NullSink::new(image_size), 0, false)?;
+        let mut on = Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, 0, false)?;
+        let rounds = 4u32;
+        let slice = (seconds / f64::from(2 * rounds + 2)).max(0.05);
+        // Warm up both (renderer creation, page faults in the segments).
+        time_steps(&mut off, slice)?;
+        time_steps(&mut on, slice)?;
+        let (mut total_off, mut total_on) = (0.0, 0.0);
+        for _ in 0..rounds {
+            total_off += time_steps(&mut off, slice)?;
+            total_on += time_steps(&mut on, slice)?;
+        }
+        let r = f64::from(rounds);
+        let (off_ms, on_ms) = (total_off / r, total_on / r);
+        Ok(TransportOverhead {
+            step_ms_publish_off: off_ms,
+            step_ms_publish_on: on_ms,
+            env_steps_per_s_publish_off: 1e3 / off_ms,
+            env_steps_per_s_publish_on: 1e3 / on_ms,
+            transport_overhead: on_ms / off_ms - 1.0,
+            rounds,
+        })
+    })();
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = receiver.join();
-    let r = f64::from(rounds.max(1));
-    let (off_ms, on_ms) = (total_off / r, total_on / r);
-    Ok(TransportOverhead {
-        step_ms_publish_off: off_ms,
-        step_ms_publish_on: on_ms,
-        transport_overhead: on_ms / off_ms - 1.0,
-        steps_per_round: steps,
-        rounds: rounds.max(1),
-    })
+    result
 }
 
 #[cfg(test)]

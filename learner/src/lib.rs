@@ -2,7 +2,13 @@
 //!
 //! - [`bench`]: `learner bench`, the timing of one full update (critic,
 //!   policy, D) at a profile's batch size.
-//!
-//! The training loop (`learner train`) is added by the runtime.
+//! - [`train`]: `learner train`, the learner process of a distributed run
+//!   (batches from the replay server, updates, priorities, parameter
+//!   broadcast, checkpoints, metrics), plus the small tools the launch
+//!   scripts call (`config-get`, `config-set`, `cleanup`, `summarize`).
+//! - [`lockstep`]: `learner train --lockstep`: actor, replay and learner in
+//!   one process, in a fixed order, reproducible from a seed.
 
 pub mod bench;
+pub mod lockstep;
+pub mod train;

@@ -127,7 +127,7 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     }
     let sink = TableSink::new(&config, 0)?;
     let mut actor = Actor::new(config.clone(), sink, 0, false).map_err(actor_err)?;
-    let mut sample_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5A3F_1E);
+    let mut sample_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005A_3F1E);
     let b = config.d4pg.batch_size;
     let per_update = args.env_steps_per_update.unwrap_or_else(|| {
         let spi = f64::from(config.replay.samples_per_insert).max(1e-9);
@@ -187,7 +187,7 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
             actor.sink_mut().table.update_priority(e.key, e.priority);
         }
         let step = trainer.learner.step();
-        if step % publish_every == 0 {
+        if step.is_multiple_of(publish_every) {
             let n = trainer.learner.write_blob(&mut blob)?;
             if actor.apply_params(&blob[..n], step).map_err(actor_err)? {
                 report.param_versions_applied += 1;

@@ -30,10 +30,27 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
-    // `Train { .. }` (the training loop) is added here by the runtime.
+    /// Train: the learner process of a run, or --lockstep in one process.
+    Train(learner::train::TrainArgs),
+    /// Print values of a validated config, one per line (for scripts).
+    ConfigGet(learner::train::tools::ConfigGetArgs),
+    /// Write a copy of a config with values replaced (for scripts).
+    ConfigSet(learner::train::tools::ConfigSetArgs),
+    /// Remove the shared memory dead processes of a run left behind.
+    Cleanup(learner::train::tools::CleanupArgs),
+    /// Merge a run directory's stats files into summary.json.
+    Summarize(learner::train::summary::SummarizeArgs),
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() {
+    if let Err(error) = run() {
+        // One line: the error and its causes, separated by colons.
+        eprintln!("learner: error: {error:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> anyhow::Result<()> {
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
@@ -68,6 +85,23 @@ fn main() -> anyhow::Result<()> {
                 iters,
             };
             learner::bench::run_bench_with(&cfg, &options)?;
+        }
+        Command::Train(args) => learner::train::run(&args)?,
+        Command::ConfigGet(args) => {
+            for value in learner::train::tools::config_get(&args.config, &args.keys)? {
+                println!("{value}");
+            }
+        }
+        Command::ConfigSet(args) => {
+            learner::train::tools::config_set(&args.config, &args.out, &args.assignments)?
+        }
+        Command::Cleanup(args) => {
+            let cleaned = learner::train::tools::cleanup(&args)?;
+            println!("{cleaned}");
+        }
+        Command::Summarize(args) => {
+            let summary = learner::train::summary::summarize(&args)?;
+            println!("{}", serde_json::to_string(&summary)?);
         }
     }
     Ok(())

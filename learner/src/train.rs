@@ -420,11 +420,22 @@ fn train_loop(
     let mut last_log = Instant::now();
     let mut last_stats = Instant::now();
     let mut wait_started = Instant::now();
+    let mut last_request = Instant::now();
     while !link.termination_requested() {
         if max_steps > 0 && trainer.learner.step() >= max_steps {
             break;
         }
         let Some(sample) = link.recv_batch(Duration::from_millis(100))? else {
+            // Credits sent before the replay server subscribed are lost
+            // (the channel keeps no history), so an idle learner asks
+            // again. The server caps credits at MAX_BATCH_CREDITS, so a
+            // repeated request never grants more batches than that.
+            if wait_started.elapsed() >= Duration::from_secs(1)
+                && last_request.elapsed() >= Duration::from_secs(1)
+            {
+                link.request_batches(MAX_BATCH_CREDITS as u32, trainer.learner.step())?;
+                last_request = Instant::now();
+            }
             continue;
         };
         let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
@@ -449,10 +460,10 @@ fn train_loop(
             replay_size: header.replay_size,
             replay_inserts: header.inserts,
         })?;
-        if step % publish_every == 0 {
+        if step.is_multiple_of(publish_every) {
             publish_params(trainer, link, stats)?;
         }
-        if checkpoint_every > 0 && step % checkpoint_every == 0 {
+        if checkpoint_every > 0 && step.is_multiple_of(checkpoint_every) {
             trainer.learner.save_checkpoint(checkpoint_dir)?;
             stats.checkpoints_written += 1;
         }

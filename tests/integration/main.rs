@@ -1,1 +1,9 @@
-//! Cross-process integration tests (real binaries, real shared memory).
+//! Cross-process integration tests: the real `actor`, `replay-server` and
+//! `learner` binaries and `launch/local.sh`, on `configs/smoke.toml` with a
+//! small demonstrations file recorded once per test run, over real iceoryx2
+//! shared memory. Every wait is bounded; no test asserts a duration.
+
+mod bad_input;
+mod faults;
+mod lockstep;
+mod runs;

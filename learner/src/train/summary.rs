@@ -43,6 +43,9 @@ pub struct Dropped {
     pub no_receiver: u64,
     /// Actor side: the replay queue stayed full past the insert timeout.
     pub backpressure: u64,
+    /// Actor side: the send failed (interrupted by the stop request while
+    /// waiting on a full replay queue).
+    pub send_failed: u64,
     /// Replay side: sender spoke another protocol version.
     pub protocol_version: u64,
     /// Replay side: frame geometry did not match the config.
@@ -87,9 +90,12 @@ pub struct Summary {
     pub eval_episodes: u64,
     /// Mean highest dense stage reached per evaluation episode.
     pub eval_mean_dense_stage: Option<f64>,
+    /// Total environment steps per second of the training actors (each
+    /// actor's steps over its time alive, summed over actors).
     pub env_steps_per_s: f64,
+    /// The learner's updates over its time alive.
     pub learner_steps_per_s: f64,
-    /// Transitions stored by the replay server per second of the run.
+    /// Transitions stored per second of the replay server's uptime.
     pub transitions_per_s: f64,
     /// Files that were expected but missing or unreadable.
     pub missing: Vec<String>,
@@ -135,7 +141,10 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
     entries.sort();
     // (actor id) -> (incarnation number, param version) of the newest.
     let mut newest: BTreeMap<u64, (u64, u64)> = BTreeMap::new();
-    let (mut no_receiver, mut backpressure, mut delivered, mut killed_delivered) = (0, 0, 0, 0);
+    // (actor id) -> (env steps, seconds alive), over its incarnations.
+    let mut acting: BTreeMap<u64, (u64, f64)> = BTreeMap::new();
+    let (mut no_receiver, mut backpressure, mut send_failed) = (0, 0, 0);
+    let (mut delivered, mut killed_delivered) = (0, 0);
     for path in &entries {
         let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
             continue;
@@ -161,6 +170,7 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
         delivered += num(&v, "delivered");
         no_receiver += num(&v, "dropped_no_receiver");
         backpressure += num(&v, "dropped_backpressure");
+        send_failed += num(&v, "dropped_send_failed");
         if v.get("final_record").and_then(Value::as_bool) != Some(true) {
             s.actor_incarnations_killed += 1;
             killed_delivered += num(&v, "delivered");
@@ -171,6 +181,9 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
         }
         s.actor_steps += num(&v, "env_steps");
         let id = num(&v, "actor_id");
+        let a = acting.entry(id).or_default();
+        a.0 += num(&v, "env_steps");
+        a.1 += v.get("uptime_s").and_then(Value::as_f64).unwrap_or(0.0);
         let version = num(&v, "param_version_applied");
         let e = newest.entry(id).or_insert((incarnation, version));
         if incarnation >= e.0 {
@@ -211,9 +224,11 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
     let d = &mut s.transitions_dropped;
     d.no_receiver = no_receiver;
     d.backpressure = backpressure;
+    d.send_failed = send_failed;
     let explained = s.transitions_stored
         + d.no_receiver
         + d.backpressure
+        + d.send_failed
         + d.protocol_version
         + d.malformed
         + d.evaluation
@@ -231,6 +246,7 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
     }
     d.total = d.no_receiver
         + d.backpressure
+        + d.send_failed
         + d.protocol_version
         + d.malformed
         + d.evaluation
@@ -254,9 +270,25 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
             s.eval_mean_dense_stage = Some(stage / n as f64);
         }
     }
-    if s.duration_s > 0.0 {
-        s.env_steps_per_s = s.actor_steps as f64 / s.duration_s;
-        s.transitions_per_s = s.transitions_stored as f64 / s.duration_s;
+    // Rates over the time each process was up (startup and the shutdown
+    // grace period of the launcher excluded).
+    s.env_steps_per_s = acting
+        .values()
+        .filter(|(_, t)| *t > 0.0)
+        .map(|(n, t)| *n as f64 / t)
+        .sum();
+    let replay_uptime = s
+        .replay
+        .get("uptime_s")
+        .and_then(Value::as_f64)
+        .unwrap_or(0.0);
+    let seconds = if replay_uptime > 0.0 {
+        replay_uptime
+    } else {
+        s.duration_s
+    };
+    if seconds > 0.0 {
+        s.transitions_per_s = s.transitions_stored as f64 / seconds;
     }
     super::write_json_atomic(&dir.join("summary.json"), &s)?;
     Ok(s)

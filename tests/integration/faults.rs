@@ -1,0 +1,162 @@
+//! Crashes: a killed actor, a killed run's leftovers, a dead learner.
+
+use crate::runs::checked_summary;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+use system_tests::*;
+
+#[test]
+fn a_killed_actor_is_restarted_and_the_others_go_on() {
+    let f = fixture();
+    let id = run_id("kill9");
+    let dir = f.dir.join(&id);
+    let config = f.config.to_string_lossy().into_owned();
+    let launcher = spawn_local(&[
+        "--config",
+        &config,
+        "--actors",
+        "2",
+        "--run-id",
+        &id,
+        "--run-dir",
+        dir.to_str().unwrap(),
+        "--minutes",
+        "4",
+    ]);
+    let first = dir.join("actor-0.r0.stats.json");
+    let other = dir.join("actor-1.r0.stats.json");
+    let learner = dir.join("learner.stats.json");
+    let started = wait_until(Duration::from_secs(120), || {
+        read_json(&first).is_some_and(|v| field(&v, "published") >= 30)
+            && read_json(&learner).is_some_and(|v| field(&v, "learner_steps") >= 1)
+    });
+    if !started {
+        signal(launcher.id(), "TERM");
+        let out = wait_output(launcher, Duration::from_secs(60), "launch/local.sh");
+        panic!("the run did not get going: {}", text(&out));
+    }
+    let victim = field(&read_json(&first).unwrap(), "pid") as u32;
+    let others_before = field(&read_json(&other).unwrap(), "published");
+    let learner_before = field(&read_json(&learner).unwrap(), "learner_steps");
+    signal(victim, "KILL");
+    let restarted = dir.join("actor-0.r1.stats.json");
+    let recovered = wait_until(Duration::from_secs(120), || {
+        read_json(&restarted).is_some_and(|v| field(&v, "published") >= 10)
+            && read_json(&other).is_some_and(|v| field(&v, "published") > others_before + 10)
+            && read_json(&learner).is_some_and(|v| field(&v, "learner_steps") > learner_before)
+    });
+    signal(launcher.id(), "TERM");
+    let out = wait_output(launcher, Duration::from_secs(90), "launch/local.sh");
+    assert!(
+        recovered,
+        "no recovery after kill -9 of actor 0: {}",
+        text(&out)
+    );
+    assert!(!pid_alive(victim));
+    let s = checked_summary(&dir, &id);
+    assert_eq!(field(&s, "actor_restarts"), 1, "{s}");
+    assert_eq!(field(&s, "actor_incarnations_killed"), 1, "{s}");
+    assert_eq!(
+        field(&s["replay"], "actor_incarnations"),
+        4,
+        "2 actors, 1 restart, eval: {s}"
+    );
+}
+
+#[test]
+fn shared_memory_of_a_killed_run_is_cleaned_at_start() {
+    let f = fixture();
+    let id = run_id("stale");
+    let dir = f.dir.join(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    // A run whose processes all die with SIGKILL.
+    let replay_stats = dir.join("crashed-replay.json");
+    let mut replay = Command::new(bin("replay-server"))
+        .arg("--config")
+        .arg(&f.config)
+        .args(["--run-id", &id, "--max-seconds", "120"])
+        .arg("--stats")
+        .arg(&replay_stats)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut actor = Command::new(bin("actor"))
+        .arg("run")
+        .arg("--config")
+        .arg(&f.config)
+        .args(["--run-id", &id, "--actor-id", "0"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let receiving = wait_until(Duration::from_secs(60), || {
+        read_json(&replay_stats).is_some_and(|v| field(&v, "transitions_received") > 0)
+    });
+    signal(actor.id(), "KILL");
+    signal(replay.id(), "KILL");
+    let _ = actor.wait();
+    let _ = replay.wait();
+    assert!(receiving, "the crashed run never moved a transition");
+    // A new run with the same id starts, works and cleans up.
+    let config = f.config.to_string_lossy().into_owned();
+    let out = run_local(
+        &[
+            "--config",
+            &config,
+            "--actors",
+            "1",
+            "--run-id",
+            &id,
+            "--run-dir",
+            dir.to_str().unwrap(),
+            "--learner-steps",
+            "10",
+            "--no-eval",
+        ],
+        Duration::from_secs(240),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    let s = checked_summary(&dir, &id);
+    assert!(field(&s, "learner_steps") >= 10);
+}
+
+#[test]
+fn a_dead_learner_stops_the_run_with_a_message() {
+    let f = fixture();
+    let id = run_id("deadlearner");
+    let dir = f.dir.join(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    let garbage = dir.join("not-demos.mcap");
+    std::fs::write(&garbage, b"this is not an MCAP file").unwrap();
+    let config = write_config(
+        &dir,
+        "garbage-demos.toml",
+        &[("run.demos", &quote(&garbage))],
+    );
+    let out = run_local(
+        &[
+            "--config",
+            config.to_str().unwrap(),
+            "--actors",
+            "1",
+            "--run-id",
+            &id,
+            "--run-dir",
+            dir.to_str().unwrap(),
+            "--learner-steps",
+            "10",
+        ],
+        Duration::from_secs(120),
+    );
+    assert!(!out.status.success(), "{}", text(&out));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("local.sh: learner exited with status 1"),
+        "{}",
+        text(&out)
+    );
+    let log = std::fs::read_to_string(dir.join("learner.log")).unwrap();
+    assert!(log.contains("not an MCAP file"), "{log}");
+    assert_nothing_left(&dir, &id);
+}
