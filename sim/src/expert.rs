@@ -378,6 +378,20 @@ impl ScriptedExpert {
             self.jacp = vec![0.0; 3 * nv];
             self.jacr = vec![0.0; 3 * nv];
         }
+        if self.total_steps == 0
+            && let Place::Table(xy) = self.place
+        {
+            // Keep the "wrong place" away from the pink block.
+            let pink = env.block_pose(Block::Pink).pos;
+            if ((xy[0] - pink[0]).powi(2) + (xy[1] - pink[1]).powi(2)).sqrt() < 0.1 {
+                let y = if pink[1] > 0.0 {
+                    pink[1] - 0.15
+                } else {
+                    pink[1] + 0.15
+                };
+                self.place = Place::Table([xy[0], y]);
+            }
+        }
         let s = self.style;
         let grip = env.grip_pos();
         let hand = env.data().site_mat(env.grip_site());

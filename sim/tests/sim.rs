@@ -269,12 +269,34 @@ fn non_expert_behaviours_do_not_stack() {
         env.reset(seed);
         let mut expert = ScriptedExpert::new(Demonstrator::NonExpert, seed);
         let behaviour = expert.behaviour().unwrap();
+        let start = env.block_pose(Block::Orange).pos;
         let mut ever = false;
+        let mut highest = 0.0f64;
         for _ in 0..300 {
             let a = expert.act(&env);
             ever |= env.step(&a).success;
+            highest = highest.max(env.block_pose(Block::Orange).pos[2]);
         }
         assert!(!ever, "{behaviour:?} stacked");
+        let end = env.block_pose(Block::Orange).pos;
+        let moved = ((end[0] - start[0]).powi(2) + (end[1] - start[1]).powi(2)).sqrt();
+        match behaviour {
+            NonExpertBehaviour::LiftAndDrop => {
+                assert!(highest > 0.1, "lifted to {highest}");
+                assert!(
+                    end[2] < BLOCK_HALF + 0.01,
+                    "dropped back to the table: {end:?}"
+                );
+            }
+            NonExpertBehaviour::WrongPlace => {
+                assert!(highest > 0.08, "carried at {highest}");
+                assert!(
+                    moved > 0.03 && end[2] < BLOCK_HALF + 0.01,
+                    "placed elsewhere: {start:?} -> {end:?}"
+                );
+            }
+            NonExpertBehaviour::RandomMotion | NonExpertBehaviour::WrongOrder => {}
+        }
         if behaviour == NonExpertBehaviour::WrongOrder {
             let o = env.block_pose(Block::Orange).pos;
             let p = env.block_pose(Block::Pink).pos;
