@@ -316,12 +316,12 @@ fn conv_threads_and_chunks_agree_with_one_thread() {
         let out = side / stride;
         let g = random(&[5, 7, out, out], 31);
         let run = |threads: usize| {
-            set_threads(threads);
-            let mut m = Conv2d::new("c", 6, 7, stride, &mut rng(32));
-            let y = m.forward(&x).clone();
-            let dx = m.backward(&g).clone();
-            set_threads(1);
-            (y, dx, m.weight.grad.clone(), m.bias.grad.clone())
+            crate::with_threads(threads, || {
+                let mut m = Conv2d::new("c", 6, 7, stride, &mut rng(32));
+                let y = m.forward(&x).clone();
+                let dx = m.backward(&g).clone();
+                (y, dx, m.weight.grad.clone(), m.bias.grad.clone())
+            })
         };
         let one = run(1);
         let two = run(2);
@@ -398,11 +398,9 @@ fn norms_and_activations_agree_across_threads() {
     let x = random(&[4, 4, 64, 64], 50);
     let g = random(&[4, 4, 64, 64], 51);
     let run = |threads: usize, m: &mut dyn Module| {
-        set_threads(threads);
         zero_grad(m);
-        let y = m.forward(&x).clone();
-        let dx = m.backward(&g).clone();
-        set_threads(1);
+        let (y, dx) =
+            crate::with_threads(threads, || (m.forward(&x).clone(), m.backward(&g).clone()));
         let mut grads = Vec::new();
         m.visit_params(&mut |p| grads.extend_from_slice(&p.grad));
         (y.data, dx.data, grads)

@@ -6,3 +6,14 @@ mod gradients;
 mod io;
 mod memory;
 mod optim;
+
+/// Runs `f` with `nn::set_threads(threads)`, one such test at a time (the
+/// setting is global to the process), then restores 1 thread.
+pub fn with_threads<R>(threads: usize, f: impl FnOnce() -> R) -> R {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = LOCK.lock().unwrap_or_else(|e| e.into_inner());
+    nn::set_threads(threads);
+    let out = f();
+    nn::set_threads(1);
+    out
+}

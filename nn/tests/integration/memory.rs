@@ -139,19 +139,34 @@ fn steady_state_training_step_allocates_nothing() {
     };
     // The probe: the counter does count.
     assert!(counter::allocations_in(|| drop(std::hint::black_box(vec![0u8; 16]))) > 0);
-    // The multi-threaded conv path runs on the calling thread too (its share).
-    for threads in [1, 2] {
-        set_threads(threads);
+    // One thread: nothing at all.
+    let single = crate::with_threads(1, || {
         step(&mut net);
-        let n = counter::allocations_in(|| {
+        counter::allocations_in(|| {
             for _ in 0..3 {
                 step(&mut net);
             }
-        });
-        set_threads(1);
-        assert_eq!(
-            n, 0,
-            "{threads} threads: {n} allocations in 3 steady-state steps"
-        );
-    }
+        })
+    });
+    assert_eq!(
+        single, 0,
+        "1 thread: {single} allocations in 3 steady-state steps"
+    );
+    // Two threads: our buffers are reused just the same (the calling thread
+    // runs a share of every parallel region). Rayon's global job queue itself
+    // allocates one block per 63 jobs injected from outside its pool, so
+    // the 24 parallel regions of 3 steps may show one such block; a
+    // per-call allocation anywhere would show dozens.
+    let two = crate::with_threads(2, || {
+        step(&mut net);
+        counter::allocations_in(|| {
+            for _ in 0..3 {
+                step(&mut net);
+            }
+        })
+    });
+    assert!(
+        two <= 1,
+        "2 threads: {two} allocations in 3 steady-state steps"
+    );
 }
