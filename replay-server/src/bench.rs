@@ -347,11 +347,12 @@ fn ingest(exe: &Path, o: &BenchOptions, size: u32) -> anyhow::Result<(u64, f64)>
 fn filled_table(
     frames: &FrameSet,
     size: u32,
+    capacity: usize,
     count: usize,
     n_step: usize,
     codec: FrameCodec,
 ) -> ReplayTable {
-    let mut t = table_with(size, count, n_step, codec);
+    let mut t = table_with(size, capacity, n_step, codec);
     let mut seq = Sequencer::new(0, 1);
     for i in 0..count as u64 {
         let mut h = TransitionHeader {
@@ -376,7 +377,7 @@ fn batch_assembly(
     let run_id = bench_run_id(&format!("batch{size}-{threads}-{codec:?}"));
     let frames = FrameSet::load(size, &o.frames_mcap)?;
     let fill_started = Instant::now();
-    let mut t = filled_table(&frames, size, 20_000, o.n_step, codec);
+    let mut t = filled_table(&frames, size, 20_000, 20_000, o.n_step, codec);
     let insert_us = fill_started.elapsed().as_secs_f64() * 1e6 / 20_000.0;
     t.set_decode_threads(threads);
     let header = t.batch_header(o.batch_size, 0);
@@ -497,6 +498,12 @@ pub fn run(exe: &Path, o: &BenchOptions) -> anyhow::Result<BenchFigures> {
     let (batch_ms_128_2_threads, _, _, _) = batch_assembly(o, 128, 2, lz4)?;
     tracing::info!(batch_ms_64, batch_ms_128, "batch assembly done");
     let (param_broadcast_ms, memcpy_ms) = broadcast(exe, o)?;
+    // Memory in the steady state: the ring has wrapped three times, so the
+    // grow-only frame buffers carry their slack.
+    let frames = FrameSet::load(128, &o.frames_mcap)?;
+    let wrapped = filled_table(&frames, 128, 10_000, 30_000, o.n_step, FrameCodec::Lz4);
+    drop(t128);
+    let t128 = wrapped;
     let fb = 128 * 128 * 3;
     let bpt = t128.bytes_per_stored_transition();
     Ok(BenchFigures {
