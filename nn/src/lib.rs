@@ -59,6 +59,8 @@
 //! buffers during `forward` and run backpropagation through time in
 //! `backward`.
 
+#![warn(missing_docs)]
+
 mod error;
 mod gemm;
 mod gradcheck;
