@@ -431,6 +431,10 @@ impl Data {
         qvel, qvel_mut, qvel, |m: &ffi::mjModel| m.nv as usize;
         /// Actuator controls (`nu`).
         ctrl, ctrl_mut, ctrl, |m: &ffi::mjModel| m.nu as usize;
+        /// Bias forces (`nv`: Coriolis, centrifugal, gravity) of the last forward pass.
+        qfrc_bias, qfrc_bias_mut, qfrc_bias, |m: &ffi::mjModel| m.nv as usize;
+        /// Forces applied by the user in joint space (`nv`).
+        qfrc_applied, qfrc_applied_mut, qfrc_applied, |m: &ffi::mjModel| m.nv as usize;
         /// Actuator forces (`nu`), valid after a step or forward.
         actuator_force, actuator_force_mut, actuator_force, |m: &ffi::mjModel| m.nu as usize;
     }

@@ -1,7 +1,9 @@
 //! The Jaco block-stacking scene: orange block onto pink block.
 //!
 //! Control at 20 Hz: each [`Env::step`] writes the 9 velocity commands and
-//! runs [`SUBSTEPS`] physics steps of 5 ms.
+//! runs [`SUBSTEPS`] physics steps of 5 ms, with the arm's gravity
+//! compensated (as the real arm's firmware does) so that a zero command
+//! holds the pose.
 //!
 //! # Rewards (paper section 7.4)
 //!
@@ -363,6 +365,17 @@ impl StackEnv {
         out
     }
 
+    /// The Jaco's firmware compensates gravity: each substep applies the
+    /// arm's and fingers' bias forces (gravity and Coriolis, from the last
+    /// forward pass) as joint torques, so a zero command holds the pose
+    /// instead of sagging onto the table.
+    fn compensate_gravity(&mut self) {
+        for &dof in &self.ids.arm_dof {
+            let bias = self.data.qfrc_bias()[dof];
+            self.data.qfrc_applied_mut()[dof] = bias;
+        }
+    }
+
     /// The renderer's adapter description, once a frame has been rendered.
     pub fn adapter_info(&self) -> Option<String> {
         self.renderer.as_ref().map(|r| r.adapter_info())
@@ -472,6 +485,7 @@ impl Env for StackEnv {
     fn step(&mut self, action: &[f32]) -> StepResult {
         write_ctrl(&mut self.data, action);
         for _ in 0..SUBSTEPS {
+            self.compensate_gravity();
             self.data.step();
         }
         self.steps += 1;

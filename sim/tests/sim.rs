@@ -451,3 +451,29 @@ fn environments_can_move_between_threads() {
     assert_send::<WalkerEnv>();
     assert_send::<sim::Data>();
 }
+
+#[test]
+fn zero_command_holds_the_arm_against_gravity() {
+    let mut env = StackEnv::new(64).unwrap();
+    env.reset(4);
+    env.step(&[0.0; 9]);
+    let start = env.grip_pos();
+    for _ in 0..100 {
+        env.step(&[0.0; 9]);
+    }
+    let drift = sim::math::norm(sim::math::sub(env.grip_pos(), start));
+    assert!(drift < 0.005, "grip drifted {drift} m in 5 s");
+    // A command of 1 on joint 1 turns the base at about its rated speed.
+    let q0 = env.arm_qpos()[0];
+    let mut a = [0.0f32; 9];
+    a[0] = 1.0;
+    for _ in 0..10 {
+        env.step(&a);
+    }
+    let speed = (env.arm_qpos()[0] - q0) / 0.5;
+    let rated = sim::stack::MAX_JOINT_SPEED[0];
+    assert!(
+        (speed - rated).abs() < 0.15 * rated,
+        "joint 1 at {speed} rad/s"
+    );
+}
