@@ -51,7 +51,9 @@ pub(crate) fn exp(x: f32) -> f32 {
 /// `alpha * (exp(x) - 1)` for `x <= 0`, `x` above: ELU without a branch.
 #[inline(always)]
 pub(crate) fn elu(x: f32, alpha: f32) -> f32 {
-    x.max(0.0) + alpha * exp_m1(x.min(0.0))
+    let y = x.max(0.0) + alpha * exp_m1(x.min(0.0));
+    // max/min drop a NaN; keep it, so a diverging run shows in the loss.
+    if x.is_nan() { x } else { y }
 }
 
 /// The logistic function, stable for large |x|, without a branch.

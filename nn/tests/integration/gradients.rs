@@ -427,3 +427,48 @@ fn norms_and_activations_agree_across_threads() {
         assert!(close(&one.2, &two.2), "{name}: parameter gradients differ");
     }
 }
+
+#[test]
+fn nan_propagates_through_every_layer_and_loss() {
+    let mut r = rng(60);
+    let mut x = random(&[1, 2, 4, 4], 61);
+    x.data[5] = f32::NAN;
+    let mut layers: Vec<(&str, Box<dyn Module>)> = vec![
+        ("conv", Box::new(Conv2d::new("c", 2, 2, 1, &mut r))),
+        ("instance norm", Box::new(InstanceNorm2d::new("n", 2))),
+        ("elu", Box::new(Elu::new())),
+        ("tanh", Box::new(Tanh::new())),
+        ("sigmoid", Box::new(Sigmoid::new())),
+        ("flatten", Box::new(Flatten::new())),
+        ("residual", Box::new(Residual::new(Box::new(Elu::new())))),
+    ];
+    for (name, m) in &mut layers {
+        assert!(
+            m.forward(&x).data.iter().any(|v| v.is_nan()),
+            "{name} swallowed a NaN"
+        );
+    }
+    let row = Tensor::from_vec([1, 4], vec![0.1, f32::NAN, 0.3, 0.2]);
+    assert!(
+        Linear::new("fc", 4, 3, &mut r)
+            .forward(&row)
+            .data
+            .iter()
+            .any(|v| v.is_nan()),
+        "linear swallowed a NaN"
+    );
+    assert!(
+        LayerNorm::new("ln", 4)
+            .forward(&row)
+            .data
+            .iter()
+            .any(|v| v.is_nan()),
+        "layer norm swallowed a NaN"
+    );
+    let target = Tensor::from_vec([1, 4], vec![0.25; 4]);
+    let (mut grad, mut loss) = (Tensor::default(), [0.0f32]);
+    softmax_cross_entropy(&row, &target, &mut grad, &mut loss);
+    assert!(loss[0].is_nan(), "cross-entropy swallowed a NaN");
+    let bce = sigmoid_bce_with_logits(&[f32::NAN, 0.0], &[1.0, 0.0], &mut [0.0; 2]);
+    assert!(bce.is_nan(), "BCE swallowed a NaN");
+}
