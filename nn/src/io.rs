@@ -116,44 +116,57 @@ pub fn save_safetensors(path: impl AsRef<Path>, modules: &[&dyn Module]) -> Resu
 }
 
 /// Loads every parameter of `modules` from the tensor of its name. Checks
-/// all names and shapes before changing anything; tensors in the file that no
-/// parameter names are ignored.
+/// all names, dtypes (F32) and shapes before changing anything; tensors in
+/// the file that no parameter names are ignored, whatever their dtype.
 pub fn load_safetensors(
     path: impl AsRef<Path>,
     modules: &mut [&mut dyn Module],
 ) -> Result<(), NnError> {
     let path = path.as_ref();
-    let (tensors, _) = read_tensors(path)?;
+    let buffer = std::fs::read(path).map_err(|source| NnError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let st = SafeTensors::deserialize(&buffer).map_err(|e| NnError::Format {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
     let mut problem = None;
     for m in modules.iter() {
         m.visit_params(&mut |p| {
             if problem.is_some() {
                 return;
             }
-            match tensors.get(&p.name) {
-                None => {
-                    problem = Some(NnError::MissingTensor {
-                        path: path.to_path_buf(),
-                        name: p.name.clone(),
-                    })
-                }
-                Some(t) if t.shape != p.shape => {
-                    problem = Some(NnError::ShapeMismatch {
-                        path: path.to_path_buf(),
-                        name: p.name.clone(),
-                        expected: p.shape.clone(),
-                        got: t.shape.clone(),
-                    })
-                }
-                Some(_) => {}
-            }
+            problem = match st.tensor(&p.name) {
+                Err(_) => Some(NnError::MissingTensor {
+                    path: path.to_path_buf(),
+                    name: p.name.clone(),
+                }),
+                Ok(t) if t.dtype() != Dtype::F32 => Some(NnError::DType {
+                    path: path.to_path_buf(),
+                    name: p.name.clone(),
+                    dtype: format!("{:?}", t.dtype()),
+                }),
+                Ok(t) if t.shape() != p.shape.as_slice() => Some(NnError::ShapeMismatch {
+                    path: path.to_path_buf(),
+                    name: p.name.clone(),
+                    expected: p.shape.clone(),
+                    got: t.shape().to_vec(),
+                }),
+                Ok(_) => None,
+            };
         });
     }
     if let Some(e) = problem {
         return Err(e);
     }
     for m in modules.iter_mut() {
-        m.visit_params_mut(&mut |p| p.value.copy_from_slice(&tensors[&p.name].data));
+        m.visit_params_mut(&mut |p| {
+            let t = st.tensor(&p.name).expect("checked above");
+            for (v, b) in p.value.iter_mut().zip(t.data().chunks_exact(4)) {
+                *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+            }
+        });
     }
     Ok(())
 }

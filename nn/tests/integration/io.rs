@@ -140,3 +140,39 @@ fn metadata_survives_a_round_trip() {
     assert_eq!(back["x"], t);
     assert_eq!(meta["step"], "42");
 }
+
+#[test]
+fn load_ignores_other_tensors_of_other_dtypes() {
+    // A file written by Python's safetensors with an extra int64 tensor.
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("mixed.safetensors");
+    let a = Linear::new("fc", 2, 2, &mut ChaCha8Rng::seed_from_u64(11));
+    let mut views = Vec::new();
+    let mut blobs: Vec<(String, Vec<usize>, safetensors::Dtype, Vec<u8>)> = Vec::new();
+    a.visit_params(&mut |p| {
+        blobs.push((
+            p.name.clone(),
+            p.shape.clone(),
+            safetensors::Dtype::F32,
+            p.value.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        ))
+    });
+    blobs.push((
+        "step".into(),
+        vec![1],
+        safetensors::Dtype::I64,
+        7i64.to_le_bytes().to_vec(),
+    ));
+    for (name, shape, dtype, data) in &blobs {
+        views.push((
+            name.clone(),
+            safetensors::tensor::TensorView::new(*dtype, shape.clone(), data).unwrap(),
+        ));
+    }
+    safetensors::serialize_to_file(views, None, &path).unwrap();
+    let mut b = Linear::new("fc", 2, 2, &mut ChaCha8Rng::seed_from_u64(12));
+    load_safetensors(&path, &mut [&mut b]).unwrap();
+    assert_eq!(params(&a), params(&b));
+    // read_tensors, which returns everything, names the tensor it cannot convert.
+    assert!(matches!(read_tensors(&path), Err(NnError::DType { ref name, .. }) if name == "step"));
+}
