@@ -90,7 +90,9 @@ pub struct StepResult {
 /// Privileged physical state, for datasets and analysis.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct PhysicalState {
+    /// Generalised positions (`mjData.qpos`).
     pub qpos: Vec<f64>,
+    /// Generalised velocities (`mjData.qvel`).
     pub qvel: Vec<f64>,
     /// Position and quaternion (w, x, y, z) per block: orange, then pink.
     /// Empty for the walker.

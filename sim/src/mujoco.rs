@@ -24,11 +24,17 @@ const ERROR_BUFFER_LEN: usize = 1000;
 /// The kinds of named MuJoCo objects this crate looks up.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ObjKind {
+    /// `mjOBJ_BODY`.
     Body,
+    /// `mjOBJ_JOINT`.
     Joint,
+    /// `mjOBJ_GEOM`.
     Geom,
+    /// `mjOBJ_SITE`.
     Site,
+    /// `mjOBJ_CAMERA`.
     Camera,
+    /// `mjOBJ_ACTUATOR`.
     Actuator,
 }
 
@@ -328,7 +334,9 @@ impl Model {
 /// One contact between two geoms (ids).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Contact {
+    /// First geom id.
     pub geom1: usize,
+    /// Second geom id.
     pub geom2: usize,
     /// Signed distance (negative: penetration).
     pub dist: f64,

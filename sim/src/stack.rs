@@ -84,22 +84,29 @@ pub const BLOCK_MIN_SEPARATION: f64 = 0.12;
 /// Which block.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Block {
+    /// The block to be stacked (on top).
     Orange,
+    /// The block to stack on (bottom).
     Pink,
 }
 
 /// Pose of a block: position and quaternion (w, x, y, z).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct BlockPose {
+    /// Centre in world coordinates (m).
     pub pos: [f64; 3],
+    /// Orientation quaternion (w, x, y, z).
     pub quat: [f64; 4],
 }
 
 /// The reward-relevant facts of one state.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StackFacts {
+    /// Orange block centre.
     pub orange: [f64; 3],
+    /// Pink block centre.
     pub pink: [f64; 3],
+    /// Grip site (between the finger pads).
     pub grip: [f64; 3],
     /// Some hand geom (palm, finger, pad) touches the orange block.
     pub hand_touches_orange: bool,

@@ -62,9 +62,13 @@ pub fn tolerance(x: f64, lo: f64, hi: f64, margin: f64, value_at_margin: f64, li
 /// The walker reward terms of one state.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct WalkerReward {
+    /// Torso height term in [0, 1].
     pub standing: f64,
+    /// Uprightness term in [0, 1].
     pub upright: f64,
+    /// Speed term in [0, 1].
     pub moving: f64,
+    /// The combined reward in [0, 1].
     pub reward: f64,
 }
 
