@@ -20,13 +20,17 @@ pub fn repo_root() -> PathBuf {
         .to_owned()
 }
 
+/// The cargo target directory.
+pub fn target_dir() -> PathBuf {
+    std::env::var_os("CARGO_TARGET_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo_root().join("target"))
+}
+
 /// `target/release/<name>`, which `cargo test --release --workspace`
 /// builds before any test runs.
 pub fn bin(name: &str) -> PathBuf {
-    let dir = std::env::var_os("CARGO_TARGET_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo_root().join("target"));
-    let path = dir.join("release").join(name);
+    let path = target_dir().join("release").join(name);
     assert!(
         path.is_file(),
         "{} is missing: run `cargo build --release -p actor -p learner -p replay-server` \
@@ -41,7 +45,7 @@ pub fn run_id(name: &str) -> String {
     format!("t{}-{name}", std::process::id())
 }
 
-/// The shared fixture: a temporary directory holding a smoke-profile
+/// The shared fixture: a directory (`target/system-tests/<pid>`) holding a smoke-profile
 /// demonstrations file (3 short expert episodes at 32x32) and
 /// `smoke.toml` pointing at it.
 pub struct Fixture {
@@ -54,11 +58,24 @@ pub struct Fixture {
 pub fn fixture() -> &'static Fixture {
     static FIXTURE: OnceLock<Fixture> = OnceLock::new();
     FIXTURE.get_or_init(|| {
-        let dir = tempfile::Builder::new()
-            .prefix("vima-system-tests-")
-            .tempdir()
-            .expect("temp dir")
-            .keep();
+        // target/system-tests/<pid>: kept after the run for inspection;
+        // the directories of earlier runs (whose process is gone) are
+        // removed here.
+        let base = target_dir().join("system-tests");
+        if let Ok(entries) = std::fs::read_dir(&base) {
+            for e in entries.flatten() {
+                let stale = e
+                    .file_name()
+                    .to_str()
+                    .and_then(|n| n.parse::<u32>().ok())
+                    .is_some_and(|pid| !pid_alive(pid));
+                if stale {
+                    let _ = std::fs::remove_dir_all(e.path());
+                }
+            }
+        }
+        let dir = base.join(std::process::id().to_string());
+        std::fs::create_dir_all(&dir).expect("fixture directory");
         let demos = dir.join("smoke-demos.mcap");
         let out = run_bounded(
             Command::new(bin("actor"))

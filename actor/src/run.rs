@@ -37,8 +37,9 @@
 //! `eval.episodes` episodes. Each episode appends one JSON line to
 //! `--eval-log`: its sparse success (the task's success predicate at the
 //! last step, and whether it ever held), the dense stage reached (the
-//! highest dense reward) and the parameter version. Its transitions are
-//! published flagged `EVALUATION`; the replay server counts and drops them.
+//! highest dense reward) and the parameter version. It publishes nothing:
+//! evaluation transitions are not training data, and the evaluator must not
+//! be throttled by the replay server's rate limiter.
 //!
 //! # Counters
 //!
@@ -237,12 +238,18 @@ pub trait Sink {
     fn incarnation(&self) -> u64;
     /// `true` once the process was asked to stop.
     fn termination_requested(&self) -> bool;
+    /// Whether [`Sink::send`] hands transitions on (and counts them).
+    fn publishes(&self) -> bool {
+        true
+    }
 }
 
 /// The production sink: iceoryx2 shared memory to the replay server.
 pub struct ShmSink<S: Service> {
     link: ActorLink<S>,
     loan: Option<TransitionLoan<S>>,
+    /// Receive-only (the evaluation actor): frames go here, nothing is sent.
+    private_frame: Option<Vec<u8>>,
 }
 
 impl<S: Service> ShmSink<S> {
@@ -251,17 +258,34 @@ impl<S: Service> ShmSink<S> {
         Ok(Self {
             link: ActorLink::open(run_id, actor_id, size, size, INSERT_TIMEOUT)?,
             loan: None,
+            private_frame: None,
         })
+    }
+
+    /// As [`ShmSink::open`], but only receiving parameters: the evaluation
+    /// actor's transitions are not training data, and it must never be
+    /// throttled by the replay server's rate limiter.
+    pub fn open_receive_only(run_id: &RunId, actor_id: u32, size: u32) -> Result<Self, RunError> {
+        let mut sink = Self::open(run_id, actor_id, size)?;
+        sink.private_frame = Some(vec![0; size as usize * size as usize * 3]);
+        Ok(sink)
     }
 }
 
 impl<S: Service> Sink for ShmSink<S> {
     fn begin(&mut self) -> Result<&mut [u8], RunError> {
+        if let Some(frame) = &mut self.private_frame {
+            return Ok(frame);
+        }
         let loan = self.loan.insert(self.link.loan()?);
         Ok(loan.frame_mut())
     }
 
     fn send(&mut self, header: TransitionHeader) -> Result<Delivery, RunError> {
+        if self.private_frame.is_some() {
+            // Receive-only: nothing is published, so nothing is counted.
+            return Ok(Delivery::Delivered);
+        }
         let mut loan = self.loan.take().expect("send follows begin");
         *loan.header_mut() = header;
         Ok(self.link.publish(loan)?)
@@ -284,6 +308,10 @@ impl<S: Service> Sink for ShmSink<S> {
 
     fn termination_requested(&self) -> bool {
         self.link.termination_requested()
+    }
+
+    fn publishes(&self) -> bool {
+        self.private_frame.is_none()
     }
 }
 
@@ -320,6 +348,9 @@ impl Sink for NullSink {
         0
     }
     fn termination_requested(&self) -> bool {
+        false
+    }
+    fn publishes(&self) -> bool {
         false
     }
 }
@@ -370,7 +401,12 @@ impl<S: Service> Actor<ShmSink<S>> {
         actor_id: u32,
         eval: bool,
     ) -> Result<Self, RunError> {
-        let sink = ShmSink::open(run_id, actor_id, config.env.image_size)?;
+        let size = config.env.image_size;
+        let sink = if eval {
+            ShmSink::open_receive_only(run_id, actor_id, size)?
+        } else {
+            ShmSink::open(run_id, actor_id, size)?
+        };
         Self::new(config, sink, actor_id, eval)
     }
 }
@@ -616,7 +652,7 @@ impl<K: Sink> Actor<K> {
         // so a SIGKILL at any point leaves a count that includes every
         // transition that may have reached the replay queue; it is corrected
         // right after if the send did not deliver.
-        if let Some(f) = stats_file.as_mut() {
+        if let Some(f) = stats_file.as_mut().filter(|_| sink.publishes()) {
             let mut s = with_sink_counters(*stats, &*sink, started);
             s.published += 1;
             s.delivered += 1;

@@ -58,8 +58,8 @@ fn a_killed_actor_is_restarted_and_the_others_go_on() {
     assert_eq!(field(&s, "actor_incarnations_killed"), 1, "{s}");
     assert_eq!(
         field(&s["replay"], "actor_incarnations"),
-        4,
-        "2 actors, 1 restart, eval: {s}"
+        3,
+        "2 actors and 1 restart (the evaluator publishes nothing): {s}"
     );
 }
 

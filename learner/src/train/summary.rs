@@ -52,8 +52,6 @@ pub struct Dropped {
     pub malformed: u64,
     /// Replay side: evaluation transitions (not training data).
     pub evaluation: u64,
-    /// Replay side: sequence gaps (sent but never arrived).
-    pub lost_in_transit: u64,
     /// Delivered into the queue of a replay server by an actor incarnation
     /// that was then killed, and not taken out of the queue: the rest of
     /// `published - stored - (the reasons above)`; nonzero only for runs with
@@ -78,6 +76,12 @@ pub struct Summary {
     pub reconciled: bool,
     /// `published - stored - dropped.total` (0 when reconciled).
     pub unaccounted: i64,
+    /// Gaps in the actors' sequence numbers the replay server saw. Each is
+    /// one of the actor-side drops above (a later transition of the same
+    /// actor arrived), so it is a cross-check, not another reason: a run
+    /// with more gaps than actor-side drops lost transitions in transit and
+    /// does not reconcile.
+    pub replay_sequence_gaps: u64,
     pub learner_steps: u64,
     pub param_versions_published: u64,
     /// Newest parameter version each actor (latest incarnation) acted with.
@@ -204,7 +208,7 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
             s.transitions_dropped.protocol_version = num(&r, "dropped_protocol");
             s.transitions_dropped.malformed = num(&r, "dropped_malformed");
             s.transitions_dropped.evaluation = num(&r, "dropped_evaluation");
-            s.transitions_dropped.lost_in_transit = num(&r, "transitions_lost_in_transit");
+            s.replay_sequence_gaps = num(&r, "transitions_lost_in_transit");
             s.replay = v;
         }
         None => s.missing.push("replay.stats.json".into()),
@@ -231,13 +235,12 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
         + d.send_failed
         + d.protocol_version
         + d.malformed
-        + d.evaluation
-        + d.lost_in_transit;
+        + d.evaluation;
     let rest = s.transitions_published as i64 - explained as i64;
     // Transitions a killed incarnation had delivered but the replay server
     // never took out of its queue: bounded by what those actors delivered
     // beyond what was received.
-    let killed_tail = delivered as i64 - s.transitions_received as i64 - d.lost_in_transit as i64;
+    let killed_tail = delivered as i64 - s.transitions_received as i64;
     if s.actor_incarnations_killed > 0
         && rest > 0
         && rest <= killed_tail.min(killed_delivered as i64)
@@ -250,10 +253,12 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
         + d.protocol_version
         + d.malformed
         + d.evaluation
-        + d.lost_in_transit
         + d.lost_with_killed_actor;
     s.unaccounted = s.transitions_published as i64 - (s.transitions_stored + d.total) as i64;
-    s.reconciled = s.unaccounted == 0 && s.missing.is_empty();
+    let actor_side = d.no_receiver + d.backpressure + d.send_failed;
+    s.reconciled = s.unaccounted == 0
+        && s.replay_sequence_gaps <= actor_side + d.lost_with_killed_actor
+        && s.missing.is_empty();
 
     if let Ok(text) = std::fs::read_to_string(dir.join("eval.jsonl")) {
         let (mut n, mut ok, mut stage) = (0u64, 0u64, 0.0f64);
@@ -387,6 +392,35 @@ mod tests {
         let s = summarize(&args(d)).unwrap();
         assert!(!s.reconciled);
         assert_eq!(s.unaccounted, 1);
+    }
+
+    #[test]
+    fn a_drop_the_replay_sees_as_a_gap_is_counted_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        put(
+            d,
+            "actor-0.r0.stats.json",
+            json!({"actor_id": 0, "published": 10, "delivered": 9,
+            "dropped_backpressure": 1, "final_record": true}),
+        );
+        put(
+            d,
+            "replay.stats.json",
+            json!({"transitions_received": 9, "transitions_stored": 9,
+            "transitions_lost_in_transit": 1}),
+        );
+        let s = summarize(&args(d)).unwrap();
+        assert!(s.reconciled, "{s:?}");
+        assert_eq!(s.transitions_dropped.total, 1);
+        // A gap no actor-side drop explains is a loss.
+        put(
+            d,
+            "replay.stats.json",
+            json!({"transitions_received": 9, "transitions_stored": 9,
+            "transitions_lost_in_transit": 2}),
+        );
+        assert!(!summarize(&args(d)).unwrap().reconciled);
     }
 
     #[test]
