@@ -126,3 +126,41 @@ fn two_runs_with_different_ids_do_not_interfere() {
         assert!(field(&s, "learner_steps") >= 12);
     }
 }
+
+#[test]
+fn a_second_run_in_the_same_directory_resumes_from_the_checkpoint() {
+    let f = fixture();
+    let id = run_id("resume");
+    let dir = f.dir.join(&id);
+    let config = f.config.to_string_lossy().into_owned();
+    for steps in ["10", "16"] {
+        let out = run_local(
+            &[
+                "--config",
+                &config,
+                "--actors",
+                "1",
+                "--run-id",
+                &id,
+                "--run-dir",
+                dir.to_str().unwrap(),
+                "--learner-steps",
+                steps,
+                "--no-eval",
+            ],
+            Duration::from_secs(240),
+        );
+        assert!(out.status.success(), "{}", text(&out));
+    }
+    let learner = read_json(&dir.join("learner.stats.json")).unwrap();
+    assert_eq!(field(&learner, "resumed_from_step"), 10, "{learner}");
+    assert_eq!(field(&learner, "learner_steps"), 16, "{learner}");
+    assert_eq!(field(&learner, "updates_this_run"), 6, "{learner}");
+    // The resumed learner published at once, so the actor acted with the
+    // restored policy.
+    let s = checked_summary(&dir, &id);
+    assert!(
+        field(&s["param_version_applied_per_actor"], "0") >= 10,
+        "{s}"
+    );
+}
