@@ -237,8 +237,15 @@ impl StackEnv {
     /// Builds the scene with frames of `image_size` x `image_size` pixels and
     /// resets it with seed 0. The renderer is created on the first render.
     pub fn new(image_size: u32) -> Result<StackEnv, SimError> {
+        StackEnv::from_model(load_model()?, image_size)
+    }
+
+    /// Builds the environment on another compiled MJCF (e.g. a variant
+    /// loaded with [`Model::from_file`]); it must name the same joints,
+    /// actuators, bodies, geoms, the `grip` site and the `agent` camera.
+    pub fn from_model(model: Model, image_size: u32) -> Result<StackEnv, SimError> {
         check_image_size(image_size)?;
-        let model = Arc::new(load_model()?);
+        let model = Arc::new(model);
         let ids = StackIds::new(&model)?;
         let scene = SceneBuilder::new(&model, "agent")?;
         let data = Data::new(model)?;

@@ -128,8 +128,13 @@ impl WalkerEnv {
     /// Builds the walker with frames of `image_size` pixels (the paper uses
     /// [`DEFAULT_IMAGE_SIZE`]), reset with seed 0.
     pub fn new(image_size: u32) -> Result<WalkerEnv, SimError> {
+        WalkerEnv::from_model(load_model()?, image_size)
+    }
+
+    /// Builds the walker on another compiled MJCF with the same names.
+    pub fn from_model(model: Model, image_size: u32) -> Result<WalkerEnv, SimError> {
         check_image_size(image_size)?;
-        let model = Arc::new(load_model()?);
+        let model = Arc::new(model);
         let torso = model.id(ObjKind::Body, "torso")?;
         let rootx_dof = model.joint_dof_adr(model.id(ObjKind::Joint, "rootx")?);
         let rooty_qpos = model.joint_qpos_adr(model.id(ObjKind::Joint, "rooty")?);

@@ -90,6 +90,17 @@ fn model_loads_from_a_user_path_and_names_resolve() {
         "{err:?}"
     );
     assert_eq!(sim::mujoco::version(), sim::mujoco::EXPECTED_VERSION);
+
+    // A user model runs the environment; one missing the scene's names is refused.
+    let mut env = StackEnv::from_model(model, 32).unwrap();
+    env.reset(1);
+    env.step(&[0.0; 9]);
+    let walker = sim::walker::load_model().unwrap();
+    let err = StackEnv::from_model(walker, 32).err().unwrap();
+    assert!(
+        matches!(err, SimError::NameNotFound { kind: "joint", .. }),
+        "{err:?}"
+    );
 }
 
 #[test]
