@@ -212,6 +212,17 @@ impl Module for Conv2d {
                     let cols = m * p;
                     s.cols.resize(k * cols, 0.0);
                     im2col(x, &g, first + done, m, &mut s.cols);
+                    if m == 1 {
+                        // One sample's output [O, P] is contiguous: the
+                        // product lands in place, on top of the bias.
+                        let dst = &mut out[done * o * p..][..o * p];
+                        for (row, &b) in dst.chunks_exact_mut(p).zip(bias) {
+                            row.fill(b);
+                        }
+                        gemm_seq(dst, o, p, k, weight, false, &s.cols, false, true);
+                        done += 1;
+                        continue;
+                    }
                     s.mat.resize(o * cols, 0.0);
                     gemm_seq(&mut s.mat, o, cols, k, weight, false, &s.cols, false, false);
                     for (oi, &b) in bias.iter().enumerate() {
@@ -264,15 +275,24 @@ impl Module for Conv2d {
                     let cols = m * p;
                     s.cols.resize(k * cols, 0.0);
                     im2col(x, &g, first + done, m, &mut s.cols);
-                    // The chunk's output gradient as [O, m*P]; bias gradient its row sums.
-                    s.mat.resize(o * cols, 0.0);
-                    for oi in 0..o {
-                        let row = &mut s.mat[oi * cols..(oi + 1) * cols];
-                        for si in 0..m {
-                            row[si * p..(si + 1) * p]
-                                .copy_from_slice(&gy[((first + done + si) * o + oi) * p..][..p]);
+                    // The chunk's output gradient as [O, m*P] (one sample's is
+                    // already that, in place); bias gradient its row sums.
+                    let gmat: &[f32] = if m == 1 {
+                        &gy[(first + done) * o * p..][..o * p]
+                    } else {
+                        s.mat.resize(o * cols, 0.0);
+                        for oi in 0..o {
+                            let row = &mut s.mat[oi * cols..(oi + 1) * cols];
+                            for si in 0..m {
+                                row[si * p..(si + 1) * p].copy_from_slice(
+                                    &gy[((first + done + si) * o + oi) * p..][..p],
+                                );
+                            }
                         }
-                        s.bias_grad[oi] += row.iter().sum::<f32>();
+                        &s.mat
+                    };
+                    for (bg, row) in s.bias_grad.iter_mut().zip(gmat.chunks_exact(cols)) {
+                        *bg += crate::kernels::sum(row);
                     }
                     // dW[O, K] += G[O, mP] * cols^T.
                     gemm_seq(
@@ -280,7 +300,7 @@ impl Module for Conv2d {
                         o,
                         k,
                         cols,
-                        &s.mat,
+                        gmat,
                         false,
                         &s.cols,
                         true,
@@ -296,7 +316,7 @@ impl Module for Conv2d {
                             o,
                             weight,
                             true,
-                            &s.mat,
+                            gmat,
                             false,
                             false,
                         );
