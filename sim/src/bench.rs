@@ -11,7 +11,7 @@ use protocol::config::Task;
 use serde::Serialize;
 
 use crate::mujoco::{Data, Model};
-use crate::{Env, SimError, make_env};
+use crate::{SimError, make_env};
 
 /// What [`run`] measured.
 #[derive(Debug, Clone, Serialize, PartialEq)]
@@ -170,9 +170,7 @@ pub fn run(task: Task, image_size: u32, seconds_per_figure: f64) -> Result<Bench
     });
     step_result?;
 
-    let adapter = match task {
-        Task::Stack | Task::Walker => adapter_of(env.as_ref()),
-    };
+    let adapter = env.adapter_info().unwrap_or_else(|| "unknown".to_string());
     Ok(BenchFigures {
         task: match task {
             Task::Stack => "stack".into(),
@@ -186,12 +184,6 @@ pub fn run(task: Task, image_size: u32, seconds_per_figure: f64) -> Result<Bench
         image_size,
         adapter,
     })
-}
-
-fn adapter_of(_env: &dyn Env) -> String {
-    render::Renderer::new(8, 8)
-        .map(|r| r.adapter_info())
-        .unwrap_or_else(|e| format!("unavailable: {e}"))
 }
 
 #[cfg(test)]

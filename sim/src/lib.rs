@@ -118,6 +118,11 @@ pub trait Env {
     fn physical_state(&self) -> PhysicalState;
     /// Control steps since the last reset.
     fn steps(&self) -> u32;
+    /// The renderer's adapter (name, backend, device type), once a frame
+    /// has been rendered.
+    fn adapter_info(&self) -> Option<String> {
+        None
+    }
 }
 
 /// Builds the environment for a task.

@@ -390,11 +390,6 @@ impl StackEnv {
         }
     }
 
-    /// The renderer's adapter description, once a frame has been rendered.
-    pub fn adapter_info(&self) -> Option<String> {
-        self.renderer.as_ref().map(|r| r.adapter_info())
-    }
-
     /// Builds the abstract scene of the current state (what `render` draws).
     pub fn build_scene(&mut self) -> &render::Scene {
         self.scene.update(&mut self.data)
@@ -533,5 +528,9 @@ impl Env for StackEnv {
 
     fn steps(&self) -> u32 {
         self.steps
+    }
+
+    fn adapter_info(&self) -> Option<String> {
+        self.renderer.as_ref().map(|r| r.adapter_info())
     }
 }

@@ -250,6 +250,10 @@ impl Env for WalkerEnv {
     fn steps(&self) -> u32 {
         self.steps
     }
+
+    fn adapter_info(&self) -> Option<String> {
+        self.renderer.as_ref().map(|r| r.adapter_info())
+    }
 }
 
 #[cfg(test)]
