@@ -40,6 +40,8 @@ pub const MAX_BATCH_CREDITS: usize = 2;
 pub const VERSION_ATTRIBUTE: &str = "vima.protocol_version";
 
 const PAYLOAD_ALIGNMENT: usize = 8;
+/// Time a new actor link gives the replay server to connect to it.
+const CONNECT_GRACE: Duration = Duration::from_millis(50);
 const EXTRA_NODES: usize = 16;
 
 /// Errors of the transport. Each names the service (or run id) it concerns.
@@ -616,6 +618,12 @@ impl<S: Service> ParamsSample<S> {
 }
 
 /// The actor's side: publishes transitions, receives parameters.
+///
+/// A new link's first [`TRANSITION_QUEUE`] transitions wait in its queue
+/// until the replay server connects to it; transitions that find that queue
+/// full before the connection count as [`Delivery::NoReceiver`]. To make
+/// that practically impossible, `open` wakes a running replay server and
+/// gives it 50 ms to connect.
 pub struct ActorLink<S: Service> {
     transitions: Publisher<S, [u8], TransitionHeader>,
     replay_wake: Notifier<S>,
@@ -707,6 +715,12 @@ impl<S: Service> ActorLink<S> {
             .map(|d| d.as_nanos() as u64)
             .unwrap_or(0);
         let incarnation = (u64::from(std::process::id()) << 32) ^ nanos ^ u64::from(actor_id);
+        if t.factory.dynamic_config().number_of_subscribers() > 0 {
+            // A replay server is up: wake it so that it connects to this new
+            // publisher before the first transitions could overflow the queue.
+            let _ = replay_wake.notify();
+            std::thread::sleep(CONNECT_GRACE);
+        }
         Ok(Self {
             transitions,
             replay_wake,
@@ -953,6 +967,19 @@ impl<S: Service> ReplayLink<S> {
         self.transitions
             .receive()
             .map(|o| o.map(|sample| TransitionSample { sample }))
+            .map_err(|e| TransportError::Receive {
+                service: self.names[0].clone(),
+                message: msg(e),
+            })
+    }
+
+    /// Connects to newly started actors without taking their data: while
+    /// the rate limiter blocks inserts, a new actor is only throttled (its
+    /// send waits) once the server has connected to it; before that, a full
+    /// queue counts as "no receiver" on the actor's side.
+    pub fn update_connections(&self) -> Result<(), TransportError> {
+        self.transitions
+            .update_connections()
             .map_err(|e| TransportError::Receive {
                 service: self.names[0].clone(),
                 message: msg(e),

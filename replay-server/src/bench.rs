@@ -226,11 +226,13 @@ pub fn bench_publisher(
     count: u64,
     size: u32,
     frames_mcap: &[std::path::PathBuf],
+    start_delay: Duration,
 ) -> anyhow::Result<()> {
     let run_id = RunId::new(run_id)?;
     let mut link =
         ActorLink::<ipc::Service>::open(&run_id, actor_id, size, size, Duration::from_secs(60))?;
     let frames = FrameSet::load(size, frames_mcap)?;
+    std::thread::sleep(start_delay);
     for i in 0..count {
         let mut loan = link.loan()?;
         loan.frame_mut()

@@ -80,6 +80,9 @@ enum Cmd {
         size: u32,
         #[arg(long)]
         frames_mcap: Vec<PathBuf>,
+        /// Wait this long after opening the link (lets the server connect).
+        #[arg(long, default_value_t = 0)]
+        start_delay_ms: u64,
     },
     #[command(hide = true)]
     BenchSubscriber {
@@ -160,7 +163,15 @@ fn main() {
             count,
             size,
             frames_mcap,
-        }) => replay_server::bench::bench_publisher(&run_id, actor_id, count, size, &frames_mcap),
+            start_delay_ms,
+        }) => replay_server::bench::bench_publisher(
+            &run_id,
+            actor_id,
+            count,
+            size,
+            &frames_mcap,
+            Duration::from_millis(start_delay_ms),
+        ),
         Some(Cmd::BenchSubscriber {
             run_id,
             id,

@@ -291,7 +291,7 @@ pub fn run<S: Service>(
     );
     let deadline = options.max_duration.map(|d| Instant::now() + d);
     let mut next_stats = Instant::now() + options.stats_interval;
-    let mut next_cleanup = Instant::now() + Duration::from_secs(5);
+    let mut next_cleanup = Instant::now() + Duration::from_secs(1);
     loop {
         if link.termination_requested() || deadline.is_some_and(|d| Instant::now() >= d) {
             break;
@@ -315,6 +315,9 @@ pub fn run<S: Service>(
             taken += 1;
         }
         progress |= taken > 0;
+        if taken == 0 && server.insert_blocked_since.is_some() {
+            link.update_connections()?;
+        }
         // Batches, one per outstanding credit.
         while server.sample_allowed() {
             let header = server
@@ -364,7 +367,7 @@ pub fn run<S: Service>(
             }
         }
         if now >= next_cleanup {
-            next_cleanup = now + Duration::from_secs(5);
+            next_cleanup = now + Duration::from_secs(1);
             let n = link.cleanup_dead_nodes();
             if n > 0 {
                 tracing::info!(cleaned = n, "freed the ports of dead processes");

@@ -220,7 +220,7 @@ fn serves_prioritized_batches_and_reconciles_counters() {
         get("transitions_received"),
         get("transitions_stored") + get("transitions_dropped")
     );
-    assert_eq!(s["dropped_by_reason"]["evaluation"], 1);
+    assert_eq!(s["dropped_by_reason"]["evaluation"], 1, "{s}");
     assert_eq!(s["dropped_by_reason"]["malformed"], 1);
     assert_eq!(get("transitions_lost_in_transit"), 0);
     assert_eq!(get("items_inserted"), 90, "3 episodes of 30 steps");
@@ -496,4 +496,88 @@ fn steady_state_insert_sample_and_update_allocate_nothing() {
         allocations, 0,
         "the steady state allocated {allocations} times"
     );
+}
+
+#[test]
+fn a_killed_actor_is_replaced_and_the_server_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("no_learner.toml");
+    // A limiter that never blocks inserts: no learner in this test.
+    std::fs::write(
+        &cfg,
+        "[env]\nimage_size = 16\n[network]\nencoder_channels = [8, 8]\n\
+         [d4pg]\nbatch_size = 8\nn_step = 3\n\
+         [replay]\ncapacity = 2000\nmin_size = 20\nsamples_per_insert = 0.001\n\
+         samples_per_insert_tolerance = 1000000.0\n",
+    )
+    .unwrap();
+    let id = run_id("actorkill");
+    let stats = dir.path().join("s.json");
+    let mut server = start(&cfg, &id, &stats);
+    let reader = wait_ready(&id, "reader");
+    let publisher = |count: u64| {
+        Command::new(env!("CARGO_BIN_EXE_replay-server"))
+            .args([
+                "bench-publisher",
+                "--run-id",
+                id.as_str(),
+                "--actor-id",
+                "5",
+            ])
+            .args(["--count", &count.to_string(), "--size", &SIDE.to_string()])
+            // A real actor resets and renders before its first publish; the
+            // server connects to a new publisher within its poll interval.
+            .args(["--start-delay-ms", "200"])
+            .stdout(Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let wait_for = |what: &str, ok: &dyn Fn(&protocol::replay_stats::ReplayStats) -> bool| {
+        let deadline = Instant::now() + Duration::from_secs(30);
+        loop {
+            if let Some(s) = reader.latest().unwrap()
+                && ok(&s)
+            {
+                return s;
+            }
+            assert!(Instant::now() < deadline, "timed out waiting for {what}");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    };
+    let mut first = Server(Some(publisher(1_000_000)));
+    wait_for("200 transitions", &|s| s.transitions_stored >= 200);
+    let pid = first.0.as_ref().unwrap().id() as i32;
+    // SAFETY: sending SIGKILL to the child we spawned.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0);
+    let _ = wait_exit_status(&mut first);
+    let out = publisher(300).wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(0), "the restarted actor publishes");
+    let counters: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(counters["delivered"], 300, "{counters}");
+    let after = wait_for("the restarted actor", &|s| s.actor_incarnations == 2);
+    assert!(after.transitions_stored > 200);
+    let pid = server.0.as_ref().unwrap().id() as i32;
+    // SAFETY: sending SIGTERM to the child we spawned.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGTERM) }, 0);
+    let (status, out) = wait_exit(&mut server);
+    assert!(status.success());
+    let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    assert_eq!(s["per_actor"]["5"]["incarnations"], 2);
+    assert_eq!(
+        s["transitions_received"].as_u64().unwrap(),
+        s["transitions_stored"].as_u64().unwrap() + s["transitions_dropped"].as_u64().unwrap()
+    );
+}
+
+fn wait_exit_status(child: &mut Server) -> std::process::ExitStatus {
+    let c = child.0.as_mut().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        if let Some(s) = c.try_wait().unwrap() {
+            child.0 = None;
+            return s;
+        }
+        assert!(Instant::now() < deadline, "child did not exit");
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
