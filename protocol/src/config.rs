@@ -402,7 +402,7 @@ impl Config {
             ));
         }
         let downsample = 1u32 << n.encoder_channels.len();
-        if self.env.image_size == 0 || self.env.image_size % downsample != 0 {
+        if self.env.image_size == 0 || !self.env.image_size.is_multiple_of(downsample) {
             return Err(invalid(
                 "env.image_size",
                 self.env.image_size.to_string(),
