@@ -132,10 +132,14 @@ pub fn testspeed_steps_per_s(task: Task, nstep: u64) -> Result<f64, SimError> {
 
 /// Measures all figures, spending about `seconds_per_figure` on each.
 pub fn run(task: Task, image_size: u32, seconds_per_figure: f64) -> Result<BenchFigures, SimError> {
-    let physics = physics_steps_per_s(task, seconds_per_figure)?;
+    // Interleave: half of our physics, testspeed, the other half, so that a
+    // change in machine load affects both figures alike.
+    let half = 0.5 * seconds_per_figure;
+    let first = physics_steps_per_s(task, half)?;
     // Size testspeed's run to about the same duration.
-    let nstep = ((physics * seconds_per_figure) as u64).max(1000);
+    let nstep = ((first * seconds_per_figure) as u64).max(1000);
     let testspeed = testspeed_steps_per_s(task, nstep)?;
+    let physics = 0.5 * (first + physics_steps_per_s(task, half)?);
 
     let mut env = make_env(task, image_size)?;
     let mut frame = vec![0u8; image_size as usize * image_size as usize * 3];
