@@ -17,8 +17,10 @@
 //!   resumed from a checkpoint).
 //! - **Afterwards**, `a_t = clamp(pi(s_t) + N(0, d4pg.exploration_sigma^2), -1, 1)`.
 //! - Every `actor.param_pull_interval` acting steps the actor takes the
-//!   newest blob, if a newer one was published. When the learner is gone it
-//!   keeps acting with the parameters it has.
+//!   newest blob, if a newer one was published, and also when
+//!   [`PULL_AT_LEAST_EVERY`] has passed since its last pull (an actor
+//!   throttled by the replay rate limiter steps slowly). When the learner is
+//!   gone it keeps acting with the parameters it has.
 //! - **Early termination** (the paper's Algorithm 1): when
 //!   `imitation.early_termination` is set, the reward uses the
 //!   discriminator, and parameters have arrived, the episode ends at the
@@ -73,6 +75,12 @@ use std::time::{Duration, Instant};
 /// full (the rate limiter blocks inserts) before the transition is dropped
 /// and counted as `dropped_backpressure`.
 pub const INSERT_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// An actor throttled by the replay rate limiter may take minutes for
+/// `actor.param_pull_interval` steps; it also pulls when this long has
+/// passed since its last pull, so it never acts with stale parameters for
+/// long.
+pub const PULL_AT_LEAST_EVERY: Duration = Duration::from_secs(5);
 
 /// Bytes of the fixed-size stats record (padded JSON).
 const STATS_RECORD: usize = 1024;
@@ -391,6 +399,7 @@ pub struct Actor<K: Sink> {
     stats: ActorStats,
     stats_file: Option<StatsFile>,
     started: Instant,
+    last_pull: Instant,
 }
 
 impl<S: Service> Actor<ShmSink<S>> {
@@ -458,6 +467,7 @@ impl<K: Sink> Actor<K> {
             },
             stats_file: None,
             started: Instant::now(),
+            last_pull: Instant::now(),
             config,
         })
     }
@@ -495,6 +505,7 @@ impl<K: Sink> Actor<K> {
     /// Takes the newest parameter blob from the sink if a newer one
     /// arrived; returns whether the policy changed.
     pub fn pull_params(&mut self) -> Result<bool, RunError> {
+        self.last_pull = Instant::now();
         let Self {
             sink,
             policy,
@@ -554,7 +565,9 @@ impl<K: Sink> Actor<K> {
             if episode.done {
                 break;
             }
-            if pull && self.stats.env_steps.is_multiple_of(pull_interval) {
+            let due = self.stats.env_steps.is_multiple_of(pull_interval)
+                || self.last_pull.elapsed() >= PULL_AT_LEAST_EVERY;
+            if pull && due {
                 self.pull_params()?;
             }
             if self.termination_requested() {
