@@ -18,9 +18,11 @@ use crate::{SimError, make_env};
 pub struct BenchFigures {
     /// Task measured (`"stack"` or `"walker"`).
     pub task: String,
-    /// `mj_step` calls per second on the task's model, one thread.
+    /// `mj_step` calls per second on the task's model, one thread (best of
+    /// three rounds interleaved with testspeed's).
     pub physics_steps_per_s: f64,
-    /// `mujoco-testspeed` on the same MJCF, one thread, no control noise.
+    /// `mujoco-testspeed` on the same MJCF, one thread, no control noise
+    /// (best of three runs).
     pub testspeed_steps_per_s: f64,
     /// `physics_steps_per_s / testspeed_steps_per_s`.
     pub physics_vs_testspeed: f64,
@@ -132,14 +134,19 @@ pub fn testspeed_steps_per_s(task: Task, nstep: u64) -> Result<f64, SimError> {
 
 /// Measures all figures, spending about `seconds_per_figure` on each.
 pub fn run(task: Task, image_size: u32, seconds_per_figure: f64) -> Result<BenchFigures, SimError> {
-    // Interleave: half of our physics, testspeed, the other half, so that a
-    // change in machine load affects both figures alike.
-    let half = 0.5 * seconds_per_figure;
-    let first = physics_steps_per_s(task, half)?;
-    // Size testspeed's run to about the same duration.
-    let nstep = ((first * seconds_per_figure) as u64).max(1000);
-    let testspeed = testspeed_steps_per_s(task, nstep)?;
-    let physics = 0.5 * (first + physics_steps_per_s(task, half)?);
+    // Three interleaved rounds of our physics and testspeed; each figure is
+    // the best round, so that a burst of load from other processes on the
+    // machine does not decide the ratio.
+    let round = seconds_per_figure / 3.0;
+    let mut physics = 0.0f64;
+    let mut testspeed = 0.0f64;
+    for _ in 0..3 {
+        let ours = physics_steps_per_s(task, round)?;
+        physics = physics.max(ours);
+        // Size testspeed's run to about the same duration.
+        let nstep = ((ours * round) as u64).max(1000);
+        testspeed = testspeed.max(testspeed_steps_per_s(task, nstep)?);
+    }
 
     let mut env = make_env(task, image_size)?;
     let mut frame = vec![0u8; image_size as usize * image_size as usize * 3];
