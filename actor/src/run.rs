@@ -35,8 +35,9 @@
 //!
 //! The evaluation actor waits for the first parameters, then runs
 //! `eval.episode_steps`-step episodes with the deterministic policy (no
-//! noise, no early termination), refreshing its parameters every
-//! `eval.episodes` episodes. Each episode appends one JSON line to
+//! noise, no early termination) in rounds of `eval.episodes` episodes; a
+//! round starts only on parameters at least `eval.round_every_learner_steps`
+//! learner steps newer than the previous round's. Each episode appends one JSON line to
 //! `--eval-log`: its sparse success (the task's success predicate at the
 //! last step, and whether it ever held), the dense stage reached (the
 //! highest dense reward) and the parameter version. It publishes nothing:
@@ -899,13 +900,25 @@ fn eval_loop(
     let per_round = u64::from(config.eval.episodes.max(1));
     let mut episode = 0u64;
     let base_seed = mix(config.run.seed ^ 0x5EED_E7A1);
+    let every = config.eval.round_every_learner_steps;
+    let mut last_round_version: Option<u64> = None;
     while !actor.termination_requested() {
         if episode.is_multiple_of(per_round) || !actor.has_policy() {
             actor.pull_params()?;
-        }
-        if !actor.has_policy() {
-            std::thread::sleep(Duration::from_millis(100));
-            continue;
+            // A round starts only on parameters at least
+            // `eval.round_every_learner_steps` newer than the last round's:
+            // evaluating the same policy again would only take a core from
+            // the learner.
+            let version = actor.stats.param_version_applied;
+            let fresh = match last_round_version {
+                None => true,
+                Some(last) => version >= last.saturating_add(every),
+            };
+            if !actor.has_policy() || !fresh {
+                std::thread::sleep(Duration::from_millis(100));
+                continue;
+            }
+            last_round_version = Some(version);
         }
         let seed = mix(base_seed.wrapping_add(episode));
         let version = actor.stats.param_version_applied;

@@ -317,8 +317,12 @@ impl Default for LearnerConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct EvalConfig {
     pub episode_steps: u32,
-    /// Episodes between parameter refreshes of the evaluation actor.
+    /// Episodes per evaluation round (one parameter version per round).
     pub episodes: u32,
+    /// A round starts only on parameters at least this many learner steps
+    /// newer than the previous round's (keeps the evaluator from taking a
+    /// core from the learner by re-evaluating the same policy).
+    pub round_every_learner_steps: u64,
 }
 
 impl Default for EvalConfig {
@@ -326,6 +330,7 @@ impl Default for EvalConfig {
         Self {
             episode_steps: 500,
             episodes: 10,
+            round_every_learner_steps: 200,
         }
     }
 }
