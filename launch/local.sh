@@ -123,6 +123,11 @@ if [ ! -f "$demos" ]; then
     fi
     mv "$demos.partial" "$demos"
 fi
+# The agent's view of the first frame, to check the scene at a glance.
+if ! "$bin/actor" render --task "$task" --seed 0 --out "$run_dir/preview.png" \
+    --image-size "$image_size" >/dev/null 2>"$run_dir/preview.log"; then
+    log "could not render a preview frame; see $run_dir/preview.log"
+fi
 
 # ------------------------------------------------------------------ processes
 declare -A pid_of=()     # name -> pid
