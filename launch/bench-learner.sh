@@ -23,7 +23,8 @@ while [[ $# -gt 0 ]]; do
 done
 
 cargo build --release -p learner >&2
-ours=$(target/release/learner bench --config "$config" --json "${extra[@]}" | tail -n 1)
+target_dir=${CARGO_TARGET_DIR:-target}
+ours=$("$target_dir/release/learner" bench --config "$config" --json "${extra[@]}" | tail -n 1)
 
 venv=${TORCH_VENV:-/root/.venv-torch}
 if ! "$venv/bin/python" -c "import torch" 2>/dev/null; then

@@ -176,7 +176,7 @@ for v in "${variant_list[@]}"; do
     local_args=(--config "$run_dir/config.toml" --run-dir "$run_dir" --run-id "$run_id" --minutes "$minutes" --no-build)
     [ -n "$actors" ] && local_args+=(--actors "$actors")
     start_ns=$(date +%s%N)
-    "$frozen/launch/local.sh" "${local_args[@]}" >"$run_dir/local.log" 2>&1 &
+    env -u CARGO_TARGET_DIR "$frozen/launch/local.sh" "${local_args[@]}" >"$run_dir/local.log" 2>&1 &
     current_pid=$!
     # Wall time of each evaluation episode: sample eval.jsonl's line count.
     printf 'wall_s\teval_lines\tload1\n' >"$run_dir/eval_times.tsv"
