@@ -446,6 +446,9 @@ fn train_loop(
         drop(sample);
         let step = trainer.learner.step();
         link.send_priorities(header.batch_seq, trainer.priority_entries(), 1, step)?;
+        // A restarted actor gets the newest parameters (the channel's
+        // history) now, not at the next publication.
+        link.update_connections()?;
         let update_ms = update_started.elapsed().as_secs_f64() * 1e3;
         stats.batches_received += 1;
         stats.updates_this_run += 1;
