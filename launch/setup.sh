@@ -12,6 +12,7 @@ debian_packages=(
     libegl-mesa0        # Mesa EGL (llvmpipe: the renderer's default without a GPU)
     libgl1-mesa-dri     # llvmpipe itself
     python3-venv        # the PyTorch reference benchmark's virtual environment
+    python3-pip         # pip, where python3 is Debian's own
 )
 python_packages=(
     mcap                  # official MCAP reader: demos are checked against it
@@ -34,7 +35,10 @@ fi
 
 if ! python3 -c "import mcap, mcap_protobuf, google.protobuf, safetensors, numpy" 2>/dev/null; then
     echo "setup: installing Python packages: ${python_packages[*]}" >&2
-    python3 -m pip install -q "${python_packages[@]}"
+    # A Debian-managed python3 refuses plain installs (PEP 668); retry there
+    # with the flag that allows them.
+    python3 -m pip install -q "${python_packages[@]}" ||
+        python3 -m pip install -q --break-system-packages "${python_packages[@]}"
 fi
 
 if ! command -v cargo >/dev/null; then
