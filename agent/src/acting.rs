@@ -4,7 +4,7 @@
 use crate::AgentError;
 use crate::blob::{BlobError, BlobSize, BlobWriter, ParamBlob};
 use crate::learning::FeatureExtractor;
-use crate::networks::{self, action_dim, frames_to_tensor};
+use crate::networks::{self, ObsSpec, action_dim};
 use nn::{Module, Sequential, Tensor};
 use protocol::config::{Config, FeatureKind};
 use rand::SeedableRng;
@@ -74,7 +74,7 @@ pub struct ActingNetworks {
     policy: Sequential,
     disc: Sequential,
     disc_net: Option<Box<dyn Module>>,
-    image_size: usize,
+    obs: ObsSpec,
     frame: Tensor,
     action: Vec<f32>,
     param_version: u64,
@@ -88,10 +88,10 @@ impl ActingNetworks {
             FeatureKind::Value => None,
             FeatureKind::Pixels | FeatureKind::Random => {
                 let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-                Some(Box::new(networks::encoder(
+                Some(Box::new(networks::torso(
                     "discriminator_encoder",
                     &config.network,
-                    config.env.image_size,
+                    ObsSpec::from_config(config),
                     &mut rng,
                 )))
             }
@@ -122,12 +122,13 @@ impl ActingNetworks {
         disc_net: Option<Box<dyn Module>>,
         disc_dim: usize,
     ) -> Result<Self, AgentError> {
-        networks::check_encoder_config(&config.network, config.env.image_size)?;
+        let obs = ObsSpec::from_config(config);
+        networks::check_torso_config(&config.network, obs)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let net = &config.network;
         let a = action_dim(config.env.task);
         let im = &config.imitation;
-        let encoder = networks::encoder("encoder", net, config.env.image_size, &mut rng);
+        let encoder = networks::torso("encoder", net, obs, &mut rng);
         let policy = networks::mlp(
             "policy",
             net.feature_dim,
@@ -143,14 +144,13 @@ impl ActingNetworks {
             im.discriminator_hidden,
             &mut rng,
         );
-        let size = config.env.image_size as usize;
         let mut me = Self {
             encoder,
             policy,
             disc,
             disc_net,
-            image_size: size,
-            frame: Tensor::zeros([1, 3, size, size]),
+            obs,
+            frame: Tensor::zeros(obs.shape(1)),
             action: vec![0.0; a],
             param_version: 0,
         };
@@ -182,7 +182,7 @@ impl ActingNetworks {
     }
 
     fn check_frame(&self, frame: &[u8]) -> Result<(), AgentError> {
-        let expected = self.image_size * self.image_size * 3;
+        let expected = self.obs.bytes();
         if frame.len() == expected {
             Ok(())
         } else {
@@ -195,10 +195,11 @@ impl ActingNetworks {
     }
 
     /// The deterministic policy action `pi(s)` (in `[-1, 1]`, no
-    /// exploration noise) for one RGB frame `[S, S, 3]`.
+    /// exploration noise) for one observation: an RGB frame `[S, S, 3]`,
+    /// or a state vector's bytes (see [`ObsSpec`]).
     pub fn act(&mut self, frame: &[u8]) -> Result<&[f32], AgentError> {
         self.check_frame(frame)?;
-        frames_to_tensor(frame, 1, self.image_size, &mut self.frame);
+        self.obs.to_tensor(frame, 1, &mut self.frame);
         let feats = self.encoder.forward(&self.frame);
         let action = self.policy.forward(feats);
         self.action.copy_from_slice(&action.data);
@@ -209,7 +210,7 @@ impl ActingNetworks {
     /// `imitation.early_termination_beta`).
     pub fn discriminator_score(&mut self, frame: &[u8]) -> Result<f32, AgentError> {
         self.check_frame(frame)?;
-        frames_to_tensor(frame, 1, self.image_size, &mut self.frame);
+        self.obs.to_tensor(frame, 1, &mut self.frame);
         let feats = match &mut self.disc_net {
             None => self.encoder.forward(&self.frame),
             Some(n) => n.forward(&self.frame),

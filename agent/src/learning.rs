@@ -43,7 +43,7 @@
 
 use crate::AgentError;
 use crate::distributional::{Support, softmax};
-use crate::networks::{self, action_dim, copy_params, frames_to_tensor};
+use crate::networks::{self, ObsSpec, action_dim, copy_params};
 use crate::reward::{StepSignals, mix_reward, uses_discriminator, uses_goal_discriminator};
 use nn::{
     Adam, Module, Sequential, Tensor, clip_grad_global_norm_many, global_grad_norm, zero_grad,
@@ -135,10 +135,10 @@ impl BatchBuffers {
     }
 }
 
-/// Bytes of one frame of the config's size.
+/// Bytes of one observation of the config (a frame of `env.image_size`,
+/// or a state vector: [`Config::observation_len`]).
 pub fn frame_len(config: &Config) -> usize {
-    let s = config.env.image_size as usize;
-    s * s * 3
+    config.observation_len()
 }
 
 /// What one update measured.
@@ -243,7 +243,7 @@ pub struct Learner {
     pub(crate) config: Config,
     support: Support,
     action_dim: usize,
-    image_size: usize,
+    obs: ObsSpec,
     pub(crate) encoder: Sequential,
     pub(crate) critic: Sequential,
     pub(crate) policy: Sequential,
@@ -355,15 +355,15 @@ impl Learner {
         let net = &config.network;
         let d = &config.d4pg;
         let im = &config.imitation;
-        networks::check_encoder_config(net, config.env.image_size)?;
+        let obs = ObsSpec::from_config(config);
+        networks::check_torso_config(net, obs)?;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.run.seed);
-        let size = config.env.image_size;
         let a = action_dim(config.env.task);
         let f = net.feature_dim;
-        let encoder = networks::encoder("encoder", net, size, &mut rng);
+        let encoder = networks::torso("encoder", net, obs, &mut rng);
         let critic = networks::mlp("critic", f + a, &net.head_hidden, d.atoms, false, &mut rng);
         let policy = networks::mlp("policy", f, &net.head_hidden, a, true, &mut rng);
-        let mut target_encoder = networks::encoder("target_encoder", net, size, &mut rng);
+        let mut target_encoder = networks::torso("target_encoder", net, obs, &mut rng);
         let mut target_critic = networks::mlp(
             "target_critic",
             f + a,
@@ -384,18 +384,13 @@ impl Learner {
             (FeatureKind::Value, _) => (DiscFeatures::Value, f),
             (FeatureKind::Pixels, _) => (
                 DiscFeatures::Own {
-                    net: Box::new(networks::encoder(
-                        "discriminator_encoder",
-                        net,
-                        size,
-                        &mut rng,
-                    )),
+                    net: Box::new(networks::torso("discriminator_encoder", net, obs, &mut rng)),
                     trainable: true,
                 },
                 f,
             ),
             (FeatureKind::Random, _) => {
-                let mut e = networks::encoder("discriminator_encoder", net, size, &mut rng);
+                let mut e = networks::torso("discriminator_encoder", net, obs, &mut rng);
                 e.set_trainable(false);
                 (
                     DiscFeatures::Own {
@@ -436,9 +431,9 @@ impl Learner {
         let n = d.n_step;
         let frame = frame_len(config);
         let buf = Buffers {
-            frames: Tensor::zeros([b, 3, size as usize, size as usize]),
+            frames: Tensor::zeros(obs.shape(b)),
             gather: vec![0; b * frame],
-            obs: Tensor::zeros([b, 3, size as usize, size as usize]),
+            obs: Tensor::zeros(obs.shape(b)),
             features: Tensor::zeros([b, f]),
             critic_in: Tensor::zeros([b, f + a]),
             target: Tensor::zeros([b, d.atoms]),
@@ -464,7 +459,7 @@ impl Learner {
             config: config.clone(),
             support: Support::new(d.v_min, d.v_max, d.atoms),
             action_dim: a,
-            image_size: size as usize,
+            obs,
             encoder,
             critic,
             policy,
@@ -648,7 +643,7 @@ impl Learner {
         let use_goal = uses_goal_discriminator(kind);
         let grad_to_torso = cfg.imitation.discriminator_grad_to_torso;
         let frame = frame_len(cfg);
-        let size = self.image_size;
+        let obs = self.obs;
         let f = cfg.network.feature_dim;
         let a = self.action_dim;
         let atoms = cfg.d4pg.atoms;
@@ -679,7 +674,7 @@ impl Learner {
                     buf.gather[s * frame..(s + 1) * frame]
                         .copy_from_slice(&batch.next_obs[src..src + frame]);
                 }
-                frames_to_tensor(&buf.gather, b, size, &mut buf.frames);
+                obs.to_tensor(&buf.gather, b, &mut buf.frames);
                 let feats = match &mut self.disc_features {
                     DiscFeatures::Value => self.encoder.forward(&buf.frames),
                     DiscFeatures::Own { net, .. } => net.forward(&buf.frames),
@@ -706,7 +701,7 @@ impl Learner {
             buf.gather[s * frame..(s + 1) * frame]
                 .copy_from_slice(&batch.next_obs[src..src + frame]);
         }
-        frames_to_tensor(&buf.gather, b, size, &mut buf.frames);
+        obs.to_tensor(&buf.gather, b, &mut buf.frames);
         let target_feats = self.target_encoder.forward(&buf.frames);
         let target_actions = self.target_policy.forward(target_feats);
         concat_rows(
@@ -755,12 +750,12 @@ impl Learner {
         let value_feats = matches!(self.disc_features, DiscFeatures::Value);
         if value_feats {
             if !grad_to_torso {
-                frames_to_tensor(expert_frames, b, size, &mut buf.frames);
+                obs.to_tensor(expert_frames, b, &mut buf.frames);
                 buf.expert_feats
                     .copy_from(self.encoder.forward(&buf.frames));
             }
             if use_goal {
-                frames_to_tensor(goal_frames, b, size, &mut buf.frames);
+                obs.to_tensor(goal_frames, b, &mut buf.frames);
                 buf.goal_feats.copy_from(self.encoder.forward(&buf.frames));
             }
         }
@@ -768,7 +763,7 @@ impl Learner {
         phases.expert_features_ms = lap(&mut clock);
 
         // 3. The torso on s_t (kept for its backward), then the policy loss.
-        frames_to_tensor(batch.obs, b, size, &mut buf.obs);
+        obs.to_tensor(batch.obs, b, &mut buf.obs);
         buf.features.copy_from(self.encoder.forward(&buf.obs));
         let policy_actions = self.policy.forward(&buf.features);
         concat_rows(
@@ -857,7 +852,7 @@ impl Learner {
         match &mut self.disc_features {
             DiscFeatures::Value => {
                 if grad_to_torso {
-                    frames_to_tensor(expert_frames, b, size, &mut buf.frames);
+                    obs.to_tensor(expert_frames, b, &mut buf.frames);
                     buf.expert_feats
                         .copy_from(self.encoder.forward(&buf.frames));
                 }
@@ -893,7 +888,7 @@ impl Learner {
                 if trainable {
                     net.backward(&buf.d_agent_grad);
                 }
-                frames_to_tensor(expert_frames, b, size, &mut buf.frames);
+                obs.to_tensor(expert_frames, b, &mut buf.frames);
                 buf.expert_feats.copy_from(net.forward(&buf.frames));
                 let (l, acc) = disc_half(
                     &mut self.disc,
@@ -910,7 +905,7 @@ impl Learner {
                     net.backward(&buf.d_expert_grad);
                 }
                 if use_goal {
-                    frames_to_tensor(goal_frames, b, size, &mut buf.frames);
+                    obs.to_tensor(goal_frames, b, &mut buf.frames);
                     buf.goal_feats.copy_from(net.forward(&buf.frames));
                 }
             }
@@ -1048,7 +1043,7 @@ impl Learner {
         let b = self.config.d4pg.batch_size;
         check_len("frames", b * frame_len(&self.config), frames.len())?;
         check_len("out", b * self.action_dim, out.len())?;
-        frames_to_tensor(frames, b, self.image_size, &mut self.buf.frames);
+        self.obs.to_tensor(frames, b, &mut self.buf.frames);
         let feats = self.encoder.forward(&self.buf.frames);
         out.copy_from_slice(&self.policy.forward(feats).data);
         Ok(())
@@ -1065,7 +1060,7 @@ impl Learner {
         let b = self.config.d4pg.batch_size;
         check_len("frames", b * frame_len(&self.config), frames.len())?;
         check_len("out", b, out.len())?;
-        frames_to_tensor(frames, b, self.image_size, &mut self.buf.frames);
+        self.obs.to_tensor(frames, b, &mut self.buf.frames);
         let feats = match &mut self.disc_features {
             DiscFeatures::Value => self.encoder.forward(&self.buf.frames),
             DiscFeatures::Own { net, .. } => net.forward(&self.buf.frames),

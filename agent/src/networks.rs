@@ -37,7 +37,7 @@ use nn::{
     Conv2d, Elu, Flatten, InstanceNorm2d, LayerNorm, Linear, Module, Residual, Sequential, Tanh,
     Tensor,
 };
-use protocol::config::{NetworkConfig, Task};
+use protocol::config::{Config, NetworkConfig, Observation, Task};
 use rand::Rng;
 
 /// Action dimensions of the Jaco arm (6 arm joints + 3 fingers).
@@ -51,6 +51,121 @@ pub fn action_dim(task: Task) -> usize {
         Task::Stack => STACK_ACTION_DIM,
         Task::Walker => WALKER_ACTION_DIM,
     }
+}
+
+/// What the networks take in, and how observation bytes become a tensor.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ObsSpec {
+    /// RGB u8 frames `[S, S, 3]` (NHWC, row 0 at the top), fed to the
+    /// residual [`encoder`] as NCHW in `[0, 1]`.
+    Pixels { size: usize },
+    /// `dim` f32 values, little-endian, fed to the [`state_encoder`].
+    State { dim: usize },
+}
+
+impl ObsSpec {
+    /// The observation of a run configuration (`env.observation`).
+    pub fn from_config(config: &Config) -> Self {
+        match config.env.observation {
+            Observation::Pixels => ObsSpec::Pixels {
+                size: config.env.image_size as usize,
+            },
+            Observation::State => ObsSpec::State {
+                dim: protocol::config::state_dim(config.env.task),
+            },
+        }
+    }
+
+    /// Bytes of one observation.
+    pub fn bytes(&self) -> usize {
+        match *self {
+            ObsSpec::Pixels { size } => size * size * 3,
+            ObsSpec::State { dim } => dim * 4,
+        }
+    }
+
+    /// The input tensor's shape for `n` observations.
+    pub fn shape(&self, n: usize) -> Vec<usize> {
+        match *self {
+            ObsSpec::Pixels { size } => vec![n, 3, size, size],
+            ObsSpec::State { dim } => vec![n, dim],
+        }
+    }
+
+    /// Converts `n` observations (`n * bytes()` bytes) into the networks'
+    /// input, reusing `out`'s allocation.
+    pub fn to_tensor(&self, obs: &[u8], n: usize, out: &mut Tensor) {
+        match *self {
+            ObsSpec::Pixels { size } => frames_to_tensor(obs, n, size, out),
+            ObsSpec::State { dim } => states_to_tensor(obs, n, dim, out),
+        }
+    }
+}
+
+/// Converts `n` state vectors of `dim` little-endian f32 into `[N, dim]`.
+pub fn states_to_tensor(obs: &[u8], n: usize, dim: usize, out: &mut Tensor) {
+    assert_eq!(
+        obs.len(),
+        n * dim * 4,
+        "states: expected {n} vectors of {dim} f32"
+    );
+    out.resize(&[n, dim]);
+    for (v, b) in out.data.iter_mut().zip(obs.chunks_exact(4)) {
+        *v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+    }
+}
+
+/// Writes a state vector as observation bytes (little-endian f32), the
+/// inverse of [`states_to_tensor`] for one observation.
+pub fn state_to_bytes(state: &[f32], out: &mut [u8]) {
+    assert_eq!(out.len(), state.len() * 4, "state bytes");
+    for (b, v) in out.chunks_exact_mut(4).zip(state) {
+        b.copy_from_slice(&v.to_le_bytes());
+    }
+}
+
+/// Checks the torso's shape against the observation.
+pub fn check_torso_config(net: &NetworkConfig, obs: ObsSpec) -> Result<(), AgentError> {
+    match obs {
+        ObsSpec::Pixels { size } => check_encoder_config(net, size as u32),
+        ObsSpec::State { .. } if net.feature_dim == 0 => Err(AgentError::Config {
+            field: "network.feature_dim",
+            value: "0".into(),
+            reason: "must be at least 1",
+        }),
+        ObsSpec::State { .. } => Ok(()),
+    }
+}
+
+/// The torso for an observation: the residual [`encoder`] on frames, or
+/// the [`state_encoder`] on state vectors.
+pub fn torso<R: Rng + ?Sized>(
+    prefix: &str,
+    net: &NetworkConfig,
+    obs: ObsSpec,
+    rng: &mut R,
+) -> Sequential {
+    match obs {
+        ObsSpec::Pixels { size } => encoder(prefix, net, size as u32, rng),
+        ObsSpec::State { dim } => state_encoder(prefix, dim, net.feature_dim, rng),
+    }
+}
+
+/// The torso on a state vector: `Linear(dim -> feature_dim) -> LayerNorm
+/// -> tanh` (the first layer of Acme's layer-norm MLPs), parameters named
+/// `{prefix}.fc.*` and `{prefix}.fc_norm.*` like the frame encoder's last
+/// layer. The heads are the same MLPs as on frames.
+pub fn state_encoder<R: Rng + ?Sized>(
+    prefix: &str,
+    dim: usize,
+    feature_dim: usize,
+    rng: &mut R,
+) -> Sequential {
+    Sequential::new(vec![
+        Box::new(Linear::new(format!("{prefix}.fc"), dim, feature_dim, rng)),
+        Box::new(LayerNorm::new(format!("{prefix}.fc_norm"), feature_dim)),
+        Box::new(Tanh::new()),
+    ])
 }
 
 /// Checks the encoder shape against the frame size.
@@ -287,6 +402,33 @@ mod tests {
         let y = enc.forward(&x);
         assert_eq!(y.shape, vec![2, 10]);
         assert!(y.data.iter().all(|v| v.abs() <= 1.0));
+    }
+
+    #[test]
+    fn state_observations_round_trip_and_feed_the_state_torso() {
+        let spec = ObsSpec::State { dim: 3 };
+        assert_eq!(spec.bytes(), 12);
+        let states = [0.5f32, -2.0, 1e-3, 4.0, 0.0, -0.25];
+        let mut bytes = vec![0u8; 24];
+        for (s, b) in states.chunks(3).zip(bytes.chunks_mut(12)) {
+            state_to_bytes(s, b);
+        }
+        let mut x = Tensor::default();
+        spec.to_tensor(&bytes, 2, &mut x);
+        assert_eq!(x.shape, spec.shape(2));
+        assert_eq!(x.data, states);
+        let net = NetworkConfig {
+            feature_dim: 5,
+            ..NetworkConfig::default()
+        };
+        check_torso_config(&net, spec).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut t = torso("encoder", &net, spec, &mut rng);
+        let y = t.forward(&x);
+        assert_eq!(y.shape, vec![2, 5]);
+        assert!(y.data.iter().all(|v| v.abs() <= 1.0));
+        // The two rows differ: the torso reads its input.
+        assert_ne!(y.data[..5], y.data[5..]);
     }
 
     #[test]

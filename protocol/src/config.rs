@@ -76,6 +76,39 @@ pub enum Task {
     Walker,
 }
 
+/// What the agent observes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Observation {
+    /// RGB frames of `env.image_size` (the paper's setting): `S * S * 3`
+    /// bytes per observation.
+    #[default]
+    Pixels,
+    /// The proprioceptive state vector of the task ([`state_dim`] values,
+    /// f32 little-endian: `4 * state_dim` bytes per observation). For
+    /// training the walker's expert from its state (section 7.6), with a
+    /// task reward only: the discriminators see frames.
+    State,
+}
+
+/// Length of the walker's state vector: the x-z orientation of its 7
+/// bodies (14), the torso height (1) and the generalised velocities (9),
+/// as dm_control's walker observes it.
+pub const WALKER_STATE_DIM: usize = 24;
+/// Length of the Jaco scene's state vector: arm and finger joint positions
+/// (9) and velocities (9), the hand position (3), and position and
+/// quaternion of each block (2 x 7).
+pub const STACK_STATE_DIM: usize = 35;
+
+/// The state vector's length for a task (the `sim` crate produces it and
+/// checks its length against this).
+pub const fn state_dim(task: Task) -> usize {
+    match task {
+        Task::Stack => STACK_STATE_DIM,
+        Task::Walker => WALKER_STATE_DIM,
+    }
+}
+
 /// The environment.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -85,6 +118,8 @@ pub struct EnvConfig {
     pub image_size: u32,
     /// Control steps per training episode (before early termination).
     pub episode_steps: u32,
+    /// `"pixels"` (default) or `"state"`: what the agent's networks see.
+    pub observation: Observation,
 }
 
 impl Default for EnvConfig {
@@ -93,6 +128,21 @@ impl Default for EnvConfig {
             task: Task::Stack,
             image_size: 64,
             episode_steps: 500,
+            observation: Observation::Pixels,
+        }
+    }
+}
+
+impl Config {
+    /// Bytes of one observation as actors publish it, the replay server
+    /// stores it and the learner reads it (a frame, or a state vector).
+    pub fn observation_len(&self) -> usize {
+        match self.env.observation {
+            Observation::Pixels => {
+                let s = self.env.image_size as usize;
+                s * s * 3
+            }
+            Observation::State => 4 * state_dim(self.env.task),
         }
     }
 }
@@ -415,6 +465,16 @@ impl Config {
             ));
         }
         let i = &self.imitation;
+        if self.env.observation == Observation::State
+            && !matches!(i.reward, RewardKind::Dense | RewardKind::Sparse)
+        {
+            return Err(invalid(
+                "imitation.reward",
+                format!("{:?} with env.observation = \"state\"", i.reward),
+                "a state-observing agent learns from the task reward only \
+                 (\"dense\" or \"sparse\"): the discriminators see frames",
+            ));
+        }
         if !(0.0..=1.0).contains(&i.alpha) {
             return Err(invalid(
                 "imitation.alpha",
@@ -471,6 +531,31 @@ mod tests {
             msg.contains("x.toml") && msg.contains("batch_sise"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn state_observations_have_their_own_length_and_refuse_imitation() {
+        let c = Config::from_toml_str(
+            "[env]\ntask = \"walker\"\nobservation = \"state\"\n[imitation]\nreward = \"dense\"\n",
+            Path::new("w.toml"),
+        )
+        .unwrap();
+        assert_eq!(c.observation_len(), 4 * WALKER_STATE_DIM);
+        assert_eq!(Config::default().observation_len(), 64 * 64 * 3);
+        let err = Config::from_toml_str(
+            "[env]\nobservation = \"state\"\n[imitation]\nreward = \"sparse-imitation\"\n",
+            Path::new("s.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("s.toml") && err.contains("imitation.reward"),
+            "{err}"
+        );
+        let err = Config::from_toml_str("[env]\nobservation = \"joints\"\n", Path::new("j.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("j.toml") && err.contains("joints"), "{err}");
     }
 
     #[test]
