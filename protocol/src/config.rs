@@ -120,7 +120,18 @@ pub struct EnvConfig {
     pub episode_steps: u32,
     /// `"pixels"` (default) or `"state"`: what the agent's networks see.
     pub observation: Observation,
+    /// Walker only: the target horizontal speed (m/s) of the reward's move
+    /// term and of the success predicate ([`DEFAULT_TARGET_SPEED`] = 8,
+    /// dm_control's "run"; dm_control's "walk" is 1).
+    pub target_speed: f64,
 }
+
+/// The walker's default target speed (m/s): dm_control's "run".
+pub const DEFAULT_TARGET_SPEED: f64 = 8.0;
+
+/// Bytes per "pixel" of the actor-to-replay transport: observations travel
+/// as `width x height x 3` bytes (see [`Config::observation_geometry`]).
+pub const TRANSPORT_CHANNELS: u32 = 3;
 
 impl Default for EnvConfig {
     fn default() -> Self {
@@ -129,6 +140,7 @@ impl Default for EnvConfig {
             image_size: 64,
             episode_steps: 500,
             observation: Observation::Pixels,
+            target_speed: DEFAULT_TARGET_SPEED,
         }
     }
 }
@@ -143,6 +155,20 @@ impl Config {
                 s * s * 3
             }
             Observation::State => 4 * state_dim(self.env.task),
+        }
+    }
+
+    /// `(width, height)` of an observation as the transport carries it (3
+    /// bytes per element, [`TRANSPORT_CHANNELS`]): `(S, S)` for frames,
+    /// `(observation_len / 3, 1)` for a state vector (validation refuses a
+    /// state whose bytes are not a multiple of 3).
+    pub fn observation_geometry(&self) -> (u32, u32) {
+        match self.env.observation {
+            Observation::Pixels => (self.env.image_size, self.env.image_size),
+            Observation::State => (
+                (self.observation_len() / TRANSPORT_CHANNELS as usize) as u32,
+                1,
+            ),
         }
     }
 }
@@ -475,6 +501,26 @@ impl Config {
                  (\"dense\" or \"sparse\"): the discriminators see frames",
             ));
         }
+        if self.env.observation == Observation::State
+            && !self
+                .observation_len()
+                .is_multiple_of(TRANSPORT_CHANNELS as usize)
+        {
+            return Err(invalid(
+                "env.observation",
+                format!("\"state\" with env.task = {:?}", self.env.task),
+                "the state vector's bytes must be a multiple of the transport's 3 \
+                 bytes per element (the Jaco state has 35 values: only the walker's \
+                 state runs in the distributed system for now)",
+            ));
+        }
+        if !(self.env.target_speed.is_finite() && self.env.target_speed > 0.0) {
+            return Err(invalid(
+                "env.target_speed",
+                self.env.target_speed.to_string(),
+                "must be a positive number of m/s",
+            ));
+        }
         if !(0.0..=1.0).contains(&i.alpha) {
             return Err(invalid(
                 "imitation.alpha",
@@ -556,6 +602,29 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("j.toml") && err.contains("joints"), "{err}");
+        assert_eq!(c.observation_geometry(), (32, 1));
+        assert_eq!(Config::default().observation_geometry(), (64, 64));
+        let err = Config::from_toml_str(
+            "[env]\ntask = \"stack\"\nobservation = \"state\"\n[imitation]\nreward = \"dense\"\n",
+            Path::new("st.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("st.toml") && err.contains("env.observation"),
+            "{err}"
+        );
+        let err = Config::from_toml_str("[env]\ntarget_speed = -1.0\n", Path::new("v.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("v.toml") && err.contains("env.target_speed"),
+            "{err}"
+        );
+        let walk =
+            Config::from_toml_str("[env]\ntarget_speed = 1.0\n", Path::new("w.toml")).unwrap();
+        assert_eq!(walk.env.target_speed, 1.0);
+        assert_eq!(Config::default().env.target_speed, DEFAULT_TARGET_SPEED);
     }
 
     #[test]

@@ -26,7 +26,7 @@ pub use mujoco::{Data, Model, ObjKind};
 pub use stack::StackEnv;
 pub use walker::WalkerEnv;
 
-use protocol::config::Task;
+use protocol::config::{EnvConfig, Task};
 
 /// Errors from loading models, looking up names and rendering.
 #[derive(Debug, thiserror::Error)]
@@ -46,6 +46,15 @@ pub enum SimError {
     /// A named object the scene needs is missing from the model.
     #[error("model has no {kind} named {name:?}")]
     NameNotFound { kind: &'static str, name: String },
+    /// A user model whose shape differs from the scene's (e.g. the walker's
+    /// state needs 7 bodies and 9 degrees of freedom).
+    #[error("model has {got} {what}, the {scene} needs {expected}")]
+    ModelShape {
+        scene: &'static str,
+        what: &'static str,
+        expected: usize,
+        got: usize,
+    },
     /// MuJoCo failed to allocate.
     #[error("MuJoCo failed to allocate {what}")]
     Allocation { what: &'static str },
@@ -111,6 +120,16 @@ pub trait Env {
     /// to [-1, 1]; a slice shorter than [`Env::action_dim`] is padded with
     /// zeros, extra entries are ignored.
     fn step(&mut self, action: &[f32]) -> StepResult;
+    /// The proprioceptive state vector (`env.observation = "state"`):
+    /// exactly `protocol::config::state_dim(task)` values into `out`
+    /// (panics on another length). See [`WalkerEnv`] and [`StackEnv`] for
+    /// the layout.
+    fn state(&self, out: &mut [f32]);
+    /// The torso's forward (x) velocity in m/s, for environments that move
+    /// (the walker); `None` for the others.
+    fn forward_velocity(&self) -> Option<f64> {
+        None
+    }
     /// Renders the agent's camera into `out` (`image_size^2 * 3` RGB bytes,
     /// row 0 at the top). The renderer is created on the first call.
     fn render(&mut self, out: &mut [u8]) -> Result<(), SimError>;
@@ -131,6 +150,30 @@ pub fn make_env(task: Task, image_size: u32) -> Result<Box<dyn Env>, SimError> {
         Task::Stack => Box::new(StackEnv::new(image_size)?),
         Task::Walker => Box::new(WalkerEnv::new(image_size)?),
     })
+}
+
+/// Builds the environment of a run config's `[env]` section: its task
+/// and frame size, and the walker's `env.target_speed`.
+pub fn make_env_from_config(env: &EnvConfig) -> Result<Box<dyn Env>, SimError> {
+    Ok(match env.task {
+        Task::Stack => Box::new(StackEnv::new(env.image_size)?),
+        Task::Walker => {
+            let mut w = WalkerEnv::new(env.image_size)?;
+            w.set_target_speed(env.target_speed);
+            Box::new(w)
+        }
+    })
+}
+
+/// Checks the length of a state buffer (a programming error, so a panic).
+pub(crate) fn check_state_len(task: Task, out: &[f32]) {
+    let expected = protocol::config::state_dim(task);
+    assert_eq!(
+        out.len(),
+        expected,
+        "{task:?} state: buffer of {} values, expected {expected}",
+        out.len()
+    );
 }
 
 /// Checks an image size before anything is allocated for it.

@@ -249,6 +249,10 @@ impl Model {
     pub fn nu(&self) -> usize {
         self.raw().nu as usize
     }
+    /// Number of bodies (the world body 0 included).
+    pub fn nbody(&self) -> usize {
+        self.raw().nbody as usize
+    }
     /// Number of geoms.
     pub fn ngeom(&self) -> usize {
         self.raw().ngeom as usize

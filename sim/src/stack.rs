@@ -29,7 +29,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::mujoco::{Data, Model, ObjKind};
 use crate::scene::SceneBuilder;
-use crate::{Env, PhysicalState, SimError, StepResult, check_image_size};
+use crate::{Env, PhysicalState, SimError, StepResult, check_image_size, check_state_len};
 
 /// The scene's MJCF, embedded.
 pub const JACO_STACK_XML: &str = include_str!("../assets/jaco_stack.xml");
@@ -499,6 +499,27 @@ impl Env for StackEnv {
         }
         self.steps += 1;
         self.evaluate()
+    }
+
+    /// `protocol::config::STACK_STATE_DIM` (35) values: the 9 actuated
+    /// joint positions (rad), their 9 velocities (rad/s), the grip site's
+    /// position (3, m), then per block, orange first, its position (3, m)
+    /// and quaternion (w, x, y, z).
+    fn state(&self, out: &mut [f32]) {
+        check_state_len(protocol::config::Task::Stack, out);
+        let (qpos, qvel) = (self.data.qpos(), self.data.qvel());
+        let mut k = 0;
+        let mut put = |v: f64| {
+            out[k] = v as f32;
+            k += 1;
+        };
+        self.ids.arm_qpos.iter().for_each(|&a| put(qpos[a]));
+        self.ids.arm_dof.iter().for_each(|&a| put(qvel[a]));
+        self.grip_pos().into_iter().for_each(&mut put);
+        for block in [Block::Orange, Block::Pink] {
+            let p = self.block_pose(block);
+            p.pos.into_iter().chain(p.quat).for_each(&mut put);
+        }
     }
 
     fn render(&mut self, out: &mut [u8]) -> Result<(), SimError> {

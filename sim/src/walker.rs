@@ -13,9 +13,19 @@
 //! - `reward = stand * (5 move + 1) / 6`, in [0, 1]
 //!
 //! `v*` is the target velocity ([`DEFAULT_TARGET_SPEED`] = 8 m/s, dm_control's
-//! "run"). Both rewards of a [`StepResult`] carry this value; `success` is
+//! "run"; the run config's `env.target_speed` sets it). Both rewards of a [`StepResult`] carry this value; `success` is
 //! "at or above the target speed while standing" (`move == 1` and
 //! `standing >= 0.5`).
+//!
+//! # State (`env.observation = "state"`)
+//!
+//! [`Env::state`] gives dm_control's walker observation,
+//! `protocol::config::WALKER_STATE_DIM` (24) values: the `xx` and `xz`
+//! entries of the world-from-body rotation of each of the 7 bodies (torso,
+//! right thigh, leg, foot, left thigh, leg, foot: 14), the torso height
+//! (1, m), and the 9 generalised velocities (`rootz`, `rootx`, `rooty`,
+//! then the six leg hinges in actuator order). The horizontal position is
+//! left out, as in dm_control: the task does not depend on it.
 
 use std::sync::Arc;
 
@@ -25,7 +35,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::mujoco::{Data, Model, ObjKind};
 use crate::scene::SceneBuilder;
 use crate::stack::{render_into, write_ctrl};
-use crate::{Env, PhysicalState, SimError, StepResult, check_image_size};
+use crate::{Env, PhysicalState, SimError, StepResult, check_image_size, check_state_len};
 
 /// The walker's MJCF, embedded.
 pub const WALKER_XML: &str = include_str!("../assets/walker.xml");
@@ -34,7 +44,7 @@ pub const WALKER_FILE: &str = "walker.xml";
 /// Physics steps per control step (2.5 ms each: 40 Hz control).
 pub const SUBSTEPS: usize = 10;
 /// Target horizontal speed (m/s) unless set otherwise.
-pub const DEFAULT_TARGET_SPEED: f64 = 8.0;
+pub const DEFAULT_TARGET_SPEED: f64 = protocol::config::DEFAULT_TARGET_SPEED;
 /// Default frame side for the walker (the paper: 64x64).
 pub const DEFAULT_IMAGE_SIZE: u32 = 64;
 /// Torso height above which the walker counts as standing.
@@ -135,6 +145,19 @@ impl WalkerEnv {
     pub fn from_model(model: Model, image_size: u32) -> Result<WalkerEnv, SimError> {
         check_image_size(image_size)?;
         let model = Arc::new(model);
+        for (what, expected, got) in [
+            ("bodies (world included)", 8, model.nbody()),
+            ("degrees of freedom", 9, model.nv()),
+        ] {
+            if got != expected {
+                return Err(SimError::ModelShape {
+                    scene: "walker",
+                    what,
+                    expected,
+                    got,
+                });
+            }
+        }
         let torso = model.id(ObjKind::Body, "torso")?;
         let rootx_dof = model.joint_dof_adr(model.id(ObjKind::Joint, "rootx")?);
         let rooty_qpos = model.joint_qpos_adr(model.id(ObjKind::Joint, "rooty")?);
@@ -171,6 +194,11 @@ impl WalkerEnv {
     /// Changes the target speed (m/s) of the reward.
     pub fn set_target_speed(&mut self, speed: f64) {
         self.target_speed = speed;
+    }
+
+    /// The target speed (m/s) of the reward.
+    pub fn target_speed(&self) -> f64 {
+        self.target_speed
     }
 
     /// The simulation state (privileged).
@@ -227,6 +255,25 @@ impl Env for WalkerEnv {
             dense_reward: r.reward as f32,
             success: r.moving >= 1.0 && r.standing >= 0.5,
         }
+    }
+
+    fn state(&self, out: &mut [f32]) {
+        check_state_len(protocol::config::Task::Walker, out);
+        let bodies = self.data.model().nbody();
+        for body in 1..bodies {
+            let m = self.data.body_mat(body);
+            out[2 * (body - 1)] = m[0] as f32;
+            out[2 * (body - 1) + 1] = m[2] as f32;
+        }
+        let k = 2 * (bodies - 1);
+        out[k] = self.data.body_pos(self.torso)[2] as f32;
+        for (o, &v) in out[k + 1..].iter_mut().zip(self.data.qvel()) {
+            *o = v as f32;
+        }
+    }
+
+    fn forward_velocity(&self) -> Option<f64> {
+        Some(self.data.qvel()[self.rootx_dof])
     }
 
     fn render(&mut self, out: &mut [u8]) -> Result<(), SimError> {

@@ -488,3 +488,126 @@ fn zero_command_holds_the_arm_against_gravity() {
         "joint 1 at {speed} rad/s"
     );
 }
+
+#[test]
+fn walker_state_has_the_protocol_length_and_follows_the_body() {
+    use protocol::config::{Task, WALKER_STATE_DIM, state_dim};
+    let mut env = WalkerEnv::new(64).unwrap();
+    env.reset(3);
+    let mut s0 = vec![f32::NAN; state_dim(Task::Walker)];
+    assert_eq!(s0.len(), WALKER_STATE_DIM);
+    env.state(&mut s0);
+    assert!(s0.iter().all(|v| v.is_finite()), "{s0:?}");
+    // Orientation pairs (xx, xz) of unit-length rows of a rotation: the
+    // torso leans by rooty only, so xx = cos(theta), and xx^2 + xz^2 = 1.
+    for pair in s0[..14].chunks(2) {
+        assert!(
+            (pair[0].powi(2) + pair[1].powi(2) - 1.0).abs() < 1e-5,
+            "{pair:?}"
+        );
+    }
+    let torso_z = env.torso_pos()[2] as f32;
+    assert_eq!(s0[14], torso_z, "height after the 14 orientations");
+    // At reset the walker is at rest.
+    assert!(s0[15..].iter().all(|&v| v == 0.0), "{:?}", &s0[15..]);
+    assert_eq!(env.forward_velocity(), Some(0.0));
+
+    // It falls and kicks: height, orientations and velocities change.
+    for _ in 0..20 {
+        env.step(&[1.0, -1.0, 0.5, -1.0, 1.0, -0.5]);
+    }
+    let mut s1 = vec![0.0f32; WALKER_STATE_DIM];
+    env.state(&mut s1);
+    assert_eq!(s1[14], env.torso_pos()[2] as f32);
+    assert_ne!(s1[14], s0[14]);
+    assert_ne!(s1[..14], s0[..14]);
+    assert!(s1[15..].iter().filter(|&&v| v != 0.0).count() >= 6);
+    let vx = env.forward_velocity().unwrap() as f32;
+    assert_eq!(s1[16], vx, "qvel order: rootz, rootx, rooty, legs");
+
+    // A seed gives the same state.
+    let mut again = WalkerEnv::new(64).unwrap();
+    again.reset(3);
+    for _ in 0..20 {
+        again.step(&[1.0, -1.0, 0.5, -1.0, 1.0, -0.5]);
+    }
+    let mut s2 = vec![0.0f32; WALKER_STATE_DIM];
+    again.state(&mut s2);
+    assert_eq!(s1, s2);
+}
+
+#[test]
+fn stack_state_has_the_protocol_length_and_sees_the_blocks() {
+    use protocol::config::{STACK_STATE_DIM, Task, state_dim};
+    let mut env = StackEnv::new(32).unwrap();
+    env.reset(5);
+    let mut s = vec![f32::NAN; state_dim(Task::Stack)];
+    assert_eq!(s.len(), STACK_STATE_DIM);
+    env.state(&mut s);
+    assert!(s.iter().all(|v| v.is_finite()));
+    let arm = env.arm_qpos();
+    for (got, want) in s[..9].iter().zip(arm) {
+        assert_eq!(*got, want as f32);
+    }
+    let grip = env.grip_pos();
+    assert_eq!(s[18..21], grip.map(|v| v as f32));
+    let orange = env.block_pose(Block::Orange);
+    assert_eq!(s[21..24], orange.pos.map(|v| v as f32));
+    assert_eq!(s[24..28], orange.quat.map(|v| v as f32));
+    let pink = env.block_pose(Block::Pink);
+    assert_eq!(s[28..31], pink.pos.map(|v| v as f32));
+    // Moving the orange block moves its entries only.
+    env.set_block_pose(Block::Orange, yaw_pose([0.4, 0.1, 0.2], 0.3));
+    env.forward();
+    let mut moved = vec![0.0f32; STACK_STATE_DIM];
+    env.state(&mut moved);
+    assert_eq!(moved[21..24], [0.4f32, 0.1, 0.2]);
+    assert_eq!(moved[..21], s[..21]);
+    assert_eq!(moved[28..], s[28..]);
+}
+
+#[test]
+fn walker_target_speed_comes_from_the_config_and_model_shape_is_checked() {
+    use protocol::config::{EnvConfig, Task};
+    let env_with = |speed: f64| {
+        let c = EnvConfig {
+            task: Task::Walker,
+            target_speed: speed,
+            ..EnvConfig::default()
+        };
+        sim::make_env_from_config(&c).unwrap()
+    };
+    let (mut walk, mut run) = (env_with(1.0), env_with(8.0));
+    walk.reset(2);
+    run.reset(2);
+    let (mut walk_return, mut run_return) = (0.0, 0.0);
+    let mut fastest = 0.0f64;
+    for t in 0..60 {
+        let a = if t % 10 < 5 { [1.0; 6] } else { [-1.0; 6] };
+        let (rw, rr) = (walk.step(&a), run.step(&a));
+        // The same physics; the move term of a lower target is never lower.
+        assert_eq!(walk.forward_velocity(), run.forward_velocity());
+        assert!(rw.dense_reward >= rr.dense_reward);
+        walk_return += rw.dense_reward;
+        run_return += rr.dense_reward;
+        fastest = fastest.max(walk.forward_velocity().unwrap());
+    }
+    assert!(
+        walk_return > run_return,
+        "1 m/s target {walk_return}, 8 m/s {run_return} (fastest {fastest} m/s)"
+    );
+    // A model of another shape is refused, naming what differs.
+    let err = WalkerEnv::from_model(sim::stack::load_model().unwrap(), 64)
+        .err()
+        .unwrap();
+    assert!(
+        matches!(
+            err,
+            SimError::ModelShape {
+                scene: "walker",
+                ..
+            }
+        ),
+        "{err}"
+    );
+}
