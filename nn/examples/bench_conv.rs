@@ -104,13 +104,16 @@ fn main() {
         let fwd = time_ms(repeats, || {
             net.forward(&x);
         });
+        let infer = time_ms(repeats, || {
+            net.infer(&x);
+        });
         let g = Tensor::from_vec([batch, 256], vec![0.01; batch * 256]);
         let fwd_bwd = time_ms(repeats, || {
             net.forward(&x);
             net.backward(&g);
         });
         println!(
-            "{{\"what\":\"encoder 16/32/32 x3\",\"batch\":{batch},\"image\":{image},\"threads\":{threads},\"forward_ms\":{fwd:.2},\"forward_backward_ms\":{fwd_bwd:.2}}}"
+            "{{\"what\":\"encoder 16/32/32 x3\",\"batch\":{batch},\"image\":{image},\"threads\":{threads},\"forward_ms\":{fwd:.2},\"infer_ms\":{infer:.2},\"forward_backward_ms\":{fwd_bwd:.2}}}"
         );
         for (what, shape) in [
             ("[64,16,32,32]", [batch, 16, image / 2, image / 2]),
@@ -135,15 +138,31 @@ fn main() {
                 let f = time_ms(repeats, || {
                     m.forward(&t);
                 });
+                let inf = time_ms(repeats, || {
+                    m.infer(&t);
+                });
                 let go = m.forward(&t).clone();
                 let fb = time_ms(repeats, || {
                     m.forward(&t);
                     m.backward(&go);
                 });
                 println!(
-                    "{{\"what\":\"{name} {what}\",\"threads\":{threads},\"forward_ms\":{f:.2},\"forward_backward_ms\":{fb:.2}}}"
+                    "{{\"what\":\"{name} {what}\",\"threads\":{threads},\"forward_ms\":{f:.2},\"infer_ms\":{inf:.2},\"forward_backward_ms\":{fb:.2}}}"
                 );
             }
+            let mut norm_elu = Sequential::new(vec![
+                Box::new(InstanceNorm2d::new("n", shape[1])),
+                Box::new(Elu::new()),
+            ]);
+            let f = time_ms(repeats, || {
+                norm_elu.forward(&t);
+            });
+            let inf = time_ms(repeats, || {
+                norm_elu.infer(&t);
+            });
+            println!(
+                "{{\"what\":\"instance_norm+elu {what}\",\"threads\":{threads},\"forward_ms\":{f:.2},\"infer_ms\":{inf:.2}}}"
+            );
         }
         if threads == 1 {
             // The three products of a 16->16 stride-1 conv at 32x32, per sample chunk, x batch.
@@ -182,13 +201,16 @@ fn main() {
                 let f = time_ms(repeats, || {
                     conv.forward(&input);
                 });
+                let inf = time_ms(repeats, || {
+                    conv.infer(&input);
+                });
                 let go = Tensor::zeros([batch, ch, out_side, out_side]);
                 let fb = time_ms(repeats, || {
                     conv.forward(&input);
                     conv.backward(&go);
                 });
                 println!(
-                    "{{\"what\":\"conv {cin}->{ch} s{stride} at {}x{}\",\"threads\":{threads},\"forward_ms\":{f:.2},\"forward_backward_ms\":{fb:.2}}}",
+                    "{{\"what\":\"conv {cin}->{ch} s{stride} at {}x{}\",\"threads\":{threads},\"forward_ms\":{f:.2},\"infer_ms\":{inf:.2},\"forward_backward_ms\":{fb:.2}}}",
                     input.shape[2], input.shape[3]
                 );
             }

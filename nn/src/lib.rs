@@ -47,6 +47,15 @@
 //! product is parallel inside faer. Elementwise layers run on one thread,
 //! compiled for the CPU's widest vector unit at run time.
 //!
+//! # Inference
+//! [`Module::infer`] gives `forward`'s output bit for bit for a pass no
+//! backward follows (target networks, scores, acting): it keeps no caches
+//! and leaves the last `forward`'s state to its `backward`. In a
+//! [`Sequential`], a stretch of convolutions, instance norms, activations,
+//! residual units and flatten runs depth-first: each thread carries one
+//! sample of its share of the batch through every layer in cache-sized
+//! buffers, with an instance norm and the ELU after it fused into one pass.
+//!
 //! # Memory
 //! Every module owns its output and input-gradient buffers and reuses them:
 //! once a network has seen one batch of a given size, further forward and
@@ -64,6 +73,7 @@
 mod error;
 mod gemm;
 mod gradcheck;
+mod infer;
 mod init;
 mod io;
 mod kernels;
@@ -76,6 +86,7 @@ mod tensor;
 pub use error::NnError;
 pub use gemm::gemm;
 pub use gradcheck::grad_check;
+pub use infer::SampleSteps;
 pub use init::{kaiming_uniform, uniform_fan_in};
 pub use io::{
     Metadata, NamedTensors, load_safetensors, read_tensors, save_safetensors, write_tensors,

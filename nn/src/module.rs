@@ -1,4 +1,5 @@
 use crate::Tensor;
+use crate::infer::SampleSteps;
 
 /// A named, trainable array with its gradient.
 #[derive(Clone, Debug, PartialEq)]
@@ -62,6 +63,30 @@ pub trait Module: Send {
     /// For the last `forward`: ACCUMULATES (`+=`) dL/dparam into each
     /// parameter's `grad` and returns dL/dinput (`grad_output` is dL/doutput).
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor;
+
+    /// The output `forward` would give for `input` (bit for bit), for a
+    /// pass no `backward` follows: nothing is kept for one, so it skips the
+    /// copies and caches `forward` makes and fuses what it can. The output
+    /// lives in a buffer of the module's own, reused while the shape is
+    /// unchanged.
+    ///
+    /// The default calls `forward`. This crate's layers and containers
+    /// override it and leave the state of the last `forward` alone: a
+    /// `backward` after an `infer` still differentiates that `forward`.
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        self.forward(input)
+    }
+
+    /// Appends this module's per-sample inference program to `steps` and
+    /// returns true, or returns false (the default) when it has none. A
+    /// module's program exists when each sample's output depends on that
+    /// sample alone; [`crate::Sequential::infer`] runs consecutive such
+    /// modules depth-first, sample by sample. Only this crate's layers
+    /// have programs (the step type is private).
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        let _ = steps;
+        false
+    }
 
     /// Visits every parameter, in a fixed order.
     fn visit_params(&self, f: &mut dyn FnMut(&Param));

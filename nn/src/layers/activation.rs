@@ -1,3 +1,4 @@
+use crate::infer::{SampleSteps, Step};
 use crate::{Module, Param, Tensor, kernels};
 use rayon::prelude::*;
 
@@ -6,33 +7,21 @@ use rayon::prelude::*;
 struct Elementwise {
     out: Tensor,
     grad_in: Tensor,
+    inferred: Tensor,
 }
 
 impl Elementwise {
     #[inline(always)]
     fn forward(&mut self, input: &Tensor, f: impl Fn(f32) -> f32 + Sync) -> &Tensor {
-        self.out.resize(&input.shape);
-        let (out, x) = (&mut self.out.data[..], &input.data[..]);
-        let map = |out: &mut [f32], x: &[f32]| {
-            kernels::dispatch(
-                #[inline(always)]
-                || {
-                    for (y, &x) in out.iter_mut().zip(x) {
-                        *y = f(x);
-                    }
-                },
-            )
-        };
-        let threads = kernels::threads_for(x.len());
-        if threads == 1 {
-            map(out, x);
-        } else {
-            let chunk = x.len().div_ceil(threads);
-            out.par_chunks_mut(chunk)
-                .zip(x.par_chunks(chunk))
-                .for_each(|(o, x)| map(o, x));
-        }
+        map_into(&mut self.out, input, f);
         &self.out
+    }
+
+    /// As `forward`, into the inference buffer.
+    #[inline(always)]
+    fn infer(&mut self, input: &Tensor, f: impl Fn(f32) -> f32 + Sync) -> &Tensor {
+        map_into(&mut self.inferred, input, f);
+        &self.inferred
     }
 
     /// `dx = g * d(y)`, the derivative written in terms of the output.
@@ -77,6 +66,32 @@ impl Elementwise {
     }
 }
 
+/// `out = f(input)` elementwise, split across threads when large.
+#[inline(always)]
+fn map_into(out: &mut Tensor, input: &Tensor, f: impl Fn(f32) -> f32 + Sync) {
+    out.resize(&input.shape);
+    let (out, x) = (&mut out.data[..], &input.data[..]);
+    let map = |out: &mut [f32], x: &[f32]| {
+        kernels::dispatch(
+            #[inline(always)]
+            || {
+                for (y, &x) in out.iter_mut().zip(x) {
+                    *y = f(x);
+                }
+            },
+        )
+    };
+    let threads = kernels::threads_for(x.len());
+    if threads == 1 {
+        map(out, x);
+    } else {
+        let chunk = x.len().div_ceil(threads);
+        out.par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk))
+            .for_each(|(o, x)| map(o, x));
+    }
+}
+
 /// `x` for `x > 0`, else `alpha * (exp(x) - 1)` (alpha 1 by default).
 pub struct Elu {
     alpha: f32,
@@ -111,6 +126,16 @@ impl Module for Elu {
         self.body.forward(input, move |x| kernels::elu(x, a))
     }
 
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        let a = self.alpha;
+        self.body.infer(input, move |x| kernels::elu(x, a))
+    }
+
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        steps.push(Step::Elu(self.alpha));
+        true
+    }
+
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
         let a = self.alpha;
         self.body.backward(
@@ -141,6 +166,15 @@ impl Tanh {
 impl Module for Tanh {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
         self.body.forward(input, f32::tanh)
+    }
+
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        self.body.infer(input, f32::tanh)
+    }
+
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        steps.push(Step::Tanh);
+        true
     }
 
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
@@ -174,6 +208,15 @@ pub(crate) fn sigmoid(x: f32) -> f32 {
 impl Module for Sigmoid {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
         self.body.forward(input, sigmoid)
+    }
+
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        self.body.infer(input, sigmoid)
+    }
+
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        steps.push(Step::Sigmoid);
+        true
     }
 
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {

@@ -1,9 +1,13 @@
+use crate::infer::{Runner, SampleSteps, Step};
 use crate::{Module, Param, Tensor};
 
 /// Modules applied in order.
 pub struct Sequential {
     modules: Vec<Box<dyn Module>>,
     identity: Tensor,
+    runner: Runner,
+    /// The outputs of `infer`'s compiled runs (at most one per module).
+    inferred: Vec<Tensor>,
 }
 
 impl Sequential {
@@ -12,6 +16,8 @@ impl Sequential {
         Sequential {
             modules,
             identity: Tensor::default(),
+            runner: Runner::default(),
+            inferred: Vec::new(),
         }
     }
 
@@ -66,6 +72,69 @@ impl Module for Sequential {
         g
     }
 
+    /// Runs each maximal stretch of modules with per-sample programs that
+    /// does spatial work (convolutions, instance norms) depth-first, sample
+    /// by sample (see the crate's `infer` module); every other module by its
+    /// own `infer`.
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        let Sequential {
+            modules,
+            identity,
+            runner,
+            inferred,
+        } = self;
+        if modules.is_empty() {
+            identity.copy_from(input);
+            return identity;
+        }
+        if inferred.len() < modules.len() {
+            inferred.resize_with(modules.len(), Tensor::default);
+        }
+        let mut outs = inferred.iter_mut();
+        // The last output (None: the input, whose lifetime is not self's).
+        let mut last: Option<&Tensor> = None;
+        let mut rest: &mut [Box<dyn Module>] = modules;
+        while !rest.is_empty() {
+            let x = last.unwrap_or(input);
+            let run = rest
+                .iter()
+                .take_while(|m| m.sample_steps(&mut SampleSteps::probe()))
+                .count();
+            if run > 0 {
+                let mut steps = runner.steps();
+                for m in &rest[..run] {
+                    m.sample_steps(&mut steps);
+                }
+                if Runner::worth_running(&steps) {
+                    let out = outs.next().expect("one output per run");
+                    runner.run(&steps, x, out);
+                    runner.recycle(steps);
+                    last = Some(out);
+                    rest = &mut std::mem::take(&mut rest)[run..];
+                    continue;
+                }
+                runner.recycle(steps);
+            }
+            let (first, tail) = std::mem::take(&mut rest)
+                .split_first_mut()
+                .expect("not empty");
+            last = Some(first.infer(x));
+            rest = tail;
+        }
+        last.expect("at least one module")
+    }
+
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        let len = steps.len();
+        for m in &self.modules {
+            if !m.sample_steps(steps) {
+                steps.truncate(len);
+                return false;
+            }
+        }
+        true
+    }
+
     fn visit_params(&self, f: &mut dyn FnMut(&Param)) {
         for m in &self.modules {
             m.visit_params(f);
@@ -84,6 +153,8 @@ pub struct Residual {
     inner: Box<dyn Module>,
     out: Tensor,
     grad_in: Tensor,
+    runner: Runner,
+    inferred: Tensor,
 }
 
 impl Residual {
@@ -93,6 +164,8 @@ impl Residual {
             inner,
             out: Tensor::default(),
             grad_in: Tensor::default(),
+            runner: Runner::default(),
+            inferred: Tensor::default(),
         }
     }
 
@@ -104,6 +177,21 @@ impl Residual {
     /// The wrapped module, mutably.
     pub fn inner_mut(&mut self) -> &mut dyn Module {
         self.inner.as_mut()
+    }
+}
+
+impl Residual {
+    /// `SkipBegin, inner..., SkipEnd`, or false (and nothing) when the
+    /// inner module has no program.
+    fn steps_of<'a>(inner: &'a dyn Module, steps: &mut SampleSteps<'a>) -> bool {
+        let len = steps.len();
+        steps.push(Step::SkipBegin);
+        if !inner.sample_steps(steps) {
+            steps.truncate(len);
+            return false;
+        }
+        steps.push(Step::SkipEnd);
+        true
     }
 }
 
@@ -136,6 +224,30 @@ impl Module for Residual {
         &self.grad_in
     }
 
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        let mut steps = self.runner.steps();
+        if Self::steps_of(self.inner.as_ref(), &mut steps) {
+            self.runner.run(&steps, input, &mut self.inferred);
+            self.runner.recycle(steps);
+            return &self.inferred;
+        }
+        self.runner.recycle(steps);
+        let y = self.inner.infer(input);
+        assert_eq!(
+            y.shape, input.shape,
+            "Residual: the inner module changed the shape"
+        );
+        self.inferred.resize(&input.shape);
+        for ((o, &a), &b) in self.inferred.data.iter_mut().zip(&input.data).zip(&y.data) {
+            *o = a + b;
+        }
+        &self.inferred
+    }
+
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        Self::steps_of(self.inner.as_ref(), steps)
+    }
+
     fn visit_params(&self, f: &mut dyn FnMut(&Param)) {
         self.inner.visit_params(f);
     }
@@ -151,6 +263,7 @@ pub struct Flatten {
     in_shape: Vec<usize>,
     out: Tensor,
     grad_in: Tensor,
+    inferred: Tensor,
 }
 
 impl Flatten {
@@ -181,6 +294,19 @@ impl Module for Flatten {
         self.grad_in.resize(&self.in_shape);
         self.grad_in.data.copy_from_slice(&grad_output.data);
         &self.grad_in
+    }
+
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        assert!(!input.shape.is_empty(), "Flatten: 0-D input");
+        let rest = input.shape[1..].iter().product();
+        self.inferred.resize(&[input.shape[0], rest]);
+        self.inferred.data.copy_from_slice(&input.data);
+        &self.inferred
+    }
+
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        steps.push(Step::Flatten);
+        true
     }
 
     fn visit_params(&self, _: &mut dyn FnMut(&Param)) {}

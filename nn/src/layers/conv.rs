@@ -1,11 +1,14 @@
+use crate::infer::{Runner, SampleSteps, Step};
 use crate::{Module, Param, Tensor, init};
 use rand::Rng;
 
 /// A 3x3 convolution with padding 1 and a stride, on NCHW input.
 ///
-/// The batch is cut into chunks of a few samples whose im2col matrix
-/// `[C*9, S*Ho*Wo]` fits in the L2 cache; each chunk is one matrix product
-/// with the `[O, C*9]` weights. The backward pass rebuilds each chunk's
+/// Forward (and [`Module::infer`], which shares the kernel and so agrees bit
+/// for bit) builds each sample's im2col matrix `[C*9, Ho*Wo]` and runs one
+/// matrix product with the `[O, C*9]` weights, straight into the output on
+/// top of the bias. The backward pass cuts the batch into chunks of a few
+/// samples whose im2col matrix fits in the L2 cache, rebuilds each chunk's
 /// matrix from a copy of the input and runs one product for dW and one for
 /// the column gradient, which col2im scatters into dX. With
 /// [`crate::set_threads`] above 1 the batch is split across threads, each
@@ -24,6 +27,8 @@ pub struct Conv2d {
     scratch: Vec<Scratch>,
     out: Tensor,
     grad_in: Tensor,
+    runner: Runner,
+    inferred: Tensor,
 }
 
 /// Per-thread working memory.
@@ -100,6 +105,8 @@ impl Conv2d {
             scratch: Vec::new(),
             out: Tensor::default(),
             grad_in: Tensor::default(),
+            runner: Runner::default(),
+            inferred: Tensor::default(),
         }
     }
 
@@ -129,6 +136,29 @@ impl Conv2d {
     /// Output spatial size for an input of `h x w`.
     pub fn output_size(&self, h: usize, w: usize) -> (usize, usize) {
         ((h - 1) / self.stride + 1, (w - 1) / self.stride + 1)
+    }
+
+    /// One sample's output `[O, Ho, Wo]` for its input `[C, h, w]`, as
+    /// `forward` computes it (`cols` is scratch).
+    pub(crate) fn forward_sample(
+        &self,
+        x: &[f32],
+        h: usize,
+        w: usize,
+        out: &mut [f32],
+        cols: &mut Vec<f32>,
+    ) {
+        let (ho, wo) = self.output_size(h, w);
+        let g = Geometry {
+            n: 1,
+            c: self.in_ch,
+            h,
+            w,
+            ho,
+            wo,
+            stride: self.stride,
+        };
+        conv_sample(&self.weight.value, &self.bias.value, &g, x, out, cols);
     }
 
     /// Threads to use and samples per thread for a batch of `n`.
@@ -194,10 +224,10 @@ impl Module for Conv2d {
         self.out.resize(&[n, self.out_ch, ho, wo]);
         let (threads, per) = Self::split(n);
         self.scratch.resize_with(threads, Scratch::default);
-        let (o, k, p) = (self.out_ch, c * 9, g.pixels());
-        let weight = &self.weight.value;
-        let bias = &self.bias.value;
+        let (o, p) = (self.out_ch, g.pixels());
+        let (weight, bias) = (&self.weight.value[..], &self.bias.value[..]);
         let x = &self.input.data;
+        let in_len = c * g.in_plane();
         for_each_share(
             &mut self.scratch,
             per,
@@ -205,36 +235,9 @@ impl Module for Conv2d {
             &mut self.out.data,
             o * p,
             |s, first, count, out| {
-                let chunk = g.chunk();
-                let mut done = 0;
-                while done < count {
-                    let m = chunk.min(count - done);
-                    let cols = m * p;
-                    s.cols.resize(k * cols, 0.0);
-                    im2col(x, &g, first + done, m, &mut s.cols);
-                    if m == 1 {
-                        // One sample's output [O, P] is contiguous: the
-                        // product lands in place, on top of the bias.
-                        let dst = &mut out[done * o * p..][..o * p];
-                        for (row, &b) in dst.chunks_exact_mut(p).zip(bias) {
-                            row.fill(b);
-                        }
-                        gemm_seq(dst, o, p, k, weight, false, &s.cols, false, true);
-                        done += 1;
-                        continue;
-                    }
-                    s.mat.resize(o * cols, 0.0);
-                    gemm_seq(&mut s.mat, o, cols, k, weight, false, &s.cols, false, false);
-                    for (oi, &b) in bias.iter().enumerate() {
-                        let row = &s.mat[oi * cols..(oi + 1) * cols];
-                        for si in 0..m {
-                            let dst = &mut out[((done + si) * o + oi) * p..][..p];
-                            for (d, &v) in dst.iter_mut().zip(&row[si * p..(si + 1) * p]) {
-                                *d = v + b;
-                            }
-                        }
-                    }
-                    done += m;
+                for (i, y) in out[..count * o * p].chunks_exact_mut(o * p).enumerate() {
+                    let sample = &x[(first + i) * in_len..][..in_len];
+                    conv_sample(weight, bias, &g, sample, y, &mut s.cols);
                 }
             },
         );
@@ -344,6 +347,23 @@ impl Module for Conv2d {
         &self.grad_in
     }
 
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        let mut runner = std::mem::take(&mut self.runner);
+        let mut out = std::mem::take(&mut self.inferred);
+        let mut steps = runner.steps();
+        self.sample_steps(&mut steps);
+        runner.run(&steps, input, &mut out);
+        runner.recycle(steps);
+        self.runner = runner;
+        self.inferred = out;
+        &self.inferred
+    }
+
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        steps.push(Step::Conv(self));
+        true
+    }
+
     fn visit_params(&self, f: &mut dyn FnMut(&Param)) {
         f(&self.weight);
         f(&self.bias);
@@ -353,6 +373,26 @@ impl Module for Conv2d {
         f(&mut self.weight);
         f(&mut self.bias);
     }
+}
+
+/// One sample of `g`'s shape: `out[O, P] = bias + W[O, K] * im2col(x)[K, P]`.
+/// The product lands in place, on top of the bias (forward and infer share
+/// it, so they agree bit for bit).
+fn conv_sample(
+    weight: &[f32],
+    bias: &[f32],
+    g: &Geometry,
+    x: &[f32],
+    out: &mut [f32],
+    cols: &mut Vec<f32>,
+) {
+    let (o, k, p) = (bias.len(), g.c * 9, g.pixels());
+    cols.resize(k * p, 0.0);
+    im2col(x, g, 0, 1, cols);
+    for (row, &b) in out.chunks_exact_mut(p).zip(bias) {
+        row.fill(b);
+    }
+    gemm_seq(out, o, p, k, weight, false, cols, false, true);
 }
 
 /// A sequential product (the threads split the batch, not the product).

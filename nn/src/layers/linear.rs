@@ -11,6 +11,7 @@ pub struct Linear {
     out: Tensor,
     grad_in: Tensor,
     out_shape: Vec<usize>,
+    inferred: Tensor,
 }
 
 impl Linear {
@@ -38,6 +39,7 @@ impl Linear {
             out: Tensor::default(),
             grad_in: Tensor::default(),
             out_shape: Vec::new(),
+            inferred: Tensor::default(),
         }
     }
 
@@ -52,40 +54,67 @@ impl Linear {
     }
 }
 
+/// `out = input W^T + b` over the last dimension (`out_shape` is scratch).
+fn apply(
+    weight: &Param,
+    bias: &Param,
+    input: &Tensor,
+    out_shape: &mut Vec<usize>,
+    out: &mut Tensor,
+) {
+    let (o, i) = (weight.shape[0], weight.shape[1]);
+    assert_eq!(
+        input.cols(),
+        i,
+        "{}: input shape {:?}, expected last dimension {i}",
+        weight.name,
+        input.shape
+    );
+    let rows = input.rows();
+    out_shape.clear();
+    out_shape.extend_from_slice(&input.shape[..input.shape.len().saturating_sub(1)]);
+    out_shape.push(o);
+    out.resize(out_shape);
+    gemm(
+        &mut out.data,
+        rows,
+        o,
+        i,
+        &input.data,
+        false,
+        &weight.value,
+        true,
+        false,
+    );
+    for row in out.data.chunks_exact_mut(o) {
+        for (y, &b) in row.iter_mut().zip(&bias.value) {
+            *y += b;
+        }
+    }
+}
+
 impl Module for Linear {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
-        let (i, o) = (self.in_dim(), self.out_dim());
-        assert_eq!(
-            input.cols(),
-            i,
-            "{}: input shape {:?}, expected last dimension {i}",
-            self.weight.name,
-            input.shape
+        apply(
+            &self.weight,
+            &self.bias,
+            input,
+            &mut self.out_shape,
+            &mut self.out,
         );
-        let rows = input.rows();
         self.input.copy_from(input);
-        self.out_shape.clear();
-        self.out_shape
-            .extend_from_slice(&input.shape[..input.shape.len().saturating_sub(1)]);
-        self.out_shape.push(o);
-        self.out.resize(&self.out_shape);
-        gemm(
-            &mut self.out.data,
-            rows,
-            o,
-            i,
-            &input.data,
-            false,
-            &self.weight.value,
-            true,
-            false,
-        );
-        for row in self.out.data.chunks_exact_mut(o) {
-            for (y, &b) in row.iter_mut().zip(&self.bias.value) {
-                *y += b;
-            }
-        }
         &self.out
+    }
+
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        apply(
+            &self.weight,
+            &self.bias,
+            input,
+            &mut self.out_shape,
+            &mut self.inferred,
+        );
+        &self.inferred
     }
 
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {

@@ -1,3 +1,4 @@
+use crate::infer::{Runner, SampleSteps, Step};
 use crate::{Module, Param, Tensor, kernels};
 use rayon::prelude::*;
 
@@ -35,6 +36,8 @@ pub struct InstanceNorm2d {
     partial: Vec<f32>,
     out: Tensor,
     grad_in: Tensor,
+    runner: Runner,
+    inferred: Tensor,
 }
 
 impl InstanceNorm2d {
@@ -49,7 +52,39 @@ impl InstanceNorm2d {
             partial: Vec::new(),
             out: Tensor::default(),
             grad_in: Tensor::default(),
+            runner: Runner::default(),
+            inferred: Tensor::default(),
         }
+    }
+
+    /// Normalises one sample's planes (`p` elements each, channel 0 first)
+    /// in place, as `forward` computes them, then applies an ELU of
+    /// `elu = Some(alpha)` in the same pass.
+    pub(crate) fn infer_sample(&self, data: &mut [f32], p: usize, elu: Option<f32>) {
+        let (gammas, betas) = (&self.weight.value[..], &self.bias.value[..]);
+        kernels::dispatch(
+            #[inline(always)]
+            || {
+                for ((plane, &gamma), &beta) in data.chunks_exact_mut(p).zip(gammas).zip(betas) {
+                    let n = plane.len() as f32;
+                    let mean = kernels::sum(plane) / n;
+                    let var = kernels::sum_sq_dev(plane, mean) / n;
+                    let rstd = 1.0 / (var + EPS).sqrt();
+                    match elu {
+                        Some(alpha) => {
+                            for v in plane.iter_mut() {
+                                *v = kernels::elu(gamma * ((*v - mean) * rstd) + beta, alpha);
+                            }
+                        }
+                        None => {
+                            for v in plane.iter_mut() {
+                                *v = gamma * ((*v - mean) * rstd) + beta;
+                            }
+                        }
+                    }
+                }
+            },
+        )
     }
 }
 
@@ -197,6 +232,23 @@ impl Module for InstanceNorm2d {
         &self.grad_in
     }
 
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        let mut runner = std::mem::take(&mut self.runner);
+        let mut out = std::mem::take(&mut self.inferred);
+        let mut steps = runner.steps();
+        self.sample_steps(&mut steps);
+        runner.run(&steps, input, &mut out);
+        runner.recycle(steps);
+        self.runner = runner;
+        self.inferred = out;
+        &self.inferred
+    }
+
+    fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        steps.push(Step::InstanceNorm(self));
+        true
+    }
+
     fn visit_params(&self, f: &mut dyn FnMut(&Param)) {
         f(&self.weight);
         f(&self.bias);
@@ -219,6 +271,7 @@ pub struct LayerNorm {
     rstd: Vec<f32>,
     out: Tensor,
     grad_in: Tensor,
+    inferred: Tensor,
 }
 
 impl LayerNorm {
@@ -232,20 +285,25 @@ impl LayerNorm {
             rstd: Vec::new(),
             out: Tensor::default(),
             grad_in: Tensor::default(),
+            inferred: Tensor::default(),
         }
+    }
+
+    fn check_input(&self, input: &Tensor) {
+        assert_eq!(
+            input.cols(),
+            self.weight.len(),
+            "{}: last dimension of {:?}",
+            self.weight.name,
+            input.shape
+        );
     }
 }
 
 impl Module for LayerNorm {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
+        self.check_input(input);
         let d = self.weight.len();
-        assert_eq!(
-            input.cols(),
-            d,
-            "{}: last dimension of {:?}",
-            self.weight.name,
-            input.shape
-        );
         let rows = input.rows();
         self.xhat.resize(input.len(), 0.0);
         self.rstd.resize(rows, 0.0);
@@ -294,6 +352,23 @@ impl Module for LayerNorm {
             }
         }
         &self.grad_in
+    }
+
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        self.check_input(input);
+        let d = self.weight.len();
+        self.inferred.resize(&input.shape);
+        for (x, out) in input
+            .data
+            .chunks_exact(d)
+            .zip(self.inferred.data.chunks_exact_mut(d))
+        {
+            normalise(x, out);
+            for ((o, &g), &b) in out.iter_mut().zip(&self.weight.value).zip(&self.bias.value) {
+                *o = g * *o + b;
+            }
+        }
+        &self.inferred
     }
 
     fn visit_params(&self, f: &mut dyn FnMut(&Param)) {

@@ -3,6 +3,7 @@
 
 mod fixture;
 mod gradients;
+mod infer;
 mod io;
 mod memory;
 mod optim;

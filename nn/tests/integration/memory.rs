@@ -170,3 +170,47 @@ fn steady_state_training_step_allocates_nothing() {
         "2 threads: {two} allocations in 3 steady-state steps"
     );
 }
+
+#[test]
+fn steady_state_infer_allocates_nothing() {
+    let mut r = ChaCha8Rng::seed_from_u64(2);
+    let block = Sequential::new(vec![
+        Box::new(Conv2d::new("c1", 4, 4, 1, &mut r)),
+        Box::new(InstanceNorm2d::new("n1", 4)),
+        Box::new(Elu::new()),
+    ]);
+    let mut net = Sequential::new(vec![
+        Box::new(Conv2d::new("stem", 3, 4, 2, &mut r)),
+        Box::new(InstanceNorm2d::new("n0", 4)),
+        Box::new(Elu::new()),
+        Box::new(Residual::new(Box::new(block))),
+        Box::new(Flatten::new()),
+        Box::new(Linear::new("fc", 4 * 16 * 16, 6, &mut r)),
+        Box::new(LayerNorm::new("ln", 6)),
+        Box::new(Tanh::new()),
+    ]);
+    let x = Tensor::from_vec(
+        [4, 3, 32, 32],
+        (0..4 * 3 * 32 * 32).map(|i| (i as f32 * 0.13).sin()).collect(),
+    );
+    let small = Tensor::from_vec([1, 3, 32, 32], x.data[..3 * 32 * 32].to_vec());
+    for threads in [1, 2] {
+        let n = crate::with_threads(threads, || {
+            net.infer(&x);
+            let address = net.infer(&x).data.as_ptr();
+            let n = counter::allocations_in(|| {
+                for _ in 0..3 {
+                    std::hint::black_box(net.infer(&x));
+                    std::hint::black_box(net.infer(&small));
+                }
+            });
+            assert_eq!(net.infer(&x).data.as_ptr(), address, "output buffer reused");
+            n
+        });
+        // Two threads: rayon's job queue may allocate one block (see above).
+        assert!(
+            n <= usize::from(threads > 1),
+            "{threads} threads: {n} allocations in 6 steady-state infers"
+        );
+    }
+}
