@@ -35,7 +35,11 @@ fn encoder(channels: &[usize], image: usize, features: usize, seed: u64) -> Sequ
         layers.push(Box::new(
             Conv2d::new(format!("b{b}.conv0"), in_ch, ch, 2, &mut r).with_input_grad(b > 0),
         ));
-        layers.push(Box::new(norm(&format!("b{b}.norm0"), ch, seed + 10 + b as u64)));
+        layers.push(Box::new(norm(
+            &format!("b{b}.norm0"),
+            ch,
+            seed + 10 + b as u64,
+        )));
         layers.push(Box::new(Elu::new()));
         let body: Vec<Box<dyn Module>> = vec![
             Box::new(Conv2d::new(format!("b{b}.conv1"), ch, ch, 1, &mut r)),

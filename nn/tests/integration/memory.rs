@@ -191,7 +191,9 @@ fn steady_state_infer_allocates_nothing() {
     ]);
     let x = Tensor::from_vec(
         [4, 3, 32, 32],
-        (0..4 * 3 * 32 * 32).map(|i| (i as f32 * 0.13).sin()).collect(),
+        (0..4 * 3 * 32 * 32)
+            .map(|i| (i as f32 * 0.13).sin())
+            .collect(),
     );
     let small = Tensor::from_vec([1, 3, 32, 32], x.data[..3 * 32 * 32].to_vec());
     for threads in [1, 2] {
