@@ -200,8 +200,8 @@ impl ActingNetworks {
     pub fn act(&mut self, frame: &[u8]) -> Result<&[f32], AgentError> {
         self.check_frame(frame)?;
         self.obs.to_tensor(frame, 1, &mut self.frame);
-        let feats = self.encoder.forward(&self.frame);
-        let action = self.policy.forward(feats);
+        let feats = self.encoder.infer(&self.frame);
+        let action = self.policy.infer(feats);
         self.action.copy_from_slice(&action.data);
         Ok(&self.action)
     }
@@ -212,10 +212,10 @@ impl ActingNetworks {
         self.check_frame(frame)?;
         self.obs.to_tensor(frame, 1, &mut self.frame);
         let feats = match &mut self.disc_net {
-            None => self.encoder.forward(&self.frame),
-            Some(n) => n.forward(&self.frame),
+            None => self.encoder.infer(&self.frame),
+            Some(n) => n.infer(&self.frame),
         };
-        let logit = self.disc.forward(feats).data[0];
+        let logit = self.disc.infer(feats).data[0];
         Ok(1.0 / (1.0 + (-logit).exp()))
     }
 }

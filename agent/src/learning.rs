@@ -27,7 +27,10 @@
 //!    `target_update_period` steps a copy into the target networks.
 //!
 //! All losses and gradients are computed from the parameters as they were
-//! before this update (as Acme's D4PG learner does).
+//! before this update (as Acme's D4PG learner does). Every pass no backward
+//! follows (steps 1 and 2, expert and goal features without a gradient,
+//! frozen feature networks) runs through [`Module::infer`]: the same
+//! outputs, bit for bit, without the caches a backward would need.
 //!
 //! # Discriminator features
 //!
@@ -676,15 +679,15 @@ impl Learner {
                 }
                 obs.to_tensor(&buf.gather, b, &mut buf.frames);
                 let feats = match &mut self.disc_features {
-                    DiscFeatures::Value => self.encoder.forward(&buf.frames),
-                    DiscFeatures::Own { net, .. } => net.forward(&buf.frames),
+                    DiscFeatures::Value => self.encoder.infer(&buf.frames),
+                    DiscFeatures::Own { net, .. } => net.infer(&buf.frames),
                 };
-                let logits = self.disc.forward(feats);
+                let logits = self.disc.infer(feats);
                 for s in 0..b {
                     buf.d_next[s * n + k] = sigmoid(logits.data[s]);
                 }
                 if use_goal {
-                    let logits = self.goal_disc.forward(feats);
+                    let logits = self.goal_disc.infer(feats);
                     for s in 0..b {
                         buf.goal_next[s * n + k] = sigmoid(logits.data[s]);
                     }
@@ -702,8 +705,8 @@ impl Learner {
                 .copy_from_slice(&batch.next_obs[src..src + frame]);
         }
         obs.to_tensor(&buf.gather, b, &mut buf.frames);
-        let target_feats = self.target_encoder.forward(&buf.frames);
-        let target_actions = self.target_policy.forward(target_feats);
+        let target_feats = self.target_encoder.infer(&buf.frames);
+        let target_actions = self.target_policy.infer(target_feats);
         concat_rows(
             &target_feats.data,
             f,
@@ -711,7 +714,7 @@ impl Learner {
             a,
             &mut buf.critic_in,
         );
-        let target_logits = self.target_critic.forward(&buf.critic_in);
+        let target_logits = self.target_critic.infer(&buf.critic_in);
         let mut reward_sum = 0.0f64;
         let mut imitation_sum = 0.0f64;
         let mut valid_steps = 0usize;
@@ -751,12 +754,11 @@ impl Learner {
         if value_feats {
             if !grad_to_torso {
                 obs.to_tensor(expert_frames, b, &mut buf.frames);
-                buf.expert_feats
-                    .copy_from(self.encoder.forward(&buf.frames));
+                buf.expert_feats.copy_from(self.encoder.infer(&buf.frames));
             }
             if use_goal {
                 obs.to_tensor(goal_frames, b, &mut buf.frames);
-                buf.goal_feats.copy_from(self.encoder.forward(&buf.frames));
+                buf.goal_feats.copy_from(self.encoder.infer(&buf.frames));
             }
         }
 
@@ -873,7 +875,11 @@ impl Learner {
             }
             DiscFeatures::Own { net, trainable } => {
                 let trainable = *trainable;
-                buf.agent_feats.copy_from(net.forward(&buf.obs));
+                buf.agent_feats.copy_from(if trainable {
+                    net.forward(&buf.obs)
+                } else {
+                    net.infer(&buf.obs)
+                });
                 let (l, acc) = disc_half(
                     &mut self.disc,
                     &buf.agent_feats,
@@ -889,7 +895,11 @@ impl Learner {
                     net.backward(&buf.d_agent_grad);
                 }
                 obs.to_tensor(expert_frames, b, &mut buf.frames);
-                buf.expert_feats.copy_from(net.forward(&buf.frames));
+                buf.expert_feats.copy_from(if trainable {
+                    net.forward(&buf.frames)
+                } else {
+                    net.infer(&buf.frames)
+                });
                 let (l, acc) = disc_half(
                     &mut self.disc,
                     &buf.expert_feats,
@@ -906,7 +916,7 @@ impl Learner {
                 }
                 if use_goal {
                     obs.to_tensor(goal_frames, b, &mut buf.frames);
-                    buf.goal_feats.copy_from(net.forward(&buf.frames));
+                    buf.goal_feats.copy_from(net.infer(&buf.frames));
                 }
             }
         }
@@ -1044,8 +1054,8 @@ impl Learner {
         check_len("frames", b * frame_len(&self.config), frames.len())?;
         check_len("out", b * self.action_dim, out.len())?;
         self.obs.to_tensor(frames, b, &mut self.buf.frames);
-        let feats = self.encoder.forward(&self.buf.frames);
-        out.copy_from_slice(&self.policy.forward(feats).data);
+        let feats = self.encoder.infer(&self.buf.frames);
+        out.copy_from_slice(&self.policy.infer(feats).data);
         Ok(())
     }
 
@@ -1062,10 +1072,10 @@ impl Learner {
         check_len("out", b, out.len())?;
         self.obs.to_tensor(frames, b, &mut self.buf.frames);
         let feats = match &mut self.disc_features {
-            DiscFeatures::Value => self.encoder.forward(&self.buf.frames),
-            DiscFeatures::Own { net, .. } => net.forward(&self.buf.frames),
+            DiscFeatures::Value => self.encoder.infer(&self.buf.frames),
+            DiscFeatures::Own { net, .. } => net.infer(&self.buf.frames),
         };
-        let logits = self.disc.forward(feats);
+        let logits = self.disc.infer(feats);
         for (o, &z) in out.iter_mut().zip(&logits.data) {
             *o = sigmoid(z);
         }
@@ -1079,6 +1089,9 @@ pub(crate) struct ExtractorModule(pub(crate) Box<dyn FeatureExtractor>);
 impl Module for ExtractorModule {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
         self.0.forward(input)
+    }
+    fn infer(&mut self, input: &Tensor) -> &Tensor {
+        self.0.infer(input)
     }
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
         self.0.backward(grad_output)
