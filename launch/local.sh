@@ -99,10 +99,10 @@ done
 # ------------------------------------------------------------------ config
 # The learner's config parser validates the file (unknown keys, bad values:
 # one line naming the file and the key) and prints the values we need.
-if ! values=$("$bin/learner" config-get --config "$config" run.demos run.actors env.task env.image_size); then
+if ! values=$("$bin/learner" config-get --config "$config" run.demos run.actors env.task env.image_size imitation.reward env.observation); then
     exit 1
 fi
-{ read -r demos; read -r config_actors; read -r task; read -r image_size; } <<<"$values"
+{ read -r demos; read -r config_actors; read -r task; read -r image_size; read -r reward; read -r observation; } <<<"$values"
 actors=${actors:-$config_actors}
 run_dir=${run_dir:-runs/$run_id}
 mkdir -p "$run_dir" || exit 1
@@ -114,7 +114,14 @@ if ! "$bin/learner" cleanup --run-id "$run_id" >/dev/null; then
 fi
 
 # ------------------------------------------------------------------ demos
-if [ ! -f "$demos" ]; then
+# Only a reward with a discriminator reads demonstrations; the task rewards
+# (dense, sparse: e.g. configs/walker.toml, the walker's expert from state)
+# need none, and the learner does not open run.demos then.
+case "$reward" in
+dense | sparse) needs_demos=0 ;;
+*) needs_demos=1 ;;
+esac
+if [ "$needs_demos" = 1 ] && [ ! -f "$demos" ]; then
     log "recording $demo_episodes demonstration episodes into $demos (run.demos is missing)"
     mkdir -p "$(dirname "$demos")"
     if ! "$bin/actor" record-demos --task "$task" --split train --episodes "$demo_episodes" \
@@ -125,7 +132,10 @@ if [ ! -f "$demos" ]; then
     fi
     mv "$demos.partial" "$demos"
 fi
-# The agent's view of the first frame, to check the scene at a glance.
+# The first frame as the camera sees it, to check the scene at a glance
+# (with env.observation = "state" the agent does not see it, but the
+# walker's demonstrations will).
+log "task $task, observation $observation, reward $reward"
 if ! "$bin/actor" render --task "$task" --seed 0 --out "$run_dir/preview.png" \
     --image-size "$image_size" >/dev/null 2>"$run_dir/preview.log"; then
     log "could not render a preview frame; see $run_dir/preview.log"

@@ -6,7 +6,11 @@
 //! message: the frame of `s_t` with the action, rewards and discount that
 //! led to it). The frame is rendered straight into the loaned
 //! shared-memory sample; the policy and the discriminator read it there
-//! before it is sent, so a frame is written exactly once.
+//! before it is sent, so a frame is written exactly once. With
+//! `env.observation = "state"` the observation is the environment's state
+//! vector instead (`Env::state`, f32 little-endian,
+//! `Config::observation_len` bytes, sent as `observation_geometry`), and
+//! nothing is rendered.
 //!
 //! # Acting
 //!
@@ -56,7 +60,7 @@ use agent::ActingNetworks;
 use iceoryx2::prelude::ipc;
 use iceoryx2::service::Service;
 use protocol::actor_to_replay::{ACTION_CAPACITY, TransitionHeader, flags};
-use protocol::config::Config;
+use protocol::config::{Config, Observation, TRANSPORT_CHANNELS};
 use protocol::learner_to_actor::ParamsHeader;
 use protocol::transport::{
     ActorLink, ActorLinkCounters, Delivery, ReplayLink, RunId, TransitionLoan, TransportError,
@@ -226,6 +230,9 @@ pub struct EvalEpisode {
     pub dense_stage: f32,
     pub sparse_return: f32,
     pub dense_return: f32,
+    /// Mean forward velocity of the torso over the episode's steps (m/s;
+    /// the walker; `null` for tasks that do not move).
+    pub mean_velocity: Option<f64>,
     pub time_s: f64,
 }
 
@@ -234,7 +241,8 @@ pub struct EvalEpisode {
 /// by [`Sink::send`] with its header (the sink stamps the fields it owns:
 /// actor id, incarnation, sequence, protocol version).
 pub trait Sink {
-    /// Starts a transition; returns the frame buffer (`size * size * 3`).
+    /// Starts a transition; returns the observation buffer
+    /// (`Config::observation_len` bytes: a frame, or a state vector).
     fn begin(&mut self) -> Result<&mut [u8], RunError>;
     /// Sends the transition begun last.
     fn send(&mut self, header: TransitionHeader) -> Result<Delivery, RunError>;
@@ -262,10 +270,12 @@ pub struct ShmSink<S: Service> {
 }
 
 impl<S: Service> ShmSink<S> {
-    /// Opens the actor's side of run `run_id` for `size x size` frames.
-    pub fn open(run_id: &RunId, actor_id: u32, size: u32) -> Result<Self, RunError> {
+    /// Opens the actor's side of run `run_id` for observations of
+    /// `(width, height)` x 3 bytes (`Config::observation_geometry`).
+    pub fn open(run_id: &RunId, actor_id: u32, geometry: (u32, u32)) -> Result<Self, RunError> {
+        let (width, height) = geometry;
         Ok(Self {
-            link: ActorLink::open(run_id, actor_id, size, size, INSERT_TIMEOUT)?,
+            link: ActorLink::open(run_id, actor_id, width, height, INSERT_TIMEOUT)?,
             loan: None,
             private_frame: None,
         })
@@ -274,9 +284,14 @@ impl<S: Service> ShmSink<S> {
     /// As [`ShmSink::open`], but only receiving parameters: the evaluation
     /// actor's transitions are not training data, and it must never be
     /// throttled by the replay server's rate limiter.
-    pub fn open_receive_only(run_id: &RunId, actor_id: u32, size: u32) -> Result<Self, RunError> {
-        let mut sink = Self::open(run_id, actor_id, size)?;
-        sink.private_frame = Some(vec![0; size as usize * size as usize * 3]);
+    pub fn open_receive_only(
+        run_id: &RunId,
+        actor_id: u32,
+        geometry: (u32, u32),
+    ) -> Result<Self, RunError> {
+        let mut sink = Self::open(run_id, actor_id, geometry)?;
+        let len = geometry.0 as usize * geometry.1 as usize * TRANSPORT_CHANNELS as usize;
+        sink.private_frame = Some(vec![0; len]);
         Ok(sink)
     }
 }
@@ -330,9 +345,10 @@ pub struct NullSink {
 }
 
 impl NullSink {
-    pub fn new(size: u32) -> Self {
+    /// A sink for observations of `observation_len` bytes.
+    pub fn new(observation_len: usize) -> Self {
         Self {
-            frame: vec![0; size as usize * size as usize * 3],
+            frame: vec![0; observation_len],
         }
     }
 }
@@ -373,6 +389,8 @@ pub struct EpisodeOutcome {
     pub dense_stage: f32,
     pub sparse_return: f32,
     pub dense_return: f32,
+    /// Mean forward velocity over the steps (`Env::forward_velocity`).
+    pub mean_velocity: Option<f64>,
     pub early_terminated: bool,
     /// A stop was requested mid-episode.
     pub interrupted: bool,
@@ -397,6 +415,8 @@ pub struct Actor<K: Sink> {
     noise: Normal<f32>,
     action_dim: usize,
     early_termination: bool,
+    /// `Some(state buffer)` when the observation is the state vector.
+    state: Option<Vec<f32>>,
     stats: ActorStats,
     stats_file: Option<StatsFile>,
     started: Instant,
@@ -411,11 +431,11 @@ impl<S: Service> Actor<ShmSink<S>> {
         actor_id: u32,
         eval: bool,
     ) -> Result<Self, RunError> {
-        let size = config.env.image_size;
+        let geometry = config.observation_geometry();
         let sink = if eval {
-            ShmSink::open_receive_only(run_id, actor_id, size)?
+            ShmSink::open_receive_only(run_id, actor_id, geometry)?
         } else {
-            ShmSink::open(run_id, actor_id, size)?
+            ShmSink::open(run_id, actor_id, geometry)?
         };
         Self::new(config, sink, actor_id, eval)
     }
@@ -427,7 +447,7 @@ impl<K: Sink> Actor<K> {
     /// incarnation (so a restarted actor does not replay its predecessor's
     /// episodes); the evaluator's is fixed by `run.seed`.
     pub fn new(config: Config, sink: K, actor_id: u32, eval: bool) -> Result<Self, RunError> {
-        let env = sim::make_env(config.env.task, config.env.image_size)?;
+        let env = sim::make_env_from_config(&config.env)?;
         let action_dim = env.action_dim();
         if action_dim > ACTION_CAPACITY {
             return Err(RunError::ActionDim {
@@ -459,6 +479,8 @@ impl<K: Sink> Actor<K> {
             eval,
             action_dim,
             early_termination,
+            state: (config.env.observation == Observation::State)
+                .then(|| vec![0.0; protocol::config::state_dim(config.env.task)]),
             stats: ActorStats {
                 actor_id,
                 eval,
@@ -603,20 +625,27 @@ impl<K: Sink> Actor<K> {
         let mut next_action = [0.0f32; ACTION_CAPACITY];
         let (eval, early_termination, action_dim) =
             (self.eval, self.early_termination, self.action_dim);
-        let size = self.config.env.image_size;
+        let (width, height) = self.config.observation_geometry();
         let Self {
             env,
             sink,
             policy,
             rng,
             noise,
+            state,
             stats,
             stats_file,
             started,
             ..
         } = self;
         let frame = sink.begin()?;
-        env.render(frame)?;
+        match state {
+            None => env.render(frame)?,
+            Some(state) => {
+                env.state(state);
+                agent::networks::state_to_bytes(state, frame);
+            }
+        }
         let d_score = match (policy.as_mut(), early_termination) {
             (Some(p), true) if t > 0 => p.discriminator_score(frame)?,
             _ => f32::NAN,
@@ -657,9 +686,9 @@ impl<K: Sink> Actor<K> {
             discount,
             d_score,
             param_version: stats.param_version_applied,
-            frame_width: size,
-            frame_height: size,
-            frame_channels: 3,
+            frame_width: width,
+            frame_height: height,
+            frame_channels: TRANSPORT_CHANNELS,
             ..TransitionHeader::default()
         };
         // The record is written before the send and counts it as delivered,
@@ -715,6 +744,11 @@ impl<K: Sink> Actor<K> {
         o.dense_stage = o.dense_stage.max(r.dense_reward);
         o.sparse_return += r.sparse_reward;
         o.dense_return += r.dense_reward;
+        if let Some(v) = self.env.forward_velocity() {
+            // Running mean over the steps taken so far.
+            let mean = o.mean_velocity.unwrap_or(0.0);
+            o.mean_velocity = Some(mean + (v - mean) / f64::from(ep.t));
+        }
         Ok(())
     }
 }
@@ -937,6 +971,7 @@ fn eval_loop(
             dense_stage: out.dense_stage,
             sparse_return: out.sparse_return,
             dense_return: out.dense_return,
+            mean_velocity: out.mean_velocity,
             time_s: started.elapsed().as_secs_f64(),
         };
         tracing::info!(
@@ -944,6 +979,8 @@ fn eval_loop(
             param_version = version,
             success = out.success,
             dense_stage = out.dense_stage,
+            dense_return = out.dense_return,
+            mean_velocity = out.mean_velocity,
             "evaluation episode"
         );
         if let Some((file, path)) = &mut log {
@@ -1041,7 +1078,12 @@ pub fn transport_overhead(
         }));
     }
     let result = (|| {
-        let mut off = Actor::new(config.clone(), NullSink::new(image_size), 0, false)?;
+        let mut off = Actor::new(
+            config.clone(),
+            NullSink::new(config.observation_len()),
+            0,
+            false,
+        )?;
         let mut on = Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, 0, false)?;
         let rounds = 4u32;
         let slice = (seconds / f64::from(2 * rounds + 2)).max(0.05);

@@ -19,7 +19,7 @@
 //! so the same seed and config give the same losses, step for step. The
 //! report (one JSON line on stdout) lists them.
 
-use crate::train::{MetricsLine, TrainArgs, TrainError, Trainer, load_expert_frames};
+use crate::train::{MetricsLine, TrainArgs, TrainError, Trainer, expert_frames_for};
 use actor::run::{Actor, Episode, RunError, Sink};
 use protocol::Config;
 use protocol::actor_to_replay::TransitionHeader;
@@ -47,10 +47,9 @@ impl TableSink {
             TableConfig::from_config(config).map_err(|e| TrainError::Lockstep(e.to_string()))?,
         )
         .map_err(|e| TrainError::Lockstep(e.to_string()))?;
-        let size = config.env.image_size as usize;
         Ok(Self {
             table,
-            frame: vec![0; size * size * 3],
+            frame: vec![0; config.observation_len()],
             sequencer: Sequencer::new(actor_id, 1),
             counters: ActorLinkCounters::default(),
         })
@@ -120,7 +119,7 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     if let Some(d) = &run_dir {
         std::fs::create_dir_all(d).map_err(crate::train::io_err(d))?;
     }
-    let expert = load_expert_frames(&config.run.demos, config.env.image_size)?;
+    let expert = expert_frames_for(&config)?;
     let mut trainer = Trainer::new(&config, expert, seed ^ 0x1EA2)?;
     if let Some(d) = &run_dir {
         trainer.write_metrics_to(&d.join("metrics.jsonl"))?;

@@ -8,7 +8,9 @@
 //! the loaned shared-memory sample), write a checkpoint and a metrics line.
 //!
 //! - Expert frames come from `run.demos` (frames only: the agent never sees
-//!   the expert's actions), the `train` split.
+//!   the expert's actions), the `train` split. A reward without a
+//!   discriminator (`dense`, `sparse`) needs none: `run.demos` is not read
+//!   (it need not exist) and the discriminator's expert inputs are zeros.
 //! - Parameter blobs carry the learner step as their version; the first is
 //!   published after `learner.param_publish_interval` updates, or at once
 //!   when the learner resumed from a checkpoint.
@@ -189,12 +191,25 @@ pub fn load_expert_frames(path: &Path, image_size: u32) -> Result<ExpertFrames, 
     Ok(ExpertFrames::new(image_size, episodes)?)
 }
 
+/// The expert frames `config` needs: those of `run.demos` when the reward
+/// uses a discriminator, none (`Ok(None)`, the file is not opened) for the
+/// task rewards alone.
+pub fn expert_frames_for(config: &Config) -> Result<Option<ExpertFrames>, TrainError> {
+    if agent::reward::uses_discriminator(config.imitation.reward) {
+        load_expert_frames(&config.run.demos, config.env.image_size).map(Some)
+    } else {
+        Ok(None)
+    }
+}
+
 /// The agent's learner with what one step needs around it: the batch
 /// buffers, expert frames, the sampling stream, metrics output. Shared by
 /// the learner process and the lockstep mode.
 pub struct Trainer {
     pub learner: Learner,
-    expert: ExpertFrames,
+    /// `None` for a reward without a discriminator: the expert (and goal)
+    /// inputs of the update stay zeros.
+    expert: Option<ExpertFrames>,
     rng: ChaCha8Rng,
     buffers: BatchBuffers,
     expert_buf: Vec<u8>,
@@ -206,9 +221,18 @@ pub struct Trainer {
 }
 
 impl Trainer {
-    /// Builds the learner of `config`; expert frames from `expert`; the
-    /// expert-sampling stream from `seed`.
-    pub fn new(config: &Config, expert: ExpertFrames, seed: u64) -> Result<Self, TrainError> {
+    /// Builds the learner of `config`; expert frames from `expert` (see
+    /// [`expert_frames_for`]); the expert-sampling stream from `seed`.
+    pub fn new(
+        config: &Config,
+        expert: Option<ExpertFrames>,
+        seed: u64,
+    ) -> Result<Self, TrainError> {
+        if expert.is_none() && agent::reward::uses_discriminator(config.imitation.reward) {
+            return Err(TrainError::NoDemos {
+                path: config.run.demos.clone(),
+            });
+        }
         let learner = Learner::new(config)?;
         let b = config.d4pg.batch_size;
         let frame = agent::learning::frame_len(config);
@@ -248,11 +272,12 @@ impl Trainer {
         let config = self.learner.config();
         batch::check_shape(view, config)?;
         batch::fill(view, config.d4pg.discount, &mut self.buffers);
-        self.expert.sample(&mut self.rng, &mut self.expert_buf);
-        if !self.goal_buf.is_empty() {
-            let m = config.imitation.goal_fraction_m;
-            self.expert
-                .sample_goal(&mut self.rng, m, &mut self.goal_buf);
+        if let Some(expert) = &self.expert {
+            expert.sample(&mut self.rng, &mut self.expert_buf);
+            if !self.goal_buf.is_empty() {
+                let m = config.imitation.goal_fraction_m;
+                expert.sample_goal(&mut self.rng, m, &mut self.goal_buf);
+            }
         }
         let metrics =
             self.learner
@@ -331,13 +356,19 @@ pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
     std::fs::create_dir_all(&run_dir).map_err(io_err(&run_dir))?;
     nn::set_threads(config.learner.threads.max(1));
 
-    let expert = load_expert_frames(&config.run.demos, config.env.image_size)?;
-    tracing::info!(
-        demos = %config.run.demos.display(),
-        frames = expert.len(),
-        episodes = expert.episodes(),
-        "expert frames loaded"
-    );
+    let expert = expert_frames_for(&config)?;
+    match &expert {
+        Some(e) => tracing::info!(
+            demos = %config.run.demos.display(),
+            frames = e.len(),
+            episodes = e.episodes(),
+            "expert frames loaded"
+        ),
+        None => tracing::info!(
+            reward = ?config.imitation.reward,
+            "no discriminator in the reward: no demonstrations loaded"
+        ),
+    }
     let mut trainer = Trainer::new(&config, expert, config.run.seed ^ 0x1EA2)?;
     let checkpoint_dir = run_dir.join("checkpoint");
     let mut stats = LearnerStats {

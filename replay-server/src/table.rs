@@ -90,7 +90,9 @@ pub struct TableConfig {
 }
 
 impl TableConfig {
-    /// From the run config (square `env.image_size` RGB frames).
+    /// From the run config: observations of `Config::observation_len`
+    /// bytes, in the transport's geometry (`Config::observation_geometry`:
+    /// square `env.image_size` RGB frames, or a state vector as one row).
     pub fn from_config(config: &protocol::Config) -> Result<Self, TableError> {
         let r = &config.replay;
         let codec = FrameCodec::from_name(&r.frame_codec).ok_or(TableError::Invalid {
@@ -111,9 +113,9 @@ impl TableConfig {
             priority_exponent: f64::from(r.priority_exponent),
             importance_exponent: f64::from(r.importance_exponent),
             codec,
-            frame_width: config.env.image_size,
-            frame_height: config.env.image_size,
-            frame_channels: 3,
+            frame_width: config.observation_geometry().0,
+            frame_height: config.observation_geometry().1,
+            frame_channels: protocol::config::TRANSPORT_CHANNELS,
         })
     }
 

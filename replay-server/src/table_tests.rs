@@ -483,3 +483,70 @@ fn same_seed_same_batch() {
         "threads change nothing but speed"
     );
 }
+
+#[test]
+fn state_observations_are_stored_with_their_own_length() {
+    let c = protocol::Config::from_toml_str(
+        "[env]\ntask = \"walker\"\nobservation = \"state\"\n[imitation]\nreward = \"dense\"\n[d4pg]\nn_step = 2\n",
+        std::path::Path::new("w.toml"),
+    )
+    .unwrap();
+    let tc = TableConfig::from_config(&c).unwrap();
+    assert_eq!(tc.frame_bytes(), c.observation_len());
+    assert_eq!(
+        (tc.frame_width, tc.frame_height, tc.frame_channels),
+        (32, 1, 3)
+    );
+    let mut t = ReplayTable::new(tc).unwrap();
+    let mut seq = Sequencer::new(0, 7);
+    let state = |step: u32| -> Vec<u8> {
+        (0..c.observation_len())
+            .map(|i| (i as u32 * 7 + step) as u8)
+            .collect()
+    };
+    for step in 0..=3u32 {
+        let mut h = TransitionHeader {
+            episode_id: 0,
+            step,
+            flags: match step {
+                0 => flags::FIRST,
+                3 => flags::LAST | flags::TRUNCATED,
+                _ => 0,
+            },
+            action_dim: 6,
+            discount: 1.0,
+            frame_width: 32,
+            frame_height: 1,
+            frame_channels: 3,
+            ..Default::default()
+        };
+        seq.stamp(&mut h);
+        assert!(matches!(
+            t.insert(&h, &state(step)),
+            InsertOutcome::Stored { .. }
+        ));
+    }
+    // A frame-sized observation is refused as malformed.
+    let mut h = TransitionHeader {
+        episode_id: 1,
+        flags: flags::FIRST,
+        frame_width: 64,
+        frame_height: 64,
+        frame_channels: 3,
+        ..Default::default()
+    };
+    seq.stamp(&mut h);
+    assert_eq!(
+        t.insert(&h, &vec![0; 64 * 64 * 3]),
+        InsertOutcome::Dropped(DropReason::Malformed)
+    );
+    let (header, buf) = sample(&mut t, 4, 1);
+    let view = BatchView::new(&header, buf.as_bytes()).unwrap();
+    assert_eq!(view.layout.frame_bytes, c.observation_len());
+    for b in 0..4 {
+        let s0 = view.frame(b, 0);
+        let step = u32::from(s0[0]);
+        assert!(step < 3, "item starts before the last step");
+        assert_eq!(s0, &state(step)[..]);
+    }
+}

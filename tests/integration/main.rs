@@ -7,3 +7,4 @@ mod bad_input;
 mod faults;
 mod lockstep;
 mod runs;
+mod walker;

@@ -15,7 +15,6 @@ use protocol::replay_to_learner::BatchView;
 /// Checks that a batch has the shape the config (and so the learner) expects.
 pub fn check_shape(view: &BatchView<'_>, config: &Config) -> Result<(), TrainError> {
     let l = &view.layout;
-    let size = config.env.image_size as usize;
     let checks = [
         ("batch_size", config.d4pg.batch_size, l.batch_size),
         ("n_step", config.d4pg.n_step, l.n_step),
@@ -24,7 +23,7 @@ pub fn check_shape(view: &BatchView<'_>, config: &Config) -> Result<(), TrainErr
             agent::networks::action_dim(config.env.task),
             l.action_dim,
         ),
-        ("frame_bytes", size * size * 3, l.frame_bytes),
+        ("frame_bytes", config.observation_len(), l.frame_bytes),
     ];
     for (field, expected, got) in checks {
         if expected != got {
