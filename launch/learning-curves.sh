@@ -1,12 +1,26 @@
 #!/usr/bin/env bash
-# "Show that it learns" (issue 3, part 2): Jaco block stacking from pixels,
+# "Show that it learns" (issue 3): part 2, Jaco block stacking from pixels,
 # sparse + imitation (Eq. 5) against sparse task reward only, the same wall
-# time each, one after the other, then PNG learning curves and a JSON of the
-# final figures. A benchmark, not a CI test.
+# time each, one after the other; or with --walker, part 1, D4PG on the
+# planar walker's proprioceptive state (configs/walker.toml, the walker's
+# expert demonstrator). Then PNG learning curves and a JSON of the final
+# figures. A benchmark, not a CI test.
 #
 # Usage:
 #   launch/learning-curves.sh [--minutes M] [--actors N] [--out DIR]
 #                             [--config FILE] [--variants LIST] [--no-build]
+#   launch/learning-curves.sh --walker [--minutes M] [--out DIR] [--config FILE]
+#
+#   --walker         one run of configs/walker.toml (state, dense reward; the
+#                    default --config then), its own rate limiter, actors not
+#                    reniced (defaults: --variants dense --limiter-tolerance
+#                    config --actor-nice 0 --eval-nice 0, each can still be
+#                    given). Writes DIR/walker.png (evaluation return and
+#                    mean torso velocity against wall-clock minutes and
+#                    learner steps, critic loss) and DIR/walker.json (learner
+#                    and actor steps, best and final evaluation return, mean
+#                    velocity of the last evaluations, minutes to reach
+#                    env.target_speed or null).
 #
 #   --minutes M      wall time of each variant (default 12; may be fractional)
 #   --actors N       training actors per run (default: run.actors of the config)
@@ -56,13 +70,14 @@ set -uo pipefail
 repo=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 minutes=12
 actors=""
-out="runs/curves"
-config="configs/cpu.toml"
-variants="sparse-imitation,sparse"
-tolerance="1e9"
-actor_nice=19
-eval_nice=10
+out=""
+config=""
+variants=""
+tolerance=""
+actor_nice=""
+eval_nice=""
 build=1
+walker=0
 
 die_usage() {
     echo "learning-curves.sh: $*" >&2
@@ -81,10 +96,26 @@ while [ $# -gt 0 ]; do
     --actor-nice) actor_nice=${2:?--actor-nice needs a number}; shift 2 ;;
     --eval-nice) eval_nice=${2:?--eval-nice needs a number}; shift 2 ;;
     --no-build) build=0; shift ;;
-    -h | --help) sed -n '2,54p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    --walker) walker=1; shift ;;
+    -h | --help) sed -n '2,67p' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) die_usage "unknown argument \`$1\`" ;;
     esac
 done
+if [ "$walker" = 1 ]; then
+    out=${out:-runs/curves-walker}
+    config=${config:-configs/walker.toml}
+    variants=${variants:-dense}
+    tolerance=${tolerance:-config}
+    actor_nice=${actor_nice:-0}
+    eval_nice=${eval_nice:-0}
+else
+    out=${out:-runs/curves}
+    config=${config:-configs/cpu.toml}
+    variants=${variants:-sparse-imitation,sparse}
+    tolerance=${tolerance:-1e9}
+    actor_nice=${actor_nice:-19}
+    eval_nice=${eval_nice:-10}
+fi
 [[ "$minutes" =~ ^[0-9]*\.?[0-9]+$ ]] || die_usage "--minutes must be a number, got \`$minutes\`"
 [ "$tolerance" = config ] || [[ "$tolerance" =~ ^[0-9]*\.?[0-9]+([eE][0-9]+)?$ ]] || die_usage "--limiter-tolerance must be a number or \`config\`, got \`$tolerance\`"
 [[ "$actor_nice" =~ ^[0-9]+$ ]] && [[ "$eval_nice" =~ ^[0-9]+$ ]] || die_usage "--actor-nice and --eval-nice must be whole numbers 0..19"
@@ -208,4 +239,10 @@ done
 
 # ------------------------------------------------------------------ plot
 log "plotting into $out"
-python3 "$repo/launch/plot_curves.py" --out "$out" --minutes "$minutes" --commit "$commit" "${plot_args[@]}"
+if [ "$walker" = 1 ]; then
+    target_speed=$("$frozen/target/release/learner" config-get --config "$run_dir/config.toml" env.target_speed) || exit 1
+    python3 "$repo/launch/plot_curves.py" --walker --target-speed "$target_speed" --out "$out" \
+        --minutes "$minutes" --commit "$commit" --load "$(cut -d' ' -f1-3 /proc/loadavg)" "${plot_args[@]}"
+else
+    python3 "$repo/launch/plot_curves.py" --out "$out" --minutes "$minutes" --commit "$commit" "${plot_args[@]}"
+fi

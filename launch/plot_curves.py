@@ -3,6 +3,18 @@
 
 Usage:
     python3 launch/plot_curves.py --out DIR [--minutes M] [--last K] [--commit C] NAME=RUN_DIR...
+    python3 launch/plot_curves.py --walker --target-speed V --out DIR [--minutes M]
+                                  [--last-rounds R] [--commit C] [--load L] NAME=RUN_DIR
+
+--walker (the walker's expert from state, configs/walker.toml): one run;
+evaluation episodes are grouped into rounds (the episodes that ran the same
+parameter version). Writes DIR/walker.png (round mean of the evaluation
+return and of the torso's mean forward velocity against wall-clock minutes
+and against learner steps, the target speed as a line, critic loss and
+mean Q) and DIR/walker.json: learner and actor steps, best and final round
+return, mean velocity over the last R rounds, and the minutes (and learner
+step) at which a round's mean velocity first reached the target speed
+(null if never).
 
 Each RUN_DIR is a launch/local.sh run directory: eval.jsonl (one line per
 evaluation episode: success, dense_stage, param_version = the learner step
@@ -261,8 +273,176 @@ def plot_learner(variants, path, title):
     plt.close(fig)
 
 
+def walker_rounds(v):
+    """Evaluation rounds: consecutive episodes on one parameter version."""
+    rounds = []
+    for e, t in zip(v["episodes"], v["wall_min"]):
+        version = e.get("param_version", 0)
+        if not rounds or rounds[-1]["param_version"] != version:
+            rounds.append({"param_version": version, "returns": [], "velocities": [],
+                           "success": [], "wall_min": t})
+        r = rounds[-1]
+        r["returns"].append(float(e.get("dense_return", 0.0)))
+        if finite(e.get("mean_velocity")):
+            r["velocities"].append(float(e["mean_velocity"]))
+        r["success"].append(1.0 if e.get("success") else 0.0)
+        r["wall_min"] = t  # the round's last episode
+    for r in rounds:
+        r["n"] = len(r["returns"])
+        r["mean_return"] = sum(r["returns"]) / r["n"]
+        r["mean_velocity"] = (sum(r["velocities"]) / len(r["velocities"])
+                              if r["velocities"] else None)
+        r["success_rate"] = sum(r["success"]) / r["n"]
+    return rounds
+
+
+def walker_main(args, name, run_dir):
+    v = load_variant(name, run_dir, 0)
+    rounds = walker_rounds(v)
+    target = args.target_speed
+    # "Reaches the target velocity": a round whose mean velocity (over
+    # whole episodes, the start from rest included) is at or above the
+    # target; and, less strict, a round in which most episodes end at or
+    # above the target while standing (the walker's success predicate).
+    reached = next((r for r in rounds
+                    if r["mean_velocity"] is not None and r["mean_velocity"] >= target), None)
+    most_succeed = next((r for r in rounds if r["success_rate"] > 0.5), None)
+    last = rounds[-args.last_rounds:] if rounds else []
+    last_vel = [x for r in last for x in r["velocities"]]
+    f = v["final"]
+    episode_steps = max((e.get("steps", 0) for e in v["episodes"]), default=0)
+    final = {
+        "learner_steps": f["learner_steps"],
+        "actor_steps": f["actor_steps"],
+        "duration_s": f["duration_s"],
+        "learner_steps_per_s": f["learner_steps_per_s"],
+        "env_steps_per_s": f["env_steps_per_s"],
+        "eval_episodes": len(v["episodes"]),
+        "eval_rounds": len(rounds),
+        "eval_episode_steps": episode_steps,
+        "target_speed": target,
+        "best_round_mean_return": max((r["mean_return"] for r in rounds), default=None),
+        "best_episode_return": max((float(e.get("dense_return", 0.0)) for e in v["episodes"]),
+                                   default=None),
+        "final_round_mean_return": rounds[-1]["mean_return"] if rounds else None,
+        "final_round_param_version": rounds[-1]["param_version"] if rounds else None,
+        "last_rounds": len(last),
+        "last_rounds_mean_return": (sum(r["mean_return"] for r in last) / len(last)
+                                    if last else None),
+        "last_rounds_mean_velocity": sum(last_vel) / len(last_vel) if last_vel else None,
+        "last_rounds_success_rate": (sum(x for r in last for x in r["success"])
+                                     / sum(r["n"] for r in last) if last else None),
+        "best_round_mean_velocity": max((r["mean_velocity"] for r in rounds
+                                         if r["mean_velocity"] is not None), default=None),
+        "minutes_to_target_velocity": reached["wall_min"] if reached else None,
+        "learner_steps_to_target_velocity": reached["param_version"] if reached else None,
+        "minutes_to_most_episodes_ending_at_target": (most_succeed["wall_min"]
+                                                      if most_succeed else None),
+        "learner_steps_to_most_episodes_ending_at_target": (most_succeed["param_version"]
+                                                            if most_succeed else None),
+        "last100_critic_loss": f.get("last100_critic_loss"),
+        "last100_mean_q": f.get("last100_mean_q"),
+    }
+
+    fig, axes = plt.subplots(2, 2, figsize=(13, 8.5))
+    c = "tab:green"
+    if rounds:
+        wall = [r["wall_min"] for r in rounds]
+        steps = [r["param_version"] for r in rounds]
+        ret = [r["mean_return"] for r in rounds]
+        vel = [r["mean_velocity"] if r["mean_velocity"] is not None else float("nan")
+               for r in rounds]
+        ep_wall = v["wall_min"]
+        ep_ret = [float(e.get("dense_return", 0.0)) for e in v["episodes"]]
+        ep_vel = [float(e["mean_velocity"]) if finite(e.get("mean_velocity")) else float("nan")
+                  for e in v["episodes"]]
+        axes[0][0].scatter(ep_wall, ep_ret, s=8, alpha=0.3, color=c, label="episodes")
+        axes[0][0].plot(wall, ret, color=c, lw=2, label="round mean")
+        axes[0][1].scatter(ep_wall, ep_vel, s=8, alpha=0.3, color="tab:blue", label="episodes")
+        axes[0][1].plot(wall, vel, color="tab:blue", lw=2, label="round mean")
+        axes[1][0].plot(steps, ret, color=c, lw=2, label="return (round mean)")
+        ax2 = axes[1][0].twinx()
+        ax2.plot(steps, vel, color="tab:blue", lw=1.5, label="velocity (round mean)")
+        ax2.axhline(target, color="tab:red", ls="--", lw=1)
+        ax2.set_ylabel("mean forward velocity (m/s)", color="tab:blue")
+        if reached:
+            for ax in (axes[0][0], axes[0][1]):
+                ax.axvline(reached["wall_min"], color="tab:red", ls=":", lw=1)
+    axes[0][1].axhline(target, color="tab:red", ls="--", lw=1, label=f"target {target:g} m/s")
+    axes[0][0].set_xlabel("wall-clock minutes since the run started")
+    axes[0][0].set_ylabel(f"evaluation return ({episode_steps} steps, no noise; max {episode_steps})")
+    axes[0][0].set_title("evaluation return")
+    axes[0][1].set_xlabel("wall-clock minutes since the run started")
+    axes[0][1].set_ylabel("torso's mean forward velocity in the episode (m/s)")
+    axes[0][1].set_title("evaluation velocity")
+    axes[1][0].set_xlabel("learner steps (parameter version evaluated)")
+    axes[1][0].set_ylabel("evaluation return (round mean)", color=c)
+    axes[1][0].set_title("against learner steps")
+    m = v["metrics"]
+    if m:
+        xs, ys, sm = smooth_series(m, "critic_loss", 200)
+        axes[1][1].plot(xs, sm, color="tab:purple", lw=1.5, label="critic loss (mean of 200)")
+        axes[1][1].set_ylabel("critic loss (cross-entropy)", color="tab:purple")
+        axq = axes[1][1].twinx()
+        xs, ys, sm = smooth_series(m, "mean_q", 200)
+        axq.plot(xs, sm, color="tab:orange", lw=1.5)
+        axq.set_ylabel("mean Q(s, pi(s)) on the batch", color="tab:orange")
+    axes[1][1].set_xlabel("learner steps")
+    axes[1][1].set_title("learner")
+    for row in axes:
+        for ax in row:
+            ax.grid(True, alpha=0.3)
+            handles, _ = ax.get_legend_handles_labels()
+            if handles:
+                ax.legend(fontsize=8, loc="upper left")
+    mins = f"{args.minutes:g} min" if args.minutes is not None else ""
+    title = (f"Walker from proprioceptive state (D4PG, configs/walker.toml, target "
+             f"{target:g} m/s), {mins}")
+    if args.commit:
+        title += f", commit {args.commit}"
+    if args.load:
+        title += f", load at the end {args.load}"
+    reached_text = (f"round mean velocity reached the target at {reached['wall_min']:.1f} min"
+                    if reached else "round mean velocity never reached the target")
+    reached_text += (f"; most episodes end at the target from {most_succeed['wall_min']:.1f} min"
+                     if most_succeed else "; no round with most episodes ending at the target")
+    fig.suptitle(f"{title}\n{final['learner_steps']} learner steps, {final['actor_steps']} "
+                 f"actor steps; {reached_text}", fontsize=10)
+    fig.tight_layout()
+    png = os.path.join(args.out, "walker.png")
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+    result = {
+        "benchmark": "learning-curves --walker",
+        "task": "walker (state)",
+        "minutes": args.minutes,
+        "commit": args.commit,
+        "load_at_end": args.load,
+        "png": png,
+        "final": final,
+        "rounds": [{"param_version": r["param_version"], "wall_min": round(r["wall_min"], 2),
+                    "episodes": r["n"], "mean_return": round(r["mean_return"], 2),
+                    "mean_velocity": (round(r["mean_velocity"], 3)
+                                      if r["mean_velocity"] is not None else None),
+                    "success_rate": r["success_rate"]} for r in rounds],
+    }
+    with open(os.path.join(args.out, "walker.json"), "w") as fh:
+        json.dump(result, fh, indent=2)
+        fh.write("\n")
+    print(json.dumps({"benchmark": result["benchmark"], "final": final}, separators=(",", ":")))
+    return 0
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--walker", action="store_true",
+                    help="the walker from state: one run, DIR/walker.png and DIR/walker.json")
+    ap.add_argument("--target-speed", type=float, default=None,
+                    help="--walker: env.target_speed of the run (m/s)")
+    ap.add_argument("--last-rounds", type=int, default=3,
+                    help="--walker: final figures over the last R evaluation rounds (default 3)")
+    ap.add_argument("--load", default=None, help="load average to note in the title")
     ap.add_argument("--out", required=True)
     ap.add_argument("--minutes", type=float, default=None, help="wall time of each run (for the title)")
     ap.add_argument("--last", type=int, default=10,
@@ -270,6 +450,15 @@ def main():
     ap.add_argument("--commit", default=None)
     ap.add_argument("runs", nargs="+", metavar="NAME=RUN_DIR")
     args = ap.parse_args()
+
+    if args.walker:
+        if args.target_speed is None or len(args.runs) != 1:
+            ap.error("--walker needs --target-speed and exactly one NAME=RUN_DIR")
+        if "=" not in args.runs[0]:
+            ap.error(f"expected NAME=RUN_DIR, got `{args.runs[0]}`")
+        os.makedirs(args.out, exist_ok=True)
+        name, run_dir = args.runs[0].split("=", 1)
+        return walker_main(args, name, run_dir)
 
     variants = []
     for spec in args.runs:
