@@ -272,8 +272,8 @@ fn writable(s: &mut ThreadScratch, x: &[f32], cur: Src, len: usize) -> usize {
         _ => {
             let dst = free_buffer(s.bufs.len(), cur, &s.skips);
             let (src, out) = read_write(&mut s.bufs, x, cur, dst);
-            out.clear();
-            out.extend_from_slice(&src[..len]);
+            grow(out, len);
+            out[..len].copy_from_slice(&src[..len]);
             dst
         }
     }
@@ -299,8 +299,9 @@ fn run_sample(
                 let dst = free_buffer(s.bufs.len(), cur, &s.skips);
                 let (src, out) = read_write(&mut s.bufs, x, cur, dst);
                 let (ho, wo) = conv.output_size(h, w);
-                out.resize(conv.out_channels() * ho * wo, 0.0);
-                conv.forward_sample(&src[..shape.len()], h, w, out, &mut s.cols);
+                let len = conv.out_channels() * ho * wo;
+                grow(out, len);
+                conv.forward_sample(&src[..shape.len()], h, w, &mut out[..len], &mut s.cols);
                 shape = Shape::Image {
                     c: conv.out_channels(),
                     h: ho,
@@ -362,6 +363,15 @@ fn run_sample(
     match cur {
         Src::Input => y.copy_from_slice(&x[..len]),
         Src::Buf(b) => y.copy_from_slice(&s.bufs[b][..len]),
+    }
+}
+
+/// Lengthens `buf` to at least `len` (buffers serve layers of every size
+/// and never shrink, so steady state writes no zeros).
+#[inline]
+fn grow(buf: &mut Vec<f32>, len: usize) {
+    if buf.len() < len {
+        buf.resize(len, 0.0);
     }
 }
 

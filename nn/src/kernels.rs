@@ -64,18 +64,32 @@ pub(crate) fn sigmoid(x: f32) -> f32 {
     if x >= 0.0 { inv } else { e * inv }
 }
 
-/// `exp(x) - 1`, accurate near 0 (a Taylor polynomial for |x| < 0.35).
+/// `exp(x) - 1`, accurate near 0, branch-free in one path: with
+/// `x = n ln 2 + r` (`|r| <= ln 2 / 2`), `expm1(r) = r + r^2 p(r)` (the
+/// polynomial of [`exp`]) and `expm1(x) = 2^n expm1(r) + (2^n - 1)`, so
+/// `|x| < ln 2 / 2` gives `expm1(r)` itself. Fused multiply-adds: call it
+/// under [`dispatch`] (an FMA unit), as the ELU layers do.
 #[inline(always)]
 pub(crate) fn exp_m1(x: f32) -> f32 {
-    let big = exp(x) - 1.0;
-    let mut p = 1.0f32 / 5040.0;
-    p = p * x + 1.0 / 720.0;
-    p = p * x + 1.0 / 120.0;
-    p = p * x + 1.0 / 24.0;
-    p = p * x + 1.0 / 6.0;
-    p = p * x + 0.5;
-    let small = (p * x + 1.0) * x;
-    if x.abs() < 0.35 { small } else { big }
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const C1: f32 = 0.693_359_4;
+    const C2: f32 = -2.121_944_4e-4;
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.0, 88.0);
+    let v = x.mul_add(LOG2E, ROUND);
+    let n = v - ROUND;
+    let r = (-n).mul_add(C1, x);
+    let r = (-n).mul_add(C2, r);
+    let mut p = 1.987_569_1e-4f32;
+    p = p.mul_add(r, 1.398_199_9e-3);
+    p = p.mul_add(r, 8.333_452e-3);
+    p = p.mul_add(r, 4.166_579_6e-2);
+    p = p.mul_add(r, 1.666_666_5e-1);
+    p = p.mul_add(r, 0.5);
+    let em1 = (p * r).mul_add(r, r);
+    let exponent = v.to_bits().wrapping_sub(ROUND.to_bits()).wrapping_add(127) << 23;
+    let scale = f32::from_bits(exponent);
+    scale.mul_add(em1, scale - 1.0)
 }
 
 /// Sum with eight partial sums (vectorises; also more accurate than a chain).
@@ -148,6 +162,18 @@ mod tests {
             let x = i as f32 * 1e-3;
             let want = f64::from(x).exp_m1();
             let got = f64::from(super::exp_m1(x));
+            worst = worst.max((got - want).abs() / want.abs().max(1e-30));
+        }
+        assert!(worst < 1e-6, "exp_m1 relative error {worst}");
+    }
+
+    #[test]
+    fn exp_m1_is_accurate_over_the_range() {
+        let mut worst = 0.0f64;
+        for i in -8700..8800 {
+            let x = i as f32 * 0.01 + 0.003;
+            let want = f64::from(x).exp_m1();
+            let got = f64::from(super::dispatch(|| super::exp_m1(x)));
             worst = worst.max((got - want).abs() / want.abs().max(1e-30));
         }
         assert!(worst < 1e-6, "exp_m1 relative error {worst}");

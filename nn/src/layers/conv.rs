@@ -387,7 +387,12 @@ fn conv_sample(
     cols: &mut Vec<f32>,
 ) {
     let (o, k, p) = (bias.len(), g.c * 9, g.pixels());
-    cols.resize(k * p, 0.0);
+    // Grow only: one scratch serves layers of every size (im2col writes
+    // every element, padding included).
+    if cols.len() < k * p {
+        cols.resize(k * p, 0.0);
+    }
+    let cols = &mut cols[..k * p];
     im2col(x, g, 0, 1, cols);
     for (row, &b) in out.chunks_exact_mut(p).zip(bias) {
         row.fill(b);
