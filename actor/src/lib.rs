@@ -50,6 +50,10 @@ pub enum ActorError {
     Demos(#[from] demos::DemoError),
     #[error(transparent)]
     Run(#[from] run::RunError),
+    #[error(transparent)]
+    Config(#[from] protocol::ConfigError),
+    #[error("policy: {0}")]
+    Agent(#[from] agent::AgentError),
     #[error("cannot write PNG {path}: {source}")]
     Png {
         path: PathBuf,

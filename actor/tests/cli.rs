@@ -330,3 +330,110 @@ fn the_same_seed_records_the_same_frames() {
     assert_eq!(first, again);
     assert_ne!(first.0, other.0);
 }
+
+/// A walker-from-state config with small networks, and an (untrained)
+/// checkpoint of its learner.
+fn walker_policy(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let config_path = dir.join("walker.toml");
+    std::fs::write(
+        &config_path,
+        "[env]\ntask = \"walker\"\nobservation = \"state\"\nepisode_steps = 15\n\
+         target_speed = 1.0\n[network]\nfeature_dim = 16\nhead_hidden = [16]\n\
+         [d4pg]\nbatch_size = 4\natoms = 11\n[imitation]\nreward = \"dense\"\n",
+    )
+    .unwrap();
+    let config = protocol::Config::from_file(&config_path).unwrap();
+    let mut learner = agent::Learner::new(&config).unwrap();
+    // One update first: the learner checkpoints only after updates (its
+    // Adam state exists from the first one on).
+    let mut batch = agent::BatchBuffers::zeros(&config);
+    batch.steps.iter_mut().for_each(|k| *k = 1);
+    let expert = vec![0u8; config.d4pg.batch_size * config.observation_len()];
+    learner.update(&batch.as_batch(), &expert, &[]).unwrap();
+    let checkpoint = dir.join("checkpoint");
+    learner.save_checkpoint(&checkpoint).unwrap();
+    (config_path, checkpoint)
+}
+
+#[test]
+fn record_demos_of_the_walker_runs_its_state_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let (config, checkpoint) = walker_policy(dir.path());
+    let record = |out: &Path| {
+        run(&[
+            "record-demos",
+            "--task",
+            "walker",
+            "--split",
+            "train",
+            "--episodes",
+            "2",
+            "--seed",
+            "9",
+            "--image-size",
+            "32",
+            "--policy",
+            checkpoint.to_str().unwrap(),
+            "--config",
+            config.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let out = dir.path().join("walker.mcap");
+    let output = record(&out);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let summary = last_json_line(&output);
+    assert_eq!(summary["episodes"], 2);
+    assert_eq!(
+        summary["frames"], 30,
+        "env.episode_steps of the config: {summary}"
+    );
+    assert!(summary["mean_velocity"].as_f64().is_some(), "{summary}");
+    assert!(
+        summary["mean_return"].as_f64().is_some_and(|r| r > 0.0),
+        "{summary}"
+    );
+    let reader = DemoReader::open(&out).unwrap();
+    assert_eq!(reader.info().task, "walker");
+    assert_eq!((reader.info().width, reader.info().height), (32, 32));
+    assert_eq!(reader.info().action_dim, 6);
+    let episodes: Vec<_> = reader.episodes().to_vec();
+    assert_eq!(episodes.len(), 2);
+    for e in &episodes {
+        assert_eq!(e.length, 15);
+        assert_eq!(e.split, Split::Train);
+        let frames = reader.load_frames(e.index).unwrap();
+        assert_eq!(frames.data.len(), 15 * 32 * 32 * 3);
+        // The camera follows a moving body: frames change over the episode.
+        assert_ne!(frames.data[..32 * 32 * 3], frames.data[14 * 32 * 32 * 3..]);
+    }
+    // The policy is deterministic and so is the physics: the same seeds
+    // record the same frames.
+    let again = dir.path().join("again.mcap");
+    assert!(record(&again).status.success());
+    let other = DemoReader::open(&again).unwrap();
+    for e in &episodes {
+        assert_eq!(
+            reader.load_frames(e.index).unwrap().data,
+            other.load_frames(e.index).unwrap().data
+        );
+    }
+
+    // Without --policy the walker has nothing to record.
+    let output = run(&[
+        "record-demos",
+        "--task",
+        "walker",
+        "--split",
+        "train",
+        "--episodes",
+        "1",
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        dir.path().join("none.mcap").to_str().unwrap(),
+    ]);
+    assert!(!output.status.success());
+    assert!(stderr(&output).contains("--policy"), "{}", stderr(&output));
+}
