@@ -375,9 +375,11 @@ impl Module for Conv2d {
     }
 }
 
-/// One sample of `g`'s shape: `out[O, P] = bias + W[O, K] * im2col(x)[K, P]`.
-/// The product lands in place, on top of the bias (forward and infer share
-/// it, so they agree bit for bit).
+/// One sample of `g`'s shape: `out[O, P] = bias + W[O, K] * im2col(x)[K, P]`,
+/// in tiles of whole output rows whose im2col matrix stays in the L2 cache
+/// (at least [`TILE_MIN_PIXELS`] pixels, so each product keeps its speed).
+/// The products land in place, on top of the bias (forward and infer share
+/// this, so they agree bit for bit).
 fn conv_sample(
     weight: &[f32],
     bias: &[f32],
@@ -387,18 +389,56 @@ fn conv_sample(
     cols: &mut Vec<f32>,
 ) {
     let (o, k, p) = (bias.len(), g.c * 9, g.pixels());
-    // Grow only: one scratch serves layers of every size (im2col writes
-    // every element, padding included).
-    if cols.len() < k * p {
-        cols.resize(k * p, 0.0);
+    let rows_per_tile = (TILE_FLOATS / (k * g.wo).max(1))
+        .max(TILE_MIN_PIXELS.div_ceil(g.wo.max(1)))
+        .clamp(1, g.ho.max(1));
+    let tiles = g.ho.div_ceil(rows_per_tile).max(1);
+    // Even tiles: ho = 32 in tiles of 11 rows is 11 + 11 + 10, not 14 + 14 + 4.
+    let rows_per_tile = g.ho.div_ceil(tiles).max(1);
+    if tiles == 1 {
+        // Grow only: one scratch serves layers of every size (im2col writes
+        // every element, padding included).
+        if cols.len() < k * p {
+            cols.resize(k * p, 0.0);
+        }
+        let cols = &mut cols[..k * p];
+        im2col(x, g, 0, 1, cols);
+        for (row, &b) in out.chunks_exact_mut(p).zip(bias) {
+            row.fill(b);
+        }
+        gemm_seq(out, o, p, k, weight, false, cols, false, true);
+        return;
     }
-    let cols = &mut cols[..k * p];
-    im2col(x, g, 0, 1, cols);
-    for (row, &b) in out.chunks_exact_mut(p).zip(bias) {
-        row.fill(b);
+    // A tile's matrix, then its product [O, n], then copied into place.
+    let tile_pixels = rows_per_tile * g.wo;
+    let need = (k + o) * tile_pixels;
+    if cols.len() < need {
+        cols.resize(need, 0.0);
     }
-    gemm_seq(out, o, p, k, weight, false, cols, false, true);
+    let (tile_cols, tile_out) = cols.split_at_mut(k * tile_pixels);
+    let mut y0 = 0;
+    while y0 < g.ho {
+        let y1 = (y0 + rows_per_tile).min(g.ho);
+        let n = (y1 - y0) * g.wo;
+        let (tc, to) = (&mut tile_cols[..k * n], &mut tile_out[..o * n]);
+        im2col_rows(x, g, 0, 1, y0..y1, tc);
+        for (row, &b) in to.chunks_exact_mut(n).zip(bias) {
+            row.fill(b);
+        }
+        gemm_seq(to, o, n, k, weight, false, tc, false, true);
+        for (dst, src) in out.chunks_exact_mut(p).zip(to.chunks_exact(n)) {
+            dst[y0 * g.wo..y1 * g.wo].copy_from_slice(src);
+        }
+        y0 = y1;
+    }
 }
+
+/// Largest forward im2col matrix built whole, in floats (640 KB: the cpu
+/// profile's biggest, 144 x 1024, stays one product; the paper's 9 MB are cut).
+const TILE_FLOATS: usize = 160 * 1024;
+
+/// Fewest output pixels per forward tile.
+const TILE_MIN_PIXELS: usize = 256;
 
 /// A sequential product (the threads split the batch, not the product).
 #[allow(clippy::too_many_arguments)]
@@ -428,44 +468,56 @@ fn source_index(o: usize, kx: usize, stride: usize, w: usize) -> Option<usize> {
 /// Writes the im2col matrix `[C*9, m*Ho*Wo]` of samples `first..first+m`,
 /// row `(c*3 + ky)*3 + kx`.
 fn im2col(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [f32]) {
+    im2col_rows(input, g, first, m, 0..g.ho, cols);
+}
+
+/// [`im2col`] of the output rows `rows` only: `[C*9, m*len(rows)*Wo]`.
+fn im2col_rows(
+    input: &[f32],
+    g: &Geometry,
+    first: usize,
+    m: usize,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) {
     crate::kernels::dispatch(
         #[inline(always)]
-        move || im2col_impl(input, g, first, m, cols),
+        move || im2col_impl(input, g, first, m, rows, cols),
     );
 }
 
 #[inline(always)]
-fn im2col_impl(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [f32]) {
-    {
-        let p = g.pixels();
-        let width = m * p;
-        for ci in 0..g.c {
-            for ky in 0..3 {
-                for kx in 0..3 {
-                    let row = &mut cols[((ci * 3 + ky) * 3 + kx) * width..][..width];
-                    for si in 0..m {
-                        let plane =
-                            &input[((first + si) * g.c + ci) * g.in_plane()..][..g.in_plane()];
-                        let dst = &mut row[si * p..(si + 1) * p];
-                        if g.stride == 1 {
-                            shifted_plane_copy(dst, plane, g.w, ky, kx);
-                            continue;
-                        }
-                        for oy in 0..g.ho {
-                            let drow = &mut dst[oy * g.wo..(oy + 1) * g.wo];
-                            match source_index(oy, ky, g.stride, g.h) {
-                                // A constant stride 2 lets the compiler vectorise the gather.
-                                Some(iy) if g.stride == 2 => {
-                                    strided_copy(drow, &plane[iy * g.w..(iy + 1) * g.w], kx, 2)
-                                }
-                                Some(iy) => strided_copy(
-                                    drow,
-                                    &plane[iy * g.w..(iy + 1) * g.w],
-                                    kx,
-                                    g.stride,
-                                ),
-                                None => drow.fill(0.0),
+fn im2col_impl(
+    input: &[f32],
+    g: &Geometry,
+    first: usize,
+    m: usize,
+    rows: std::ops::Range<usize>,
+    cols: &mut [f32],
+) {
+    let p = rows.len() * g.wo;
+    let width = m * p;
+    for ci in 0..g.c {
+        for ky in 0..3 {
+            for kx in 0..3 {
+                let row = &mut cols[((ci * 3 + ky) * 3 + kx) * width..][..width];
+                for si in 0..m {
+                    let plane = &input[((first + si) * g.c + ci) * g.in_plane()..][..g.in_plane()];
+                    let dst = &mut row[si * p..(si + 1) * p];
+                    if g.stride == 1 {
+                        shifted_rows_copy(dst, plane, g.w, g.h, rows.clone(), ky, kx);
+                        continue;
+                    }
+                    for (oy, drow) in rows.clone().zip(dst.chunks_exact_mut(g.wo)) {
+                        match source_index(oy, ky, g.stride, g.h) {
+                            // A constant stride 2 lets the compiler vectorise the gather.
+                            Some(iy) if g.stride == 2 => {
+                                strided_copy(drow, &plane[iy * g.w..(iy + 1) * g.w], kx, 2)
                             }
+                            Some(iy) => {
+                                strided_copy(drow, &plane[iy * g.w..(iy + 1) * g.w], kx, g.stride)
+                            }
+                            None => drow.fill(0.0),
                         }
                     }
                 }
@@ -474,33 +526,43 @@ fn im2col_impl(input: &[f32], g: &Geometry, first: usize, m: usize, cols: &mut [
     }
 }
 
-/// Stride 1, a whole plane of width `w`: `dst[y, x] = src[y + ky - 1, x + kx - 1]`,
-/// zero outside. The valid rows are one flat shifted copy; the elements
-/// that wrapped around a row edge are then zeroed.
+/// Stride 1, output rows `rows` of a plane of `h` rows of width `w`:
+/// `dst[y - rows.start, x] = src[y + ky - 1, x + kx - 1]`, zero outside.
+/// The valid rows are one flat shifted copy; the elements that wrapped
+/// around a row edge are then zeroed.
 #[inline(always)]
-fn shifted_plane_copy(dst: &mut [f32], src: &[f32], w: usize, ky: usize, kx: usize) {
-    let h = dst.len() / w;
-    let (y0, y1) = valid_rows(h, ky);
-    dst[..y0 * w].fill(0.0);
-    dst[y1 * w..].fill(0.0);
+fn shifted_rows_copy(
+    dst: &mut [f32],
+    src: &[f32],
+    w: usize,
+    h: usize,
+    rows: std::ops::Range<usize>,
+    ky: usize,
+    kx: usize,
+) {
+    let (v0, v1) = valid_rows(h, ky);
+    let (y0, y1) = (v0.max(rows.start), v1.min(rows.end));
     if y0 >= y1 {
+        dst.fill(0.0);
         return;
     }
-    let (a, b) = (y0 * w, y1 * w);
-    // Source of dst[j] is src[j + (ky - 1) * w + kx - 1].
-    let base = (a + ky * w) - w;
+    let (a, b) = ((y0 - rows.start) * w, (y1 - rows.start) * w);
+    dst[..a].fill(0.0);
+    dst[b..].fill(0.0);
+    // Source of dst[a + j] is src[base + j + kx - 1].
+    let base = (y0 + ky) * w - w;
     match kx {
         1 => copy(&mut dst[a..b], &src[base..base + (b - a)]),
         0 => {
             copy(&mut dst[a + 1..b], &src[base..base + (b - a) - 1]);
-            for y in y0..y1 {
-                dst[y * w] = 0.0;
+            for y in 0..y1 - y0 {
+                dst[a + y * w] = 0.0;
             }
         }
         _ => {
             copy(&mut dst[a..b - 1], &src[base + 1..base + (b - a)]);
-            for y in y0..y1 {
-                dst[y * w + w - 1] = 0.0;
+            for y in 0..y1 - y0 {
+                dst[a + y * w + w - 1] = 0.0;
             }
         }
     }

@@ -472,3 +472,46 @@ fn nan_propagates_through_every_layer_and_loss() {
     let bce = sigmoid_bce_with_logits(&[f32::NAN, 0.0], &[1.0, 0.0], &mut [0.0; 2]);
     assert!(bce.is_nan(), "BCE swallowed a NaN");
 }
+
+#[test]
+fn conv_forward_in_row_tiles_matches_direct_convolution() {
+    // im2col matrices of 180 x 4096 and 360 x 4096 floats: built and
+    // multiplied a few output rows at a time (uneven last tiles included).
+    for &(c, side, stride) in &[(20usize, 64usize, 1usize), (40, 128, 2)] {
+        let o = 2;
+        let mut m = Conv2d::new("c", c, o, stride, &mut rng(40 + stride as u64));
+        let x = random(&[1, c, side, side], 41);
+        let y = m.forward(&x).clone();
+        let out_side = (side - 1) / stride + 1;
+        assert_eq!(y.shape, [1, o, out_side, out_side]);
+        for oc in 0..o {
+            for oy in 0..out_side {
+                for ox in 0..out_side {
+                    let mut s = f64::from(m.bias.value[oc]);
+                    for ci in 0..c {
+                        for ky in 0..3 {
+                            for kx in 0..3 {
+                                let iy = (oy * stride + ky) as isize - 1;
+                                let ix = (ox * stride + kx) as isize - 1;
+                                if (0..side as isize).contains(&iy)
+                                    && (0..side as isize).contains(&ix)
+                                {
+                                    s += f64::from(
+                                        m.weight.value[((oc * c + ci) * 3 + ky) * 3 + kx],
+                                    ) * f64::from(
+                                        x.data[(ci * side + iy as usize) * side + ix as usize],
+                                    );
+                                }
+                            }
+                        }
+                    }
+                    let got = y.data[(oc * out_side + oy) * out_side + ox];
+                    assert!(
+                        (f64::from(got) - s).abs() < 1e-4,
+                        "c {c} stride {stride} ({oc},{oy},{ox}): {got} vs {s}"
+                    );
+                }
+            }
+        }
+    }
+}
