@@ -375,12 +375,138 @@ impl Module for Conv2d {
     }
 }
 
-/// One sample of `g`'s shape: `out[O, P] = bias + W[O, K] * im2col(x)[K, P]`,
-/// in tiles of whole output rows whose im2col matrix stays in the L2 cache
-/// (at least [`TILE_MIN_PIXELS`] pixels, so each product keeps its speed).
-/// The products land in place, on top of the bias (forward and infer share
-/// this, so they agree bit for bit).
+/// One sample of `g`'s shape: `out[O, P] = bias + W[O, K] * im2col(x)[K, P]`
+/// (forward and infer share this, so they agree bit for bit): stride 2 by
+/// [`conv_sample_phases`], other strides by [`conv_sample_im2col`].
 fn conv_sample(
+    weight: &[f32],
+    bias: &[f32],
+    g: &Geometry,
+    x: &[f32],
+    out: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    if g.stride == 2 {
+        conv_sample_phases(weight, bias, g, x, out, scratch);
+    } else {
+        conv_sample_im2col(weight, bias, g, x, out, scratch);
+    }
+}
+
+/// Stride 2 from the zero-padded input split into its four phase planes
+/// (even/odd rows and columns). On a "wide" output grid of `Ho x (Wo + 1)`
+/// (the extra column garbage) every row of the im2col matrix is one
+/// contiguous copy from one phase plane, with no gathers, row edges or
+/// padding handled per output row; the product runs on the wide grid and
+/// the valid columns are copied out, in row tiles as
+/// [`conv_sample_im2col`] does.
+fn conv_sample_phases(
+    weight: &[f32],
+    bias: &[f32],
+    g: &Geometry,
+    x: &[f32],
+    out: &mut [f32],
+    scratch: &mut Vec<f32>,
+) {
+    let (o, k, p) = (bias.len(), g.c * 9, g.pixels());
+    // Phase planes of `rows x cw` (+2 so the last wide copy stays inside).
+    let (rows, cw) = (g.ho + 1, g.wo + 1);
+    let plane = rows * cw + 2;
+    let rows_per_tile = tile_rows(k * cw, cw, g.ho);
+    let tile = rows_per_tile * cw;
+    let pad_len = g.c * 4 * plane;
+    // Grow only: one scratch serves layers of every size.
+    let need = pad_len + (k + o) * tile;
+    if scratch.len() < need {
+        scratch.resize(need, 0.0);
+    }
+    let (pad, rest) = scratch.split_at_mut(pad_len);
+    let (cols, wide) = rest.split_at_mut(k * tile);
+    crate::kernels::dispatch(
+        #[inline(always)]
+        || phase_planes(x, g, rows, cw, plane, pad),
+    );
+    let mut y0 = 0;
+    while y0 < g.ho {
+        let y1 = (y0 + rows_per_tile).min(g.ho);
+        let n = (y1 - y0) * cw;
+        let (cols, wide) = (&mut cols[..k * n], &mut wide[..o * n]);
+        crate::kernels::dispatch(
+            #[inline(always)]
+            || {
+                for (r, dst) in cols.chunks_exact_mut(n).enumerate() {
+                    let (ci, ky, kx) = (r / 9, r / 3 % 3, r % 3);
+                    let src = &pad[(ci * 4 + (ky % 2) * 2 + kx % 2) * plane..][..plane];
+                    let start = (ky / 2 + y0) * cw + kx / 2;
+                    copy(dst, &src[start..start + n]);
+                }
+            },
+        );
+        for (row, &b) in wide.chunks_exact_mut(n).zip(bias) {
+            row.fill(b);
+        }
+        gemm_seq(wide, o, n, k, weight, false, cols, false, true);
+        for (dst, src) in out.chunks_exact_mut(p).zip(wide.chunks_exact(n)) {
+            for (d, line) in dst[y0 * g.wo..y1 * g.wo]
+                .chunks_exact_mut(g.wo)
+                .zip(src.chunks_exact(cw))
+            {
+                d.copy_from_slice(&line[..g.wo]);
+            }
+        }
+        y0 = y1;
+    }
+}
+
+/// The zero-padded input of a stride-2 convolution split by phase: plane
+/// `(c, a, b)` holds `P[r][j] = x[c][2 r + a - 1][2 j + b - 1]` (zero outside
+/// the input) for `r < rows`, `j < cw`, then zeros.
+#[inline(always)]
+fn phase_planes(x: &[f32], g: &Geometry, rows: usize, cw: usize, plane: usize, pad: &mut [f32]) {
+    for (ci, planes) in pad.chunks_exact_mut(4 * plane).enumerate() {
+        let src = &x[ci * g.in_plane()..][..g.in_plane()];
+        for (phase, dst) in planes.chunks_exact_mut(plane).enumerate() {
+            let (a, b) = (phase / 2, phase % 2);
+            dst.fill(0.0);
+            for r in 0..rows {
+                let Some(iy) = (2 * r + a).checked_sub(1).filter(|&iy| iy < g.h) else {
+                    continue;
+                };
+                let line = &src[iy * g.w..][..g.w];
+                let drow = &mut dst[r * cw..][..cw];
+                if b == 1 {
+                    // x[iy][2 j]
+                    drow.iter_mut()
+                        .zip(line.iter().step_by(2))
+                        .for_each(|(d, &v)| *d = v);
+                } else {
+                    // x[iy][2 j - 1], j >= 1
+                    drow[1..]
+                        .iter_mut()
+                        .zip(line.iter().skip(1).step_by(2))
+                        .for_each(|(d, &v)| *d = v);
+                }
+            }
+        }
+    }
+}
+
+/// Output rows per tile for an im2col matrix of `floats_per_row` floats
+/// per output row (`width` pixels): whole while under [`TILE_FLOATS`],
+/// else at least [`TILE_MIN_PIXELS`] per tile, the tiles as even as can be
+/// (32 rows in tiles of at most 14 is 11 + 11 + 10, not 14 + 14 + 4).
+fn tile_rows(floats_per_row: usize, width: usize, rows: usize) -> usize {
+    let most = (TILE_FLOATS / floats_per_row.max(1))
+        .max(TILE_MIN_PIXELS.div_ceil(width.max(1)))
+        .clamp(1, rows.max(1));
+    let tiles = rows.div_ceil(most).max(1);
+    rows.div_ceil(tiles).max(1)
+}
+
+/// [`conv_sample`] by an explicit im2col matrix, in tiles of whole output
+/// rows ([`tile_rows`]); a single tile's product lands in place, on top of
+/// the bias.
+fn conv_sample_im2col(
     weight: &[f32],
     bias: &[f32],
     g: &Geometry,
@@ -389,13 +515,8 @@ fn conv_sample(
     cols: &mut Vec<f32>,
 ) {
     let (o, k, p) = (bias.len(), g.c * 9, g.pixels());
-    let rows_per_tile = (TILE_FLOATS / (k * g.wo).max(1))
-        .max(TILE_MIN_PIXELS.div_ceil(g.wo.max(1)))
-        .clamp(1, g.ho.max(1));
-    let tiles = g.ho.div_ceil(rows_per_tile).max(1);
-    // Even tiles: ho = 32 in tiles of 11 rows is 11 + 11 + 10, not 14 + 14 + 4.
-    let rows_per_tile = g.ho.div_ceil(tiles).max(1);
-    if tiles == 1 {
+    let rows_per_tile = tile_rows(k * g.wo, g.wo, g.ho);
+    if rows_per_tile >= g.ho {
         // Grow only: one scratch serves layers of every size (im2col writes
         // every element, padding included).
         if cols.len() < k * p {
@@ -512,7 +633,7 @@ fn im2col_impl(
                         match source_index(oy, ky, g.stride, g.h) {
                             // A constant stride 2 lets the compiler vectorise the gather.
                             Some(iy) if g.stride == 2 => {
-                                strided_copy(drow, &plane[iy * g.w..(iy + 1) * g.w], kx, 2)
+                                stride2_copy(drow, &plane[iy * g.w..(iy + 1) * g.w], kx)
                             }
                             Some(iy) => {
                                 strided_copy(drow, &plane[iy * g.w..(iy + 1) * g.w], kx, g.stride)
@@ -632,6 +753,29 @@ fn valid_columns(wo: usize, w: usize, kx: usize, stride: usize) -> std::ops::Ran
         ((w - kx) / stride + 1).min(wo)
     };
     start..end.max(start)
+}
+
+/// Stride 2: `dst[ox] = src[2 ox + kx - 1]`, zero outside. An even row
+/// is a sequence of pairs, so each output takes one element of a pair
+/// (no index arithmetic or bounds checks); an odd row goes the general way.
+#[inline(always)]
+fn stride2_copy(dst: &mut [f32], src: &[f32], kx: usize) {
+    if !src.len().is_multiple_of(2) || dst.len() != src.len() / 2 {
+        strided_copy(dst, src, kx, 2);
+        return;
+    }
+    let pairs = src.chunks_exact(2);
+    match kx {
+        // src[2 ox]
+        1 => dst.iter_mut().zip(pairs).for_each(|(d, p)| *d = p[0]),
+        // src[2 ox + 1]
+        2 => dst.iter_mut().zip(pairs).for_each(|(d, p)| *d = p[1]),
+        // src[2 ox - 1], padding at ox = 0
+        _ => {
+            dst[0] = 0.0;
+            dst[1..].iter_mut().zip(pairs).for_each(|(d, p)| *d = p[1]);
+        }
+    }
 }
 
 /// Any stride: `dst[ox] = src[ox * stride + kx - 1]`, zero outside.
