@@ -298,6 +298,17 @@ fn concat_rows(a: &[f32], fa: usize, b: &[f32], fb: usize, out: &mut Tensor) {
     }
 }
 
+/// Most frames of next states scored in one pass of step 1.
+const NEXT_STATE_FRAMES: usize = 256;
+
+/// Steps of the N next states scored per pass: as many as fit in
+/// [`NEXT_STATE_FRAMES`] frames (at least one), spread evenly over the
+/// passes (5 steps of 64 frames: 3 + 2).
+fn next_state_steps_per_pass(b: usize, n: usize) -> usize {
+    let most = (NEXT_STATE_FRAMES / b.max(1)).clamp(1, n.max(1));
+    n.div_ceil(n.div_ceil(most).max(1)).max(1)
+}
+
 fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
@@ -435,7 +446,7 @@ impl Learner {
         let frame = frame_len(config);
         let buf = Buffers {
             frames: Tensor::zeros(obs.shape(b)),
-            gather: vec![0; b * frame],
+            gather: vec![0; next_state_steps_per_pass(b, n) * b * frame],
             obs: Tensor::zeros(obs.shape(b)),
             features: Tensor::zeros([b, f]),
             critic_in: Tensor::zeros([b, f + a]),
@@ -669,27 +680,38 @@ impl Learner {
         let mut clock = std::time::Instant::now();
         let mut phases = PhaseTimes::default();
 
-        // 1. D(s') and D_goal(s') on the next states, step by step.
+        // 1. D(s') and D_goal(s') on the next states, a few steps per pass
+        //    (each frame's score is the same per-sample computation).
         if use_d {
-            for k in 0..n {
-                for s in 0..b {
-                    let src = (s * n + k) * frame;
-                    buf.gather[s * frame..(s + 1) * frame]
-                        .copy_from_slice(&batch.next_obs[src..src + frame]);
+            let steps_per_pass = next_state_steps_per_pass(b, n);
+            for first in (0..n).step_by(steps_per_pass) {
+                let steps = first..(first + steps_per_pass).min(n);
+                let frames = steps.len() * b;
+                for (j, k) in steps.clone().enumerate() {
+                    for s in 0..b {
+                        let src = (s * n + k) * frame;
+                        let dst = (j * b + s) * frame;
+                        buf.gather[dst..dst + frame]
+                            .copy_from_slice(&batch.next_obs[src..src + frame]);
+                    }
                 }
-                obs.to_tensor(&buf.gather, b, &mut buf.frames);
+                obs.to_tensor(&buf.gather[..frames * frame], frames, &mut buf.frames);
                 let feats = match &mut self.disc_features {
                     DiscFeatures::Value => self.encoder.infer(&buf.frames),
                     DiscFeatures::Own { net, .. } => net.infer(&buf.frames),
                 };
                 let logits = self.disc.infer(feats);
-                for s in 0..b {
-                    buf.d_next[s * n + k] = sigmoid(logits.data[s]);
+                for (j, k) in steps.clone().enumerate() {
+                    for s in 0..b {
+                        buf.d_next[s * n + k] = sigmoid(logits.data[j * b + s]);
+                    }
                 }
                 if use_goal {
                     let logits = self.goal_disc.infer(feats);
-                    for s in 0..b {
-                        buf.goal_next[s * n + k] = sigmoid(logits.data[s]);
+                    for (j, k) in steps.clone().enumerate() {
+                        for s in 0..b {
+                            buf.goal_next[s * n + k] = sigmoid(logits.data[j * b + s]);
+                        }
                     }
                 }
             }
@@ -704,7 +726,7 @@ impl Learner {
             buf.gather[s * frame..(s + 1) * frame]
                 .copy_from_slice(&batch.next_obs[src..src + frame]);
         }
-        obs.to_tensor(&buf.gather, b, &mut buf.frames);
+        obs.to_tensor(&buf.gather[..b * frame], b, &mut buf.frames);
         let target_feats = self.target_encoder.infer(&buf.frames);
         let target_actions = self.target_policy.infer(target_feats);
         concat_rows(
@@ -1101,5 +1123,61 @@ impl Module for ExtractorModule {
     }
     fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut nn::Param)) {
         self.0.visit_params_mut(f)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng;
+
+    #[test]
+    fn steps_per_pass_cover_every_step_evenly() {
+        assert_eq!(next_state_steps_per_pass(64, 5), 3);
+        assert_eq!(next_state_steps_per_pass(256, 5), 1);
+        assert_eq!(next_state_steps_per_pass(1000, 5), 1);
+        assert_eq!(next_state_steps_per_pass(4, 5), 5);
+        assert_eq!(next_state_steps_per_pass(100, 5), 2);
+        assert_eq!(next_state_steps_per_pass(8, 1), 1);
+    }
+
+    /// The scores of step 1, several steps per pass, are `D(s')` of each
+    /// step's frames in their places (batch 100, 5 steps: passes of 2, 2, 1).
+    #[test]
+    fn next_state_scores_are_each_frames_score() {
+        let mut c = Config::default();
+        c.env.image_size = 8;
+        c.network.encoder_channels = vec![4];
+        c.network.feature_dim = 6;
+        c.network.head_hidden = vec![8];
+        c.d4pg.batch_size = 100;
+        c.d4pg.n_step = 5;
+        let (b, n, frame) = (100, 5, frame_len(&c));
+        let mut learner = Learner::new(&c).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut batch = BatchBuffers::zeros(&c);
+        batch.next_obs.iter_mut().for_each(|x| *x = rng.random());
+        batch.obs.iter_mut().for_each(|x| *x = rng.random());
+        let expert: Vec<u8> = (0..b * frame).map(|_| rng.random()).collect();
+        learner.gradients(&batch.as_batch(), &expert, &[]).unwrap();
+        let scored = learner.imitation_rewards().to_vec();
+        let mut frames = vec![0u8; b * frame];
+        let mut want = vec![0.0f32; b];
+        for k in 0..n {
+            for s in 0..b {
+                let src = (s * n + k) * frame;
+                frames[s * frame..(s + 1) * frame]
+                    .copy_from_slice(&batch.next_obs[src..src + frame]);
+            }
+            learner.discriminator_scores(&frames, &mut want).unwrap();
+            for s in 0..b {
+                let got = scored[s * n + k];
+                assert!(
+                    (got - want[s]).abs() <= 1e-6,
+                    "sample {s}, step {k}: {got} vs {}",
+                    want[s]
+                );
+            }
+        }
     }
 }
