@@ -8,7 +8,11 @@
 # PyTorch lives in a cached virtual environment (TORCH_VENV, default
 # /root/.venv-torch), created with `pip install torch numpy` when missing.
 # Ends with one JSON line:
-#   {"profile": ..., "ours_update_ms": ..., "pytorch_update_ms": ..., "ratio": ours/pytorch, ...}
+#   {"profile": ..., "ours_update_ms": ..., "pytorch_update_ms": ..., "ratio": ours/pytorch,
+#    "load_before": ..., "load_after": ..., ...}
+# (the 1-minute load average before and after: on a shared machine another
+# process's load slows both runs, PyTorch's far more, so read a ratio taken
+# under load with that in mind).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -24,6 +28,7 @@ done
 
 cargo build --release -p learner >&2
 target_dir=${CARGO_TARGET_DIR:-target}
+load_before=$(cut -d' ' -f1 /proc/loadavg)
 ours=$("$target_dir/release/learner" bench --config "$config" --json "${extra[@]}" | tail -n 1)
 
 venv=${TORCH_VENV:-/root/.venv-torch}
@@ -41,7 +46,8 @@ done
 theirs=$("$venv/bin/python" learner/pytorch/bench_update.py --config "$config" \
     --threads "$threads" --batch-size "$batch" "${iters[@]}" | tail -n 1)
 
-"$venv/bin/python" - "$ours" "$theirs" <<'PY'
+load_after=$(cut -d' ' -f1 /proc/loadavg)
+"$venv/bin/python" - "$ours" "$theirs" "$load_before" "$load_after" <<'PY'
 import json, sys
 ours, theirs = json.loads(sys.argv[1]), json.loads(sys.argv[2])
 print(json.dumps({
@@ -53,5 +59,7 @@ print(json.dumps({
     "pytorch_update_ms": round(theirs["pytorch_update_ms"], 2),
     "ratio": round(ours["update_ms"] / theirs["pytorch_update_ms"], 3),
     "torch": theirs["torch"],
+    "load_before": float(sys.argv[3]),
+    "load_after": float(sys.argv[4]),
 }))
 PY
