@@ -790,9 +790,19 @@ fn strided_copy(dst: &mut [f32], src: &[f32], kx: usize, stride: usize) {
     dst[end..].fill(0.0);
 }
 
-/// Any stride: `dst[ox * stride + kx - 1] += src[ox]` inside the row.
+/// Any stride: `dst[ox * stride + kx - 1] += src[ox]` inside the row
+/// (stride 2 on an even row by pairs, as [`stride2_copy`]).
 #[inline(always)]
 fn strided_add(dst: &mut [f32], src: &[f32], kx: usize, stride: usize) {
+    if stride == 2 && dst.len().is_multiple_of(2) && src.len() == dst.len() / 2 {
+        let pairs = dst.chunks_exact_mut(2);
+        match kx {
+            1 => pairs.zip(src).for_each(|(p, &v)| p[0] += v),
+            2 => pairs.zip(src).for_each(|(p, &v)| p[1] += v),
+            _ => pairs.zip(&src[1..]).for_each(|(p, &v)| p[1] += v),
+        }
+        return;
+    }
     let valid = valid_columns(src.len(), dst.len(), kx, stride);
     for ox in valid {
         dst[ox * stride + kx - 1] += src[ox];
