@@ -1,5 +1,5 @@
 use crate::infer::{Runner, SampleSteps, Step};
-use crate::{Module, Param, Tensor};
+use crate::{Module, Param, Tensor, kernels};
 
 /// Modules applied in order.
 pub struct Sequential {
@@ -203,24 +203,14 @@ impl Module for Residual {
             "Residual: the inner module changed the shape"
         );
         self.out.resize(&input.shape);
-        for ((o, &a), &b) in self.out.data.iter_mut().zip(&input.data).zip(&y.data) {
-            *o = a + b;
-        }
+        add_into(&mut self.out.data, &input.data, &y.data);
         &self.out
     }
 
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
         let g = self.inner.backward(grad_output);
         self.grad_in.resize(&grad_output.shape);
-        for ((d, &a), &b) in self
-            .grad_in
-            .data
-            .iter_mut()
-            .zip(&grad_output.data)
-            .zip(&g.data)
-        {
-            *d = a + b;
-        }
+        add_into(&mut self.grad_in.data, &grad_output.data, &g.data);
         &self.grad_in
     }
 
@@ -254,6 +244,31 @@ impl Module for Residual {
 
     fn visit_params_mut(&mut self, f: &mut dyn FnMut(&mut Param)) {
         self.inner.visit_params_mut(f);
+    }
+}
+
+/// `out = a + b` elementwise, vectorised, split across threads when large.
+fn add_into(out: &mut [f32], a: &[f32], b: &[f32]) {
+    use rayon::prelude::*;
+    let run = |out: &mut [f32], a: &[f32], b: &[f32]| {
+        kernels::dispatch(
+            #[inline(always)]
+            || {
+                for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+                    *o = x + y;
+                }
+            },
+        )
+    };
+    let threads = kernels::threads_for(out.len());
+    if threads == 1 {
+        run(out, a, b);
+    } else {
+        let chunk = out.len().div_ceil(threads);
+        out.par_chunks_mut(chunk)
+            .zip(a.par_chunks(chunk))
+            .zip(b.par_chunks(chunk))
+            .for_each(|((o, a), b)| run(o, a, b));
     }
 }
 
