@@ -60,7 +60,7 @@ use agent::ActingNetworks;
 use iceoryx2::prelude::ipc;
 use iceoryx2::service::Service;
 use protocol::actor_to_replay::{ACTION_CAPACITY, TransitionHeader, flags};
-use protocol::config::{Config, Observation, TRANSPORT_CHANNELS};
+use protocol::config::{Config, Observation};
 use protocol::learner_to_actor::ParamsHeader;
 use protocol::transport::{
     ActorLink, ActorLinkCounters, Delivery, ReplayLink, RunId, TransitionLoan, TransportError,
@@ -271,11 +271,14 @@ pub struct ShmSink<S: Service> {
 
 impl<S: Service> ShmSink<S> {
     /// Opens the actor's side of run `run_id` for observations of
-    /// `(width, height)` x 3 bytes (`Config::observation_geometry`).
-    pub fn open(run_id: &RunId, actor_id: u32, geometry: (u32, u32)) -> Result<Self, RunError> {
-        let (width, height) = geometry;
+    /// `(width, height, channels)` bytes (`Config::observation_geometry`).
+    pub fn open(
+        run_id: &RunId,
+        actor_id: u32,
+        geometry: (u32, u32, u32),
+    ) -> Result<Self, RunError> {
         Ok(Self {
-            link: ActorLink::open(run_id, actor_id, width, height, INSERT_TIMEOUT)?,
+            link: ActorLink::open(run_id, actor_id, geometry, INSERT_TIMEOUT)?,
             loan: None,
             private_frame: None,
         })
@@ -287,10 +290,10 @@ impl<S: Service> ShmSink<S> {
     pub fn open_receive_only(
         run_id: &RunId,
         actor_id: u32,
-        geometry: (u32, u32),
+        geometry: (u32, u32, u32),
     ) -> Result<Self, RunError> {
         let mut sink = Self::open(run_id, actor_id, geometry)?;
-        let len = geometry.0 as usize * geometry.1 as usize * TRANSPORT_CHANNELS as usize;
+        let len = (geometry.0 * geometry.1 * geometry.2) as usize;
         sink.private_frame = Some(vec![0; len]);
         Ok(sink)
     }
@@ -625,7 +628,7 @@ impl<K: Sink> Actor<K> {
         let mut next_action = [0.0f32; ACTION_CAPACITY];
         let (eval, early_termination, action_dim) =
             (self.eval, self.early_termination, self.action_dim);
-        let (width, height) = self.config.observation_geometry();
+        let (width, height, channels) = self.config.observation_geometry();
         let Self {
             env,
             sink,
@@ -688,7 +691,7 @@ impl<K: Sink> Actor<K> {
             param_version: stats.param_version_applied,
             frame_width: width,
             frame_height: height,
-            frame_channels: TRANSPORT_CHANNELS,
+            frame_channels: channels,
             ..TransitionHeader::default()
         };
         // The record is written before the send and counts it as delivered,

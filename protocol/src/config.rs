@@ -129,10 +129,6 @@ pub struct EnvConfig {
 /// The walker's default target speed (m/s): dm_control's "run".
 pub const DEFAULT_TARGET_SPEED: f64 = 8.0;
 
-/// Bytes per "pixel" of the actor-to-replay transport: observations travel
-/// as `width x height x 3` bytes (see [`Config::observation_geometry`]).
-pub const TRANSPORT_CHANNELS: u32 = 3;
-
 impl Default for EnvConfig {
     fn default() -> Self {
         Self {
@@ -158,17 +154,14 @@ impl Config {
         }
     }
 
-    /// `(width, height)` of an observation as the transport carries it (3
-    /// bytes per element, [`TRANSPORT_CHANNELS`]): `(S, S)` for frames,
-    /// `(observation_len / 3, 1)` for a state vector (validation refuses a
-    /// state whose bytes are not a multiple of 3).
-    pub fn observation_geometry(&self) -> (u32, u32) {
+    /// `(width, height, channels)` of an observation as the transport
+    /// carries and the replay server stores it (their product is
+    /// [`Config::observation_len`]): `(S, S, 3)` for RGB frames,
+    /// `(observation_len, 1, 1)` bytes for a state vector.
+    pub fn observation_geometry(&self) -> (u32, u32, u32) {
         match self.env.observation {
-            Observation::Pixels => (self.env.image_size, self.env.image_size),
-            Observation::State => (
-                (self.observation_len() / TRANSPORT_CHANNELS as usize) as u32,
-                1,
-            ),
+            Observation::Pixels => (self.env.image_size, self.env.image_size, 3),
+            Observation::State => (self.observation_len() as u32, 1, 1),
         }
     }
 }
@@ -501,19 +494,6 @@ impl Config {
                  (\"dense\" or \"sparse\"): the discriminators see frames",
             ));
         }
-        if self.env.observation == Observation::State
-            && !self
-                .observation_len()
-                .is_multiple_of(TRANSPORT_CHANNELS as usize)
-        {
-            return Err(invalid(
-                "env.observation",
-                format!("\"state\" with env.task = {:?}", self.env.task),
-                "the state vector's bytes must be a multiple of the transport's 3 \
-                 bytes per element (the Jaco state has 35 values: only the walker's \
-                 state runs in the distributed system for now)",
-            ));
-        }
         if !(self.env.target_speed.is_finite() && self.env.target_speed > 0.0) {
             return Err(invalid(
                 "env.target_speed",
@@ -602,17 +582,20 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("j.toml") && err.contains("joints"), "{err}");
-        assert_eq!(c.observation_geometry(), (32, 1));
-        assert_eq!(Config::default().observation_geometry(), (64, 64));
-        let err = Config::from_toml_str(
+        assert_eq!(
+            c.observation_geometry(),
+            (4 * WALKER_STATE_DIM as u32, 1, 1)
+        );
+        assert_eq!(Config::default().observation_geometry(), (64, 64, 3));
+        let stack = Config::from_toml_str(
             "[env]\ntask = \"stack\"\nobservation = \"state\"\n[imitation]\nreward = \"dense\"\n",
             Path::new("st.toml"),
         )
-        .unwrap_err()
-        .to_string();
-        assert!(
-            err.contains("st.toml") && err.contains("env.observation"),
-            "{err}"
+        .unwrap();
+        assert_eq!(stack.observation_len(), 4 * STACK_STATE_DIM);
+        assert_eq!(
+            stack.observation_geometry(),
+            (4 * STACK_STATE_DIM as u32, 1, 1)
         );
         let err = Config::from_toml_str("[env]\ntarget_speed = -1.0\n", Path::new("v.toml"))
             .unwrap_err()

@@ -40,7 +40,7 @@
 //!
 //! ```text
 //! // actor (one per process)
-//! let mut link = ActorLink::<ipc::Service>::open(&run_id, actor_id, 64, 64, Duration::from_secs(5))?;
+//! let mut link = ActorLink::<ipc::Service>::open(&run_id, actor_id, (64, 64, 3), Duration::from_secs(5))?;
 //! let mut t = link.loan()?;                  // frame lives in shared memory
 //! env.render(t.frame_mut())?;                // written once, in place
 //! *t.header_mut() = TransitionHeader { step, flags, action, sparse_reward, .. *t.header_mut() };

@@ -642,25 +642,19 @@ pub struct ActorLink<S: Service> {
 }
 
 impl<S: Service> ActorLink<S> {
-    /// Opens the actor's side for frames of `width x height x 3`. A send
-    /// waits up to `insert_timeout` while the replay server's queue for this
-    /// actor is full (the replay rate limiter throttles actors this way),
-    /// then drops the transition ([`Delivery::Backpressure`]).
+    /// Opens the actor's side for observations of `(width, height,
+    /// channels)` bytes (`Config::observation_geometry`: an RGB frame is
+    /// `(S, S, 3)`, a state vector `(bytes, 1, 1)`). A send waits up to
+    /// `insert_timeout` while the replay server's queue for this actor is
+    /// full (the replay rate limiter throttles actors this way), then drops
+    /// the transition ([`Delivery::Backpressure`]).
     pub fn open(
         run_id: &RunId,
         actor_id: u32,
-        width: u32,
-        height: u32,
+        geometry: (u32, u32, u32),
         insert_timeout: Duration,
     ) -> Result<Self, TransportError> {
-        Self::open_with_version(
-            run_id,
-            actor_id,
-            width,
-            height,
-            insert_timeout,
-            PROTOCOL_VERSION,
-        )
+        Self::open_with_version(run_id, actor_id, geometry, insert_timeout, PROTOCOL_VERSION)
     }
 
     /// As [`ActorLink::open`], claiming another protocol version (for tests
@@ -669,8 +663,7 @@ impl<S: Service> ActorLink<S> {
     pub fn open_with_version(
         run_id: &RunId,
         actor_id: u32,
-        width: u32,
-        height: u32,
+        geometry: (u32, u32, u32),
         insert_timeout: Duration,
         version: u32,
     ) -> Result<Self, TransportError> {
@@ -678,7 +671,7 @@ impl<S: Service> ActorLink<S> {
         let t = open_transitions(&node, run_id, version)?;
         let p = open_params(&node, run_id)?;
         let w = open_event(&node, run_id, Channel::ReplayWake)?;
-        let frame_bytes = (width * height * 3) as usize;
+        let frame_bytes = (geometry.0 * geometry.1 * geometry.2) as usize;
         let gave_up = Arc::new(AtomicU64::new(0));
         let gave_up_in_handler = gave_up.clone();
         let transitions = t
@@ -730,7 +723,7 @@ impl<S: Service> ActorLink<S> {
             actor_id,
             incarnation,
             next_sequence: 0,
-            frame: (width, height, 3),
+            frame: geometry,
             counters: ActorLinkCounters::default(),
             gave_up,
             termination: Termination::default(),

@@ -40,7 +40,7 @@ fn recv_transition<S: Service>(replay: &ReplayLink<S>) -> protocol::transport::T
 fn transition_round_trip<S: Service>() {
     let id = run_id("tr");
     let replay = ReplayLink::<S>::open(&id, 1 << 16).unwrap();
-    let mut actor = ActorLink::<S>::open(&id, 7, W, H, Duration::from_secs(1)).unwrap();
+    let mut actor = ActorLink::<S>::open(&id, 7, (W, H, 3), Duration::from_secs(1)).unwrap();
     for step in 0..3u32 {
         let mut t = actor.loan().unwrap();
         for (i, b) in t.frame_mut().iter_mut().enumerate() {
@@ -90,7 +90,7 @@ fn transition_round_trip_local() {
 fn no_replay_server_is_counted_not_an_error() {
     let id = run_id("norecv");
     let mut actor =
-        ActorLink::<ipc::Service>::open(&id, 1, W, H, Duration::from_millis(50)).unwrap();
+        ActorLink::<ipc::Service>::open(&id, 1, (W, H, 3), Duration::from_millis(50)).unwrap();
     let t = actor.loan().unwrap();
     assert_eq!(actor.publish(t).unwrap(), Delivery::NoReceiver);
     assert_eq!(actor.counters().dropped_no_receiver, 1);
@@ -101,7 +101,7 @@ fn full_queue_backpressures_then_drops() {
     let id = run_id("bp");
     let replay = ReplayLink::<ipc::Service>::open(&id, 1 << 16).unwrap();
     let mut actor =
-        ActorLink::<ipc::Service>::open(&id, 1, W, H, Duration::from_millis(20)).unwrap();
+        ActorLink::<ipc::Service>::open(&id, 1, (W, H, 3), Duration::from_millis(20)).unwrap();
     // The subscriber connects when it first looks for data; it then never
     // reads, so the actor's queue fills.
     assert!(replay.recv_transition().unwrap().is_none());
@@ -208,7 +208,8 @@ fn batch_priorities_and_params_round_trip() {
         p.blob_mut().fill(version as u8);
         learner.publish_params(p, version, 3, version * 10).unwrap();
     }
-    let mut actor = ActorLink::<ipc::Service>::open(&id, 0, W, H, Duration::from_secs(1)).unwrap();
+    let mut actor =
+        ActorLink::<ipc::Service>::open(&id, 0, (W, H, 3), Duration::from_secs(1)).unwrap();
     let deadline = Instant::now() + Duration::from_secs(10);
     let params = loop {
         learner.update_connections().unwrap();
@@ -236,8 +237,7 @@ fn protocol_version_mismatch_names_both_versions() {
     let err = match ActorLink::<ipc::Service>::open_with_version(
         &id,
         0,
-        W,
-        H,
+        (W, H, 3),
         Duration::from_secs(1),
         PROTOCOL_VERSION + 41,
     ) {
@@ -266,7 +266,8 @@ fn two_run_ids_do_not_see_each_other() {
     let b = run_id("isoB");
     let replay_a = ReplayLink::<ipc::Service>::open(&a, 1 << 12).unwrap();
     let replay_b = ReplayLink::<ipc::Service>::open(&b, 1 << 12).unwrap();
-    let mut actor_a = ActorLink::<ipc::Service>::open(&a, 0, W, H, Duration::from_secs(1)).unwrap();
+    let mut actor_a =
+        ActorLink::<ipc::Service>::open(&a, 0, (W, H, 3), Duration::from_secs(1)).unwrap();
     for _ in 0..5 {
         let t = actor_a.loan().unwrap();
         assert_eq!(actor_a.publish(t).unwrap(), Delivery::Delivered);

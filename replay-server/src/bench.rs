@@ -229,8 +229,12 @@ pub fn bench_publisher(
     start_delay: Duration,
 ) -> anyhow::Result<()> {
     let run_id = RunId::new(run_id)?;
-    let mut link =
-        ActorLink::<ipc::Service>::open(&run_id, actor_id, size, size, Duration::from_secs(60))?;
+    let mut link = ActorLink::<ipc::Service>::open(
+        &run_id,
+        actor_id,
+        (size, size, 3),
+        Duration::from_secs(60),
+    )?;
     let frames = FrameSet::load(size, frames_mcap)?;
     std::thread::sleep(start_delay);
     for i in 0..count {
@@ -256,7 +260,8 @@ pub fn bench_publisher(
 /// a transition whose `param_version` is the version received.
 pub fn bench_subscriber(run_id: &str, id: u32, versions: u64) -> anyhow::Result<()> {
     let run_id = RunId::new(run_id)?;
-    let mut link = ActorLink::<ipc::Service>::open(&run_id, id, 8, 8, Duration::from_secs(10))?;
+    let mut link =
+        ActorLink::<ipc::Service>::open(&run_id, id, (8, 8, 3), Duration::from_secs(10))?;
     let mut last = 0;
     let deadline = Instant::now() + Duration::from_secs(120);
     while last < versions && Instant::now() < deadline {

@@ -92,9 +92,10 @@ pub struct TableConfig {
 impl TableConfig {
     /// From the run config: observations of `Config::observation_len`
     /// bytes, in the transport's geometry (`Config::observation_geometry`:
-    /// square `env.image_size` RGB frames, or a state vector as one row).
+    /// square `env.image_size` RGB frames, or a state vector's bytes).
     pub fn from_config(config: &protocol::Config) -> Result<Self, TableError> {
         let r = &config.replay;
+        let (frame_width, frame_height, frame_channels) = config.observation_geometry();
         let codec = FrameCodec::from_name(&r.frame_codec).ok_or(TableError::Invalid {
             field: "replay.frame_codec",
             value: r.frame_codec.clone(),
@@ -113,9 +114,9 @@ impl TableConfig {
             priority_exponent: f64::from(r.priority_exponent),
             importance_exponent: f64::from(r.importance_exponent),
             codec,
-            frame_width: config.observation_geometry().0,
-            frame_height: config.observation_geometry().1,
-            frame_channels: protocol::config::TRANSPORT_CHANNELS,
+            frame_width,
+            frame_height,
+            frame_channels,
         })
     }
 

@@ -495,7 +495,7 @@ fn state_observations_are_stored_with_their_own_length() {
     assert_eq!(tc.frame_bytes(), c.observation_len());
     assert_eq!(
         (tc.frame_width, tc.frame_height, tc.frame_channels),
-        (32, 1, 3)
+        (96, 1, 1)
     );
     let mut t = ReplayTable::new(tc).unwrap();
     let mut seq = Sequencer::new(0, 7);
@@ -515,9 +515,9 @@ fn state_observations_are_stored_with_their_own_length() {
             },
             action_dim: 6,
             discount: 1.0,
-            frame_width: 32,
+            frame_width: 96,
             frame_height: 1,
-            frame_channels: 3,
+            frame_channels: 1,
             ..Default::default()
         };
         seq.stamp(&mut h);

@@ -17,8 +17,7 @@ fn main() {
     let _link = ActorLink::<ipc::Service>::open_with_version(
         &run_id,
         0,
-        32,
-        32,
+        (32, 32, 3),
         Duration::from_millis(10),
         protocol::PROTOCOL_VERSION + 1,
     )

@@ -184,9 +184,9 @@ fn serves_prioritized_batches_and_reconciles_counters() {
     });
 
     let mut actor =
-        ActorLink::<ipc::Service>::open(&id, 3, SIDE, SIDE, Duration::from_secs(20)).unwrap();
+        ActorLink::<ipc::Service>::open(&id, 3, (SIDE, SIDE, 3), Duration::from_secs(20)).unwrap();
     let mut wrong_size =
-        ActorLink::<ipc::Service>::open(&id, 9, 8, 8, Duration::from_secs(20)).unwrap();
+        ActorLink::<ipc::Service>::open(&id, 9, (8, 8, 3), Duration::from_secs(20)).unwrap();
     let mut delivered = 0;
     for ep in 0..3 {
         delivered += publish_episode(&mut actor, ep, 30, false);
@@ -266,7 +266,7 @@ fn restarts_on_the_same_run_id_after_kill_9() {
     let mut second = start(&cfg, &id, &stats);
     let reader = wait_ready(&id, "reader-2");
     let mut actor =
-        ActorLink::<ipc::Service>::open(&id, 0, SIDE, SIDE, Duration::from_secs(10)).unwrap();
+        ActorLink::<ipc::Service>::open(&id, 0, (SIDE, SIDE, 3), Duration::from_secs(10)).unwrap();
     let delivered = publish_episode(&mut actor, 0, 5, false);
     assert_eq!(delivered, 6);
     let deadline = Instant::now() + Duration::from_secs(30);
