@@ -135,6 +135,24 @@ impl Runner {
         self.spare = steps.steps.into_iter().map(|_| unreachable!()).collect();
     }
 
+    /// Runs one layer's own program on `input` into `out` (a layer's
+    /// `infer` when it is not inside a [`crate::Sequential`]).
+    pub(crate) fn run_module(
+        &mut self,
+        module: &dyn crate::Module,
+        input: &Tensor,
+        out: &mut Tensor,
+    ) {
+        let mut steps = self.steps();
+        let has_program = module.sample_steps(&mut steps);
+        assert!(
+            has_program,
+            "run_module: the module has no per-sample program"
+        );
+        self.run(&steps, input, out);
+        self.recycle(steps);
+    }
+
     /// Whether `steps` is worth running as a program (see [`SampleSteps::is_spatial`]).
     pub(crate) fn worth_running(steps: &SampleSteps<'_>) -> bool {
         steps.is_spatial()

@@ -233,14 +233,11 @@ impl Module for InstanceNorm2d {
     }
 
     fn infer(&mut self, input: &Tensor) -> &Tensor {
+        // Runner and output leave `self` while its program borrows it.
         let mut runner = std::mem::take(&mut self.runner);
         let mut out = std::mem::take(&mut self.inferred);
-        let mut steps = runner.steps();
-        self.sample_steps(&mut steps);
-        runner.run(&steps, input, &mut out);
-        runner.recycle(steps);
-        self.runner = runner;
-        self.inferred = out;
+        runner.run_module(self, input, &mut out);
+        (self.runner, self.inferred) = (runner, out);
         &self.inferred
     }
 
