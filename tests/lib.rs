@@ -181,6 +181,23 @@ pub fn wait_until(limit: Duration, mut cond: impl FnMut() -> bool) -> bool {
     cond()
 }
 
+/// `learner train --lockstep --steps STEPS --seed SEED --config CONFIG`,
+/// bounded by two minutes; its one-line JSON report.
+pub fn lockstep(config: &Path, steps: u32, seed: u64) -> Value {
+    let out = run_bounded(
+        Command::new(bin("learner"))
+            .args(["train", "--lockstep", "--steps"])
+            .arg(steps.to_string())
+            .arg("--seed")
+            .arg(seed.to_string())
+            .arg("--config")
+            .arg(config),
+        Duration::from_secs(120),
+    );
+    assert!(out.status.success(), "{}", text(&out));
+    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", text(&out)))
+}
+
 /// `launch/local.sh` with the given arguments (always `--no-build`), output
 /// piped. Its own process group, so a test can signal it like a terminal.
 pub fn spawn_local(args: &[&str]) -> Child {

@@ -1,28 +1,10 @@
 //! `learner train --lockstep`: one process, fixed order, seeded.
 
 use serde_json::Value;
-use std::process::Command;
-use std::time::Duration;
 use system_tests::*;
 
 fn lockstep(seed: u64) -> Value {
-    let f = fixture();
-    let out = run_bounded(
-        Command::new(bin("learner"))
-            .args([
-                "train",
-                "--lockstep",
-                "--steps",
-                "15",
-                "--seed",
-                &seed.to_string(),
-            ])
-            .arg("--config")
-            .arg(&f.config),
-        Duration::from_secs(120),
-    );
-    assert!(out.status.success(), "{}", text(&out));
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", text(&out)))
+    system_tests::lockstep(&fixture().config, 15, seed)
 }
 
 #[test]

@@ -6,7 +6,6 @@
 use crate::runs::checked_summary;
 use serde_json::Value;
 use std::path::PathBuf;
-use std::process::Command;
 use std::time::Duration;
 use system_tests::*;
 
@@ -29,24 +28,11 @@ fn walker_config(name: &str) -> (PathBuf, PathBuf) {
     (config, missing)
 }
 
-fn lockstep(config: &std::path::Path, seed: u64) -> Value {
-    let out = run_bounded(
-        Command::new(bin("learner"))
-            .args(["train", "--lockstep", "--steps", "12", "--seed"])
-            .arg(seed.to_string())
-            .arg("--config")
-            .arg(config),
-        Duration::from_secs(120),
-    );
-    assert!(out.status.success(), "{}", text(&out));
-    serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("{e}: {}", text(&out)))
-}
-
 #[test]
 fn walker_state_lockstep_is_finite_and_reproducible_without_demos() {
     let (config, missing) = walker_config("walker-lockstep");
-    let a = lockstep(&config, 3);
-    let b = lockstep(&config, 3);
+    let a = lockstep(&config, 12, 3);
+    let b = lockstep(&config, 12, 3);
     assert_eq!(field(&a, "learner_steps"), 12);
     let critic = a["critic_loss"].as_array().unwrap();
     assert_eq!(critic.len(), 12);
