@@ -144,11 +144,13 @@ pub trait Env {
     }
 }
 
-/// Builds the environment for a task.
+/// Builds the environment for a task, with the other `[env]` defaults
+/// (the walker's target speed of 8 m/s).
 pub fn make_env(task: Task, image_size: u32) -> Result<Box<dyn Env>, SimError> {
-    Ok(match task {
-        Task::Stack => Box::new(StackEnv::new(image_size)?),
-        Task::Walker => Box::new(WalkerEnv::new(image_size)?),
+    make_env_from_config(&EnvConfig {
+        task,
+        image_size,
+        ..EnvConfig::default()
     })
 }
 
