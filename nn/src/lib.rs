@@ -80,6 +80,7 @@ mod kernels;
 mod layers;
 mod loss;
 mod module;
+mod onednn;
 mod optim;
 mod tensor;
 
@@ -96,6 +97,10 @@ pub use layers::{
 };
 pub use loss::{sigmoid_bce_with_logits, softmax_cross_entropy};
 pub use module::{Module, Param};
+pub use onednn::{
+    Backend, BackendChoice, BackendRequest, Precision, available as onednn_available,
+    current_backend, kernels as onednn_kernels, select_backend, with_backend,
+};
 pub use optim::{
     Adam, clip_grad_global_norm, clip_grad_global_norm_many, global_grad_norm, zero_grad,
 };

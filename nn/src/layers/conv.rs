@@ -1,4 +1,5 @@
 use crate::infer::{Runner, SampleSteps, Step};
+use crate::onednn::{ConvInfer, ConvTrain, conv::ConvShape};
 use crate::{Module, Param, Tensor, init};
 use rand::Rng;
 
@@ -29,7 +30,16 @@ pub struct Conv2d {
     grad_in: Tensor,
     runner: Runner,
     inferred: Tensor,
+    /// oneDNN primitives for training at the last forward's shape, and
+    /// whether that forward ran on them.
+    dnnl_train: Option<ConvTrain>,
+    dnnl_forward: bool,
+    /// oneDNN inference primitives by shape (the few most recent).
+    dnnl_infer: Vec<ConvInfer>,
 }
+
+/// Inference shapes whose oneDNN primitives a layer keeps.
+const DNNL_INFER_SHAPES: usize = 6;
 
 /// Per-thread working memory.
 #[derive(Default)]
@@ -107,6 +117,9 @@ impl Conv2d {
             grad_in: Tensor::default(),
             runner: Runner::default(),
             inferred: Tensor::default(),
+            dnnl_train: None,
+            dnnl_forward: false,
+            dnnl_infer: Vec::new(),
         }
     }
 
@@ -159,6 +172,80 @@ impl Conv2d {
             stride: self.stride,
         };
         conv_sample(&self.weight.value, &self.bias.value, &g, x, out, cols);
+    }
+
+    fn dnnl_shape(&self, n: usize, h: usize, w: usize) -> ConvShape {
+        ConvShape {
+            n,
+            c: self.in_ch,
+            h,
+            w,
+            o: self.out_ch,
+            stride: self.stride,
+        }
+    }
+
+    /// The backward pass of a forward that ran on oneDNN.
+    fn backward_dnnl(&mut self, grad_output: &Tensor) {
+        let plan = self.dnnl_train.as_ref().expect("the forward made it");
+        self.scratch.resize_with(1, Scratch::default);
+        let s = &mut self.scratch[0];
+        s.weight_grad.resize(self.weight.len(), 0.0);
+        s.bias_grad.resize(self.bias.len(), 0.0);
+        plan.backward(
+            &grad_output.data,
+            &self.weight.value,
+            &mut self.grad_in.data,
+            &mut s.weight_grad,
+            &mut s.bias_grad,
+        );
+        if !self.input_grad {
+            self.grad_in.fill(0.0);
+        }
+        for (a, &b) in self.weight.grad.iter_mut().zip(&s.weight_grad) {
+            *a += b;
+        }
+        for (a, &b) in self.bias.grad.iter_mut().zip(&s.bias_grad) {
+            *a += b;
+        }
+    }
+
+    /// `infer` on oneDNN, with primitives kept for the last few shapes.
+    fn infer_dnnl(&mut self, input: &Tensor, precision: crate::onednn::Precision) {
+        let &[n, c, h, w] = input.shape.as_slice() else {
+            panic!(
+                "{}: Conv2d expects NCHW input, got shape {:?}",
+                self.weight.name, input.shape
+            );
+        };
+        assert_eq!(
+            c, self.in_ch,
+            "{}: input has {c} channels, expected {}",
+            self.weight.name, self.in_ch
+        );
+        let shape = self.dnnl_shape(n, h, w);
+        let at = match self
+            .dnnl_infer
+            .iter()
+            .position(|p| p.shape == shape && p.precision() == precision)
+        {
+            Some(i) => i,
+            None => {
+                if self.dnnl_infer.len() >= DNNL_INFER_SHAPES {
+                    self.dnnl_infer.remove(0);
+                }
+                self.dnnl_infer.push(ConvInfer::new(shape, precision));
+                self.dnnl_infer.len() - 1
+            }
+        };
+        let (ho, wo) = self.output_size(h, w);
+        self.inferred.resize(&[n, self.out_ch, ho, wo]);
+        self.dnnl_infer[at].run(
+            &input.data,
+            &self.weight.value,
+            &self.bias.value,
+            &mut self.inferred.data,
+        );
     }
 
     /// Threads to use and samples per thread for a batch of `n`.
@@ -220,8 +307,25 @@ impl Module for Conv2d {
             stride: self.stride,
         };
         self.geometry = g;
-        self.input.copy_from(input);
         self.out.resize(&[n, self.out_ch, ho, wo]);
+        if let Some(precision) = crate::onednn::active() {
+            let shape = self.dnnl_shape(n, h, w);
+            if !matches!(&self.dnnl_train, Some(t) if t.shape == shape && t.precision() == precision)
+            {
+                self.dnnl_train = Some(ConvTrain::new(shape, precision, self.input_grad));
+            }
+            let plan = self.dnnl_train.as_ref().expect("made above");
+            plan.forward(
+                &input.data,
+                &self.weight.value,
+                &self.bias.value,
+                &mut self.out.data,
+            );
+            self.dnnl_forward = true;
+            return &self.out;
+        }
+        self.dnnl_forward = false;
+        self.input.copy_from(input);
         let (threads, per) = Self::split(n);
         self.scratch.resize_with(threads, Scratch::default);
         let (o, p) = (self.out_ch, g.pixels());
@@ -255,6 +359,10 @@ impl Module for Conv2d {
         );
         let (k, p) = (g.c * 9, g.pixels());
         self.grad_in.resize(&[g.n, g.c, g.h, g.w]);
+        if self.dnnl_forward {
+            self.backward_dnnl(grad_output);
+            return &self.grad_in;
+        }
         let (_, per) = Self::split(g.n);
         let weight = &self.weight.value;
         let x = &self.input.data;
@@ -348,6 +456,10 @@ impl Module for Conv2d {
     }
 
     fn infer(&mut self, input: &Tensor) -> &Tensor {
+        if let Some(precision) = crate::onednn::active() {
+            self.infer_dnnl(input, precision);
+            return &self.inferred;
+        }
         // Runner and output leave `self` while its program borrows it.
         let mut runner = std::mem::take(&mut self.runner);
         let mut out = std::mem::take(&mut self.inferred);
@@ -357,6 +469,10 @@ impl Module for Conv2d {
     }
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        // On oneDNN a convolution runs batch-wide, layer by layer.
+        if crate::onednn::active().is_some() {
+            return false;
+        }
         steps.push(Step::Conv(self));
         true
     }

@@ -1,3 +1,4 @@
+use crate::onednn::{LinearPlan, Precision, matmul::MIN_MACS};
 use crate::{Module, Param, Tensor, gemm, init};
 use rand::Rng;
 
@@ -12,7 +13,16 @@ pub struct Linear {
     grad_in: Tensor,
     out_shape: Vec<usize>,
     inferred: Tensor,
+    /// oneDNN plans for training (the last forward's row count) and
+    /// inference (the last few), and whether the last forward used one.
+    dnnl_train: Option<LinearPlan>,
+    dnnl_forward: bool,
+    dnnl_infer: Vec<LinearPlan>,
+    dw_scratch: Vec<f32>,
 }
+
+/// Row counts whose oneDNN inference plans a layer keeps.
+const DNNL_INFER_SHAPES: usize = 6;
 
 impl Linear {
     /// A layer with PyTorch's default initialisation; parameters are named
@@ -40,6 +50,10 @@ impl Linear {
             grad_in: Tensor::default(),
             out_shape: Vec::new(),
             inferred: Tensor::default(),
+            dnnl_train: None,
+            dnnl_forward: false,
+            dnnl_infer: Vec::new(),
+            dw_scratch: Vec::new(),
         }
     }
 
@@ -52,6 +66,21 @@ impl Linear {
     pub fn out_dim(&self) -> usize {
         self.weight.shape[0]
     }
+}
+
+/// The oneDNN precision when oneDNN is in use and a product of `rows`
+/// rows is large enough to pay for its conversions.
+fn dnnl_for(weight: &Param, rows: usize) -> Option<Precision> {
+    let p = crate::onednn::active()?;
+    (rows * weight.len() >= MIN_MACS).then_some(p)
+}
+
+/// Sets `out`'s shape to `input`'s with the last dimension `o`.
+fn out_shape_of(input: &Tensor, o: usize, out_shape: &mut Vec<usize>, out: &mut Tensor) {
+    out_shape.clear();
+    out_shape.extend_from_slice(&input.shape[..input.shape.len().saturating_sub(1)]);
+    out_shape.push(o);
+    out.resize(out_shape);
 }
 
 /// `out = input W^T + b` over the last dimension (`out_shape` is scratch).
@@ -93,8 +122,41 @@ fn apply(
     }
 }
 
+impl Linear {
+    fn check_input(&self, input: &Tensor) {
+        assert_eq!(
+            input.cols(),
+            self.in_dim(),
+            "{}: input shape {:?}, expected last dimension {}",
+            self.weight.name,
+            input.shape,
+            self.in_dim()
+        );
+    }
+}
+
 impl Module for Linear {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
+        let rows = input.rows();
+        if let Some(p) = dnnl_for(&self.weight, rows) {
+            self.check_input(input);
+            let (i, o) = (self.in_dim(), self.out_dim());
+            if !matches!(&self.dnnl_train, Some(t) if t.rows == rows && t.precision == p) {
+                self.dnnl_train = Some(LinearPlan::new(rows, i, o, p));
+            }
+            out_shape_of(input, o, &mut self.out_shape, &mut self.out);
+            let plan = self.dnnl_train.as_ref().expect("made above");
+            plan.forward(
+                &input.data,
+                &self.weight.value,
+                &self.bias.value,
+                &mut self.out.data,
+            );
+            self.dnnl_forward = true;
+            self.input.resize(&input.shape);
+            return &self.out;
+        }
+        self.dnnl_forward = false;
         apply(
             &self.weight,
             &self.bias,
@@ -107,6 +169,33 @@ impl Module for Linear {
     }
 
     fn infer(&mut self, input: &Tensor) -> &Tensor {
+        let rows = input.rows();
+        if let Some(p) = dnnl_for(&self.weight, rows) {
+            self.check_input(input);
+            let (i, o) = (self.in_dim(), self.out_dim());
+            let at = match self
+                .dnnl_infer
+                .iter()
+                .position(|t| t.rows == rows && t.precision == p)
+            {
+                Some(k) => k,
+                None => {
+                    if self.dnnl_infer.len() >= DNNL_INFER_SHAPES {
+                        self.dnnl_infer.remove(0);
+                    }
+                    self.dnnl_infer.push(LinearPlan::new(rows, i, o, p));
+                    self.dnnl_infer.len() - 1
+                }
+            };
+            out_shape_of(input, o, &mut self.out_shape, &mut self.inferred);
+            self.dnnl_infer[at].forward(
+                &input.data,
+                &self.weight.value,
+                &self.bias.value,
+                &mut self.inferred.data,
+            );
+            return &self.inferred;
+        }
         apply(
             &self.weight,
             &self.bias,
@@ -125,6 +214,26 @@ impl Module for Linear {
             self.weight.name
         );
         let rows = self.input.rows();
+        if self.dnnl_forward {
+            for row in grad_output.data.chunks_exact(o) {
+                for (gb, &g) in self.bias.grad.iter_mut().zip(row) {
+                    *gb += g;
+                }
+            }
+            self.grad_in.resize(&self.input.shape);
+            self.dw_scratch.resize(o * i, 0.0);
+            let plan = self.dnnl_train.as_mut().expect("the forward made it");
+            plan.backward(
+                &grad_output.data,
+                &self.weight.value,
+                &mut self.dw_scratch,
+                &mut self.grad_in.data,
+            );
+            for (a, &b) in self.weight.grad.iter_mut().zip(&self.dw_scratch) {
+                *a += b;
+            }
+            return &self.grad_in;
+        }
         gemm(
             &mut self.weight.grad,
             o,

@@ -1,0 +1,306 @@
+//! 3x3 convolutions (padding 1, a stride) on oneDNN: the primitives of one
+//! layer at one input shape, made once and reused.
+
+use super::ffi::{self, ConvDesc, MemoryDesc};
+use super::{Mem, Precision, Prim, Stage, api, arg, dt_of, md, md_equal, ok};
+
+/// The shape of one convolution call.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) struct ConvShape {
+    pub n: usize,
+    pub c: usize,
+    pub h: usize,
+    pub w: usize,
+    pub o: usize,
+    pub stride: usize,
+}
+
+impl ConvShape {
+    fn out(&self) -> (usize, usize) {
+        (
+            (self.h - 1) / self.stride + 1,
+            (self.w - 1) / self.stride + 1,
+        )
+    }
+
+    /// Strides, left and right padding as oneDNN wants them: the right
+    /// padding that gives this crate's output size `(h - 1) / s + 1`.
+    fn geometry(&self) -> ([i64; 2], [i64; 2], [i64; 2]) {
+        let (ho, wo) = self.out();
+        let s = self.stride as i64;
+        let right = |o: usize, i: usize| ((o as i64 - 1) * s + 3 - i as i64 - 1).max(0);
+        ([s, s], [1, 1], [right(ho, self.h), right(wo, self.w)])
+    }
+
+    fn user_mds(&self) -> [MemoryDesc; 4] {
+        let (ho, wo) = self.out();
+        [
+            md(
+                &[self.n, self.c, self.h, self.w],
+                ffi::DT_F32,
+                ffi::TAG_ABCD,
+            ),
+            md(&[self.o, self.c, 3, 3], ffi::DT_F32, ffi::TAG_ABCD),
+            md(&[self.o], ffi::DT_F32, ffi::TAG_A),
+            md(&[self.n, self.o, ho, wo], ffi::DT_F32, ffi::TAG_ABCD),
+        ]
+    }
+
+    fn any_mds(&self, p: Precision) -> [MemoryDesc; 4] {
+        let (ho, wo) = self.out();
+        let dt = dt_of(p);
+        [
+            md(&[self.n, self.c, self.h, self.w], dt, ffi::TAG_ANY),
+            md(&[self.o, self.c, 3, 3], dt, ffi::TAG_ANY),
+            md(&[self.o], ffi::DT_F32, ffi::TAG_A),
+            md(&[self.n, self.o, ho, wo], ffi::DT_F32, ffi::TAG_ANY),
+        ]
+    }
+}
+
+fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
+    let [src, wei, bias, dst] = s.any_mds(p);
+    let (strides, pl, pr) = s.geometry();
+    let mut desc = ConvDesc([0; 5976]);
+    // SAFETY: valid descriptors and 2-element geometry arrays.
+    ok(
+        unsafe {
+            (api().api.dnnl_convolution_forward_desc_init)(
+                &mut desc,
+                prop,
+                ffi::CONVOLUTION_DIRECT,
+                &src,
+                &wei,
+                &bias,
+                &dst,
+                strides.as_ptr(),
+                pl.as_ptr(),
+                pr.as_ptr(),
+            )
+        },
+        "dnnl_convolution_forward_desc_init",
+    );
+    Prim::from_desc(&desc as *const _ as *const _, None, label)
+        .unwrap_or_else(|| panic!("oneDNN has no convolution for {s:?} in {}", p.name()))
+}
+
+/// Inference: a forward primitive with its input, weight and output stages.
+pub(crate) struct ConvInfer {
+    pub shape: ConvShape,
+    precision: Precision,
+    fwd: Prim,
+    src: Stage,
+    wei: Stage,
+    bias: Mem,
+    dst: Stage,
+}
+
+impl ConvInfer {
+    pub fn new(shape: ConvShape, precision: Precision) -> Self {
+        let label = format!("conv fwd inference {}", precision.name());
+        let fwd = forward_prim(&shape, precision, ffi::FORWARD_INFERENCE, &label);
+        let [u_src, u_wei, u_bias, u_dst] = shape.user_mds();
+        ConvInfer {
+            src: Stage::input(&u_src, &fwd.md(ffi::QUERY_SRC_MD), false),
+            wei: Stage::input(&u_wei, &fwd.md(ffi::QUERY_WEIGHTS_MD), false),
+            bias: Mem::user(&u_bias),
+            dst: Stage::output(&fwd.md(ffi::QUERY_DST_MD), &u_dst),
+            fwd,
+            shape,
+            precision,
+        }
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// `out = conv(x)`; every slice has the shape's size.
+    pub fn run(&self, x: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) {
+        let s = self.src.load(x.as_ptr());
+        let w = self.wei.load(weight.as_ptr());
+        self.bias.point(bias.as_ptr());
+        let d = self.dst.target(out.as_mut_ptr());
+        self.fwd.run(&[
+            arg(ffi::ARG_SRC, s),
+            arg(ffi::ARG_WEIGHTS, w),
+            arg(ffi::ARG_BIAS, self.bias.0),
+            arg(ffi::ARG_DST, d),
+        ]);
+        self.dst.store();
+    }
+}
+
+/// Training: forward (keeping its converted input), backward-data (unless
+/// the layer needs no input gradient) and backward-weights.
+pub(crate) struct ConvTrain {
+    pub shape: ConvShape,
+    precision: Precision,
+    fwd: ConvInfer,
+    /// Backward-data: the primitive, weights, output gradient, input gradient.
+    data: Option<(Prim, Stage, Stage, Stage)>,
+    weights: Prim,
+    /// The forward's kept input in backward-weights' layout, when that differs.
+    bw_src: Option<Stage>,
+    /// The output gradient for backward-weights (None: the same memory as
+    /// backward-data's).
+    bw_diff_dst: Option<Stage>,
+    diff_weights: Stage,
+    diff_bias: Mem,
+}
+
+impl ConvTrain {
+    pub fn new(shape: ConvShape, precision: Precision, input_grad: bool) -> Self {
+        let p = precision.name();
+        let fwd_prim = forward_prim(
+            &shape,
+            precision,
+            ffi::FORWARD_TRAINING,
+            &format!("conv fwd {p}"),
+        );
+        let [u_src, u_wei, u_bias, u_dst] = shape.user_mds();
+        let [a_src, a_wei, a_bias, a_dst] = shape.any_mds(precision);
+        let f32_any = shape.any_mds(Precision::F32);
+        let (strides, pl, pr) = shape.geometry();
+        let fwd = ConvInfer {
+            src: Stage::input(&u_src, &fwd_prim.md(ffi::QUERY_SRC_MD), true),
+            wei: Stage::input(&u_wei, &fwd_prim.md(ffi::QUERY_WEIGHTS_MD), false),
+            bias: Mem::user(&u_bias),
+            dst: Stage::output(&fwd_prim.md(ffi::QUERY_DST_MD), &u_dst),
+            fwd: fwd_prim,
+            shape,
+            precision,
+        };
+        // diff_dst comes in our precision's type for both backward passes.
+        let (ho, wo) = shape.out();
+        let a_ddst = md(&[shape.n, shape.o, ho, wo], dt_of(precision), ffi::TAG_ANY);
+        let data = input_grad.then(|| {
+            let mut desc = ConvDesc([0; 5976]);
+            // SAFETY: valid descriptors and geometry arrays.
+            ok(
+                unsafe {
+                    (api().api.dnnl_convolution_backward_data_desc_init)(
+                        &mut desc,
+                        ffi::CONVOLUTION_DIRECT,
+                        &f32_any[0],
+                        &a_wei,
+                        &a_ddst,
+                        strides.as_ptr(),
+                        pl.as_ptr(),
+                        pr.as_ptr(),
+                    )
+                },
+                "dnnl_convolution_backward_data_desc_init",
+            );
+            let prim = Prim::from_desc(
+                &desc as *const _ as *const _,
+                Some(&fwd.fwd),
+                &format!("conv bwd-data {p}"),
+            )
+            .unwrap_or_else(|| panic!("oneDNN has no backward-data convolution for {shape:?}"));
+            let wei = Stage::input(&u_wei, &prim.md(ffi::QUERY_WEIGHTS_MD), false);
+            let ddst = Stage::input(&u_dst, &prim.md(ffi::QUERY_DIFF_DST_MD), false);
+            let dsrc = Stage::output(&prim.md(ffi::QUERY_DIFF_SRC_MD), &u_src);
+            (prim, wei, ddst, dsrc)
+        });
+        let mut desc = ConvDesc([0; 5976]);
+        let _ = (a_dst, a_bias);
+        // SAFETY: valid descriptors and geometry arrays.
+        ok(
+            unsafe {
+                (api().api.dnnl_convolution_backward_weights_desc_init)(
+                    &mut desc,
+                    ffi::CONVOLUTION_DIRECT,
+                    &a_src,
+                    &f32_any[1],
+                    &f32_any[2],
+                    &a_ddst,
+                    strides.as_ptr(),
+                    pl.as_ptr(),
+                    pr.as_ptr(),
+                )
+            },
+            "dnnl_convolution_backward_weights_desc_init",
+        );
+        let weights = Prim::from_desc(
+            &desc as *const _ as *const _,
+            Some(&fwd.fwd),
+            &format!("conv bwd-weights {p}"),
+        )
+        .unwrap_or_else(|| panic!("oneDNN has no backward-weights convolution for {shape:?}"));
+        let fwd_src = fwd.fwd.md(ffi::QUERY_SRC_MD);
+        let bw_src_md = weights.md(ffi::QUERY_SRC_MD);
+        let bw_src =
+            (!md_equal(&fwd_src, &bw_src_md)).then(|| Stage::input(&fwd_src, &bw_src_md, false));
+        let bw_ddst_md = weights.md(ffi::QUERY_DIFF_DST_MD);
+        let shares_ddst = data
+            .as_ref()
+            .is_some_and(|(prim, ..)| md_equal(&prim.md(ffi::QUERY_DIFF_DST_MD), &bw_ddst_md));
+        let bw_diff_dst = (!shares_ddst).then(|| Stage::input(&u_dst, &bw_ddst_md, false));
+        let diff_weights = Stage::output(&weights.md(ffi::QUERY_DIFF_WEIGHTS_MD), &u_wei);
+        ConvTrain {
+            shape,
+            precision,
+            fwd,
+            data,
+            weights,
+            bw_src,
+            bw_diff_dst,
+            diff_weights,
+            diff_bias: Mem::user(&u_bias),
+        }
+    }
+
+    pub fn precision(&self) -> Precision {
+        self.precision
+    }
+
+    /// The forward pass; its converted input is kept for [`ConvTrain::backward`].
+    pub fn forward(&self, x: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) {
+        self.fwd.run(x, weight, bias, out);
+    }
+
+    /// The backward pass of the last forward: `grad_in` (when backward-data
+    /// exists) is overwritten, `weight_grad` and `bias_grad` (scratch of the
+    /// parameters' sizes) are overwritten with this call's gradients.
+    pub fn backward(
+        &self,
+        grad_out: &[f32],
+        weight: &[f32],
+        grad_in: &mut [f32],
+        weight_grad: &mut [f32],
+        bias_grad: &mut [f32],
+    ) {
+        let mut ddst_mem = None;
+        if let Some((prim, wei, ddst, dsrc)) = &self.data {
+            let w = wei.load(weight.as_ptr());
+            let dd = ddst.load(grad_out.as_ptr());
+            ddst_mem = Some(dd);
+            let ds = dsrc.target(grad_in.as_mut_ptr());
+            prim.run(&[
+                arg(ffi::ARG_DIFF_DST, dd),
+                arg(ffi::ARG_WEIGHTS, w),
+                arg(ffi::ARG_DIFF_SRC, ds),
+            ]);
+            dsrc.store();
+        }
+        let src = match &self.bw_src {
+            Some(stage) => stage.load_from(self.fwd.src.kept()),
+            None => self.fwd.src.kept().0,
+        };
+        let dd = match (&self.bw_diff_dst, ddst_mem) {
+            (Some(stage), _) => stage.load(grad_out.as_ptr()),
+            (None, Some(m)) => m,
+            (None, None) => unreachable!("backward-weights shares a missing backward-data input"),
+        };
+        let dw = self.diff_weights.target(weight_grad.as_mut_ptr());
+        self.diff_bias.point(bias_grad.as_ptr());
+        self.weights.run(&[
+            arg(ffi::ARG_SRC, src),
+            arg(ffi::ARG_DIFF_DST, dd),
+            arg(ffi::ARG_DIFF_WEIGHTS, dw),
+            arg(ffi::ARG_DIFF_BIAS, self.diff_bias.0),
+        ]);
+        self.diff_weights.store();
+    }
+}

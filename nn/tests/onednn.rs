@@ -1,0 +1,230 @@
+//! The oneDNN backend against faer: every layer oneDNN runs (convolutions
+//! of every stride and shape the networks use, linear layers above the
+//! size threshold) and a small encoder, forward, infer and backward
+//! (input and parameter gradients), at 1 and 2 threads, in f32 (relative
+//! L2 error at most 1e-5) and bf16 (at most 1e-2).
+//!
+//! Skipped, with a line on stderr, on a machine without `libdnnl.so.2`
+//! (CI installs it with `launch/setup.sh`, so it runs there).
+
+use nn::*;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn random(shape: &[usize], seed: u64) -> Tensor {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    let len = shape.iter().product();
+    Tensor::from_vec(
+        shape,
+        (0..len).map(|_| r.random_range(-1.0f32..1.0)).collect(),
+    )
+}
+
+fn rel_l2(got: &[f32], want: &[f32]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let (mut num, mut den) = (0.0f64, 0.0f64);
+    for (&g, &w) in got.iter().zip(want) {
+        num += f64::from(g - w).powi(2);
+        den += f64::from(w).powi(2);
+    }
+    (num / den.max(1e-30)).sqrt()
+}
+
+fn tolerance(p: Precision) -> f64 {
+    match p {
+        Precision::F32 => 1e-5,
+        Precision::Bf16 => 1e-2,
+    }
+}
+
+fn have_onednn() -> bool {
+    match onednn_available() {
+        Ok(_) => true,
+        Err(e) => {
+            eprintln!("skipped: {e}");
+            false
+        }
+    }
+}
+
+/// Everything a forward + backward gives: output, infer output, input
+/// gradient and every parameter gradient (concatenated).
+struct Pass {
+    out: Vec<f32>,
+    inferred: Vec<f32>,
+    grad_in: Vec<f32>,
+    grads: Vec<f32>,
+}
+
+fn pass(net: &mut dyn Module, x: &Tensor, gy_seed: u64) -> Pass {
+    zero_grad(net);
+    let out = net.forward(x).clone();
+    let gy = random(&out.shape, gy_seed);
+    let inferred = net.infer(x).data.clone();
+    let grad_in = net.backward(&gy).data.clone();
+    let mut grads = Vec::new();
+    net.visit_params(&mut |p| grads.extend_from_slice(&p.grad));
+    Pass {
+        out: out.data,
+        inferred,
+        grad_in,
+        grads,
+    }
+}
+
+/// Runs `make()`'s network on faer and on oneDNN at `precision` with the
+/// same parameters and input, and checks every output of [`pass`].
+fn compare(label: &str, make: &dyn Fn() -> Box<dyn Module>, x: &Tensor, threads: usize) {
+    set_threads(threads);
+    let want = with_backend(Backend::Faer, Precision::F32, || {
+        pass(make().as_mut(), x, 7)
+    })
+    .unwrap();
+    for precision in [Precision::F32, Precision::Bf16] {
+        let got = with_backend(Backend::OneDnn, precision, || pass(make().as_mut(), x, 7)).unwrap();
+        let tol = tolerance(precision);
+        for (what, g, w) in [
+            ("forward", &got.out, &want.out),
+            ("infer", &got.inferred, &want.out),
+            ("input gradient", &got.grad_in, &want.grad_in),
+            ("parameter gradients", &got.grads, &want.grads),
+        ] {
+            let e = rel_l2(g, w);
+            assert!(
+                e <= tol,
+                "{label}, {} threads, {}: {what} relative L2 error {e:.2e} > {tol:.0e}",
+                threads,
+                precision.name()
+            );
+        }
+    }
+    set_threads(1);
+}
+
+fn conv(c: usize, o: usize, stride: usize, seed: u64) -> Box<dyn Module> {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    Box::new(Conv2d::new("conv", c, o, stride, &mut r))
+}
+
+#[test]
+fn convolutions_agree_with_faer() {
+    if !have_onednn() {
+        return;
+    }
+    // (batch, in, out, side, stride): the encoders' first (3 channels,
+    // stride 2), strided and unit convolutions, an odd side.
+    for &(n, c, o, side, stride) in &[
+        (4, 3, 16, 64, 2),
+        (3, 16, 32, 32, 2),
+        (5, 32, 32, 16, 1),
+        (2, 8, 8, 9, 2),
+        (2, 6, 5, 7, 1),
+    ] {
+        for threads in [1, 2] {
+            let x = random(&[n, c, side, side], 1);
+            compare(
+                &format!("conv {c}->{o} {side}x{side} stride {stride} batch {n}"),
+                &|| conv(c, o, stride, 3),
+                &x,
+                threads,
+            );
+        }
+    }
+}
+
+#[test]
+fn first_convolution_without_input_gradient_returns_zeros() {
+    if !have_onednn() {
+        return;
+    }
+    let x = random(&[2, 3, 16, 16], 2);
+    for precision in [Precision::F32, Precision::Bf16] {
+        let (grad_in, weight_grad) = with_backend(Backend::OneDnn, precision, || {
+            let mut r = ChaCha8Rng::seed_from_u64(4);
+            let mut c = Conv2d::new("c", 3, 8, 2, &mut r).with_input_grad(false);
+            let y = c.forward(&x).clone();
+            let g = c.backward(&random(&y.shape, 5)).data.clone();
+            (g, c.weight.grad.clone())
+        })
+        .unwrap();
+        assert!(grad_in.iter().all(|&v| v == 0.0));
+        assert!(weight_grad.iter().any(|&v| v != 0.0));
+    }
+}
+
+#[test]
+fn linear_layers_agree_with_faer() {
+    if !have_onednn() {
+        return;
+    }
+    // Above the size threshold (2^21 multiply-adds), so oneDNN runs them:
+    // the encoder's FC and a head layer at a large batch.
+    for &(rows, i, o) in &[(64, 2048, 256), (320, 256, 256)] {
+        for threads in [1, 2] {
+            let x = random(&[rows, i], 3);
+            compare(
+                &format!("linear {i}->{o} rows {rows}"),
+                &|| {
+                    let mut r = ChaCha8Rng::seed_from_u64(9);
+                    Box::new(Linear::new("fc", i, o, &mut r))
+                },
+                &x,
+                threads,
+            );
+        }
+    }
+}
+
+/// A small residual encoder as `agent` builds it: strided conv, instance
+/// norm, ELU, a residual unit, flatten, linear, layer norm, tanh.
+fn encoder(seed: u64) -> Box<dyn Module> {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    let mut layers: Vec<Box<dyn Module>> = Vec::new();
+    let mut in_ch = 3;
+    for (b, &ch) in [16usize, 32].iter().enumerate() {
+        layers.push(Box::new(
+            Conv2d::new(format!("b{b}.conv0"), in_ch, ch, 2, &mut r).with_input_grad(b > 0),
+        ));
+        layers.push(Box::new(InstanceNorm2d::new(format!("b{b}.norm0"), ch)));
+        layers.push(Box::new(Elu::new()));
+        let body: Vec<Box<dyn Module>> = vec![
+            Box::new(Conv2d::new(format!("b{b}.conv1"), ch, ch, 1, &mut r)),
+            Box::new(InstanceNorm2d::new(format!("b{b}.norm1"), ch)),
+            Box::new(Elu::new()),
+        ];
+        layers.push(Box::new(Residual::new(Box::new(Sequential::new(body)))));
+        in_ch = ch;
+    }
+    layers.push(Box::new(Flatten::new()));
+    layers.push(Box::new(Linear::new("fc", in_ch * 8 * 8, 256, &mut r)));
+    layers.push(Box::new(LayerNorm::new("ln", 256)));
+    layers.push(Box::new(Tanh::new()));
+    Box::new(Sequential::new(layers))
+}
+
+#[test]
+fn an_encoder_agrees_with_faer() {
+    if !have_onednn() {
+        return;
+    }
+    let x = random(&[8, 3, 32, 32], 6);
+    for threads in [1, 2] {
+        compare("encoder", &|| encoder(11), &x, threads);
+    }
+}
+
+#[test]
+fn kernels_are_named() {
+    if !have_onednn() {
+        return;
+    }
+    with_backend(Backend::OneDnn, Precision::F32, || {
+        let _ = conv(8, 8, 1, 1).forward(&random(&[1, 8, 8, 8], 1));
+    })
+    .unwrap();
+    let names = onednn_kernels();
+    assert!(
+        names.iter().any(|k| k.starts_with("conv fwd f32: ")),
+        "{names:?}"
+    );
+}
