@@ -12,6 +12,9 @@ pub enum AgentError {
         value: String,
         reason: &'static str,
     },
+    /// The math backend asked for (`learner.backend`, `NN_BACKEND`) cannot run.
+    #[error("learner.backend: {0}")]
+    Backend(String),
     /// An input buffer of the wrong length.
     #[error("{name}: expected {expected} elements, got {got}")]
     LengthMismatch {

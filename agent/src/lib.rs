@@ -49,3 +49,25 @@ pub use blob::{PARAM_BLOB_VERSION, ParamBlob};
 pub use error::AgentError;
 pub use expert::ExpertFrames;
 pub use learning::{Batch, BatchBuffers, FeatureExtractor, Learner, PhaseTimes, UpdateMetrics};
+
+/// Sets the process's math backend from `learner.backend` and
+/// `learner.precision` (`NN_BACKEND` / `NN_PRECISION` override them) and
+/// the thread count (`learner.threads` for the learner, 1 for an actor),
+/// and returns what was chosen for the log.
+pub fn select_backend(
+    config: &protocol::Config,
+    threads: usize,
+) -> Result<nn::BackendChoice, AgentError> {
+    use protocol::config::{BackendKind, PrecisionKind};
+    nn::set_threads(threads.max(1));
+    let request = match config.learner.backend {
+        BackendKind::Auto => nn::BackendRequest::Auto,
+        BackendKind::Faer => nn::BackendRequest::Faer,
+        BackendKind::Onednn => nn::BackendRequest::OneDnn,
+    };
+    let precision = match config.learner.precision {
+        PrecisionKind::Bf16 => nn::Precision::Bf16,
+        PrecisionKind::F32 => nn::Precision::F32,
+    };
+    nn::select_backend(request, precision).map_err(AgentError::Backend)
+}

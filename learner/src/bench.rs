@@ -61,7 +61,8 @@ pub fn run_bench(config: &Config, json: bool) -> anyhow::Result<BenchReport> {
 /// Times the update; prints a human line per figure, and with
 /// `options.json` one JSON line of the [`BenchReport`] at the end.
 pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result<BenchReport> {
-    nn::set_threads(config.learner.threads);
+    let backend = agent::select_backend(config, config.learner.threads)?;
+    eprintln!("learner bench: backend {}", backend.detail);
     let mut learner = Learner::new(config)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.run.seed ^ 0xbe7c);
     let mut batch = BatchBuffers::zeros(config);

@@ -114,7 +114,8 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     let mut config = config.clone();
     let seed = args.seed.unwrap_or(config.run.seed);
     config.run.seed = seed;
-    nn::set_threads(config.learner.threads.max(1));
+    let backend = agent::select_backend(&config, config.learner.threads)?;
+    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let run_dir: Option<PathBuf> = args.run_dir.clone();
     if let Some(d) = &run_dir {
         std::fs::create_dir_all(d).map_err(crate::train::io_err(d))?;

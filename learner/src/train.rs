@@ -354,7 +354,8 @@ pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs").join(run_id.as_str()));
     std::fs::create_dir_all(&run_dir).map_err(io_err(&run_dir))?;
-    nn::set_threads(config.learner.threads.max(1));
+    let backend = agent::select_backend(&config, config.learner.threads)?;
+    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
 
     let expert = expert_frames_for(&config)?;
     match &expert {

@@ -366,8 +366,42 @@ pub struct LearnerConfig {
     pub checkpoint_interval: u64,
     /// Stop after this many learner steps (0 = run until stopped).
     pub max_steps: u64,
-    /// Threads for the math (faer / rayon).
+    /// Threads for the math (faer / rayon, and oneDNN's OpenMP).
     pub threads: usize,
+    /// What runs the convolutions and large matrix products: `auto`
+    /// (oneDNN when `libdnnl.so.2` loads, else faer), `faer`, `onednn`.
+    /// Actors use the same choice on one thread. The environment variable
+    /// `NN_BACKEND` overrides it.
+    pub backend: BackendKind,
+    /// oneDNN's arithmetic: `bf16` (bf16 inputs and weights on AMX or
+    /// AVX-512-BF16, f32 accumulation, f32 master weights, optimiser state
+    /// and losses; f32 on a CPU without those units) or `f32`.
+    /// `NN_PRECISION` overrides it.
+    pub precision: PrecisionKind,
+}
+
+/// `learner.backend`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum BackendKind {
+    /// oneDNN when the library loads, else faer.
+    #[default]
+    Auto,
+    /// faer: portable f32, the reference.
+    Faer,
+    /// oneDNN 2.6 (Debian `libdnnl-dev`), or an error at start.
+    Onednn,
+}
+
+/// `learner.precision`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum PrecisionKind {
+    /// bf16 compute with f32 accumulation.
+    #[default]
+    Bf16,
+    /// f32 throughout.
+    F32,
 }
 
 impl Default for LearnerConfig {
@@ -377,6 +411,8 @@ impl Default for LearnerConfig {
             checkpoint_interval: 1_000,
             max_steps: 0,
             threads: 2,
+            backend: BackendKind::Auto,
+            precision: PrecisionKind::Bf16,
         }
     }
 }
