@@ -44,6 +44,25 @@ pub struct BenchReport {
     pub last_critic_loss: f32,
     /// Mean time of each phase of the update over the timed updates.
     pub phases: PhaseTimes,
+    /// `faer` or `onednn` (after `learner.backend`, `NN_BACKEND`).
+    pub backend: String,
+    /// `f32` or `bf16`.
+    pub precision: String,
+    /// GFLOP of one update: every convolution and linear layer's forward,
+    /// backward and inference pass, counted from the layer shapes
+    /// (`nn::flops`, 2 per multiply-add).
+    pub gflop_per_update: f64,
+    /// `gflop_per_update` over the median update time.
+    pub gflops: f64,
+    /// The roof at the same thread count, measured in this run: the larger
+    /// of a oneDNN 2048^3 matmul and a large 3x3 convolution (null without
+    /// oneDNN).
+    pub roof_f32_gflops: Option<f64>,
+    pub roof_bf16_gflops: Option<f64>,
+    /// `gflops` over the roof of this run's precision.
+    pub fraction_of_roof: Option<f64>,
+    /// The oneDNN implementations the update's primitives got.
+    pub kernels: Vec<String>,
 }
 
 /// Times the update with the default options (profile `custom`).
@@ -66,8 +85,18 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
     let mut learner = Learner::new(config)?;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.run.seed ^ 0xbe7c);
     let mut batch = BatchBuffers::zeros(config);
-    batch.obs.iter_mut().for_each(|x| *x = rng.random());
-    batch.next_obs.iter_mut().for_each(|x| *x = rng.random());
+    // Frames are random bytes; a state vector random f32 values in [-1, 1]
+    // (random bytes read as f32 are NaNs and huge values).
+    let state = config.env.observation == protocol::config::Observation::State;
+    for buf in [&mut batch.obs, &mut batch.next_obs] {
+        if state {
+            for chunk in buf.chunks_exact_mut(4) {
+                chunk.copy_from_slice(&rng.random_range(-1.0f32..1.0).to_le_bytes());
+            }
+        } else {
+            buf.iter_mut().for_each(|x| *x = rng.random());
+        }
+    }
     batch
         .actions
         .iter_mut()
@@ -88,6 +117,13 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
     let b = config.d4pg.batch_size;
     let expert: Vec<u8> = (0..b * frame).map(|_| rng.random()).collect();
     let goal: Vec<u8> = (0..b * frame).map(|_| rng.random()).collect();
+    let (expert, goal) = if state {
+        // The discriminators see frames, not states; the bench's expert and
+        // goal inputs are then unused values of the right length.
+        (vec![0u8; expert.len()], vec![0u8; goal.len()])
+    } else {
+        (expert, goal)
+    };
 
     let mut critic_params = 0;
     learner.visit_params(&mut |p| {
@@ -106,6 +142,7 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
         "learner bench: profile {}, batch {b}, {}x{} frames, {} threads, warm-up {warm_ms:.1} ms, timing {iters} updates",
         options.profile, config.env.image_size, config.env.image_size, config.learner.threads
     );
+    let flops_before = nn::flops();
     let mut times = Vec::with_capacity(iters);
     let mut last = None;
     let mut phases = PhaseTimes::default();
@@ -126,7 +163,21 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
             *sum += x / iters as f64;
         }
     }
+    let gflop_per_update = (nn::flops() - flops_before) as f64 / iters as f64 / 1e9;
     times.sort_by(f64::total_cmp);
+    let update_ms = times[times.len() / 2];
+    let gflops = gflop_per_update / (update_ms / 1e3);
+    let (roof_f32, roof_bf16) = match nn::onednn_available() {
+        Ok(_) => (
+            nn::roof_gflops(nn::Precision::F32).ok(),
+            nn::roof_gflops(nn::Precision::Bf16).ok(),
+        ),
+        Err(_) => (None, None),
+    };
+    let roof = match backend.precision {
+        nn::Precision::F32 => roof_f32,
+        nn::Precision::Bf16 => roof_bf16,
+    };
     let report = BenchReport {
         profile: options.profile.clone(),
         batch_size: b,
@@ -137,12 +188,27 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
         n_step: config.d4pg.n_step,
         threads: config.learner.threads,
         critic_params,
-        update_ms: times[times.len() / 2],
+        update_ms,
         update_ms_min: times[0],
         updates: iters,
         last_critic_loss: last.map_or(f32::NAN, |m| m.critic_loss),
         phases,
+        backend: backend.backend.name().into(),
+        precision: backend.precision.name().into(),
+        gflop_per_update,
+        gflops,
+        roof_f32_gflops: roof_f32,
+        roof_bf16_gflops: roof_bf16,
+        fraction_of_roof: roof.map(|r| gflops / r),
+        kernels: nn::onednn_kernels(),
     };
+    eprintln!(
+        "learner bench: {} {}: {gflop_per_update:.2} GFLOP per update, {gflops:.0} GFLOP/s; roof f32 {} bf16 {} GFLOP/s",
+        report.backend,
+        report.precision,
+        roof_f32.map_or("-".into(), |r| format!("{r:.0}")),
+        roof_bf16.map_or("-".into(), |r| format!("{r:.0}")),
+    );
     eprintln!(
         "learner bench: update {:.1} ms (median of {iters}, min {:.1} ms)",
         report.update_ms, report.update_ms_min

@@ -172,7 +172,8 @@ impl Runner {
                 input.shape
             ),
         };
-        let (out_shape, depth) = plan(steps, in_shape);
+        let (out_shape, depth, macs) = plan(steps, in_shape);
+        crate::count_flops(n * macs);
         match out_shape {
             Shape::Image { c, h, w } => out.resize(&[n, c, h, w]),
             Shape::Flat(d) => out.resize(&[n, d]),
@@ -211,10 +212,10 @@ impl Runner {
     }
 }
 
-/// Checks the program against the input shape; returns the output shape
-/// and the deepest residual nesting.
-fn plan(steps: &[Step<'_>], mut shape: Shape) -> (Shape, usize) {
-    let (mut depth, mut max_depth) = (0usize, 0usize);
+/// Checks the program against the input shape; returns the output shape,
+/// the deepest residual nesting and the convolutions' multiply-adds per sample.
+fn plan(steps: &[Step<'_>], mut shape: Shape) -> (Shape, usize, usize) {
+    let (mut depth, mut max_depth, mut macs) = (0usize, 0usize, 0usize);
     for step in steps {
         match *step {
             Step::Conv(conv) => {
@@ -229,6 +230,7 @@ fn plan(steps: &[Step<'_>], mut shape: Shape) -> (Shape, usize) {
                     conv.in_channels()
                 );
                 let (ho, wo) = conv.output_size(h, w);
+                macs += conv.out_channels() * ho * wo * c * 9;
                 shape = Shape::Image {
                     c: conv.out_channels(),
                     h: ho,
@@ -250,7 +252,7 @@ fn plan(steps: &[Step<'_>], mut shape: Shape) -> (Shape, usize) {
             Step::Flatten => shape = Shape::Flat(shape.len()),
         }
     }
-    (shape, max_depth)
+    (shape, max_depth, macs)
 }
 
 /// The first buffer neither `cur` nor an open residual holds.

@@ -99,7 +99,7 @@ pub use loss::{sigmoid_bce_with_logits, softmax_cross_entropy};
 pub use module::{Module, Param};
 pub use onednn::{
     Backend, BackendChoice, BackendRequest, Precision, available as onednn_available,
-    current_backend, kernels as onednn_kernels, select_backend, with_backend,
+    current_backend, kernels as onednn_kernels, roof_gflops, select_backend, with_backend,
 };
 pub use optim::{
     Adam, clip_grad_global_norm, clip_grad_global_norm_many, global_grad_norm, zero_grad,
@@ -114,6 +114,21 @@ static THREADS: AtomicUsize = AtomicUsize::new(1);
 /// default). Threads come from rayon's global pool.
 pub fn set_threads(n: usize) {
     THREADS.store(n.max(1), Ordering::Relaxed);
+}
+
+static FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Floating-point operations (2 per multiply-add) of every convolution and
+/// linear layer's products run so far in this process, forward, infer and
+/// backward, counted from the layer shapes (elementwise work, norms and
+/// losses are not counted). A benchmark reads it before and after a
+/// piece of work.
+pub fn flops() -> u64 {
+    FLOPS.load(Ordering::Relaxed)
+}
+
+pub(crate) fn count_flops(multiply_adds: usize) {
+    FLOPS.fetch_add(2 * multiply_adds as u64, Ordering::Relaxed);
 }
 
 /// The thread count set by [`set_threads`].

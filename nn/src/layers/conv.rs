@@ -174,6 +174,11 @@ impl Conv2d {
         conv_sample(&self.weight.value, &self.bias.value, &g, x, out, cols);
     }
 
+    /// Multiply-adds of one forward at `g`.
+    fn macs(&self, g: &Geometry) -> usize {
+        g.n * self.out_ch * g.pixels() * g.c * 9
+    }
+
     fn dnnl_shape(&self, n: usize, h: usize, w: usize) -> ConvShape {
         ConvShape {
             n,
@@ -239,6 +244,7 @@ impl Conv2d {
             }
         };
         let (ho, wo) = self.output_size(h, w);
+        crate::count_flops(n * self.out_ch * ho * wo * c * 9);
         self.inferred.resize(&[n, self.out_ch, ho, wo]);
         self.dnnl_infer[at].run(
             &input.data,
@@ -307,6 +313,7 @@ impl Module for Conv2d {
             stride: self.stride,
         };
         self.geometry = g;
+        crate::count_flops(self.macs(&g));
         self.out.resize(&[n, self.out_ch, ho, wo]);
         if let Some(precision) = crate::onednn::active() {
             let shape = self.dnnl_shape(n, h, w);
@@ -358,6 +365,7 @@ impl Module for Conv2d {
             self.weight.name
         );
         let (k, p) = (g.c * 9, g.pixels());
+        crate::count_flops(self.macs(&g) * if self.input_grad { 2 } else { 1 });
         self.grad_in.resize(&[g.n, g.c, g.h, g.w]);
         if self.dnnl_forward {
             self.backward_dnnl(grad_output);

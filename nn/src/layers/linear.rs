@@ -138,6 +138,7 @@ impl Linear {
 impl Module for Linear {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
         let rows = input.rows();
+        crate::count_flops(rows * self.weight.len());
         if let Some(p) = dnnl_for(&self.weight, rows) {
             self.check_input(input);
             let (i, o) = (self.in_dim(), self.out_dim());
@@ -170,6 +171,7 @@ impl Module for Linear {
 
     fn infer(&mut self, input: &Tensor) -> &Tensor {
         let rows = input.rows();
+        crate::count_flops(rows * self.weight.len());
         if let Some(p) = dnnl_for(&self.weight, rows) {
             self.check_input(input);
             let (i, o) = (self.in_dim(), self.out_dim());
@@ -214,6 +216,7 @@ impl Module for Linear {
             self.weight.name
         );
         let rows = self.input.rows();
+        crate::count_flops(2 * rows * self.weight.len());
         if self.dnnl_forward {
             for row in grad_output.data.chunks_exact(o) {
                 for (gb, &g) in self.bias.grad.iter_mut().zip(row) {

@@ -115,6 +115,26 @@ impl ConvInfer {
         self.precision
     }
 
+    /// A closure that runs the primitive alone on library-owned buffers of
+    /// its own layouts (for the roof measurement: no conversions).
+    pub fn prepared(&self) -> impl Fn() + '_ {
+        let s = Mem::alloc(&self.fwd.md(ffi::QUERY_SRC_MD));
+        let w = Mem::alloc(&self.fwd.md(ffi::QUERY_WEIGHTS_MD));
+        let b = Mem::alloc(&md(&[self.shape.o], ffi::DT_F32, ffi::TAG_A));
+        let d = Mem::alloc(&self.fwd.md(ffi::QUERY_DST_MD));
+        // The closure owns the buffers (a field-only capture would drop them).
+        let buffers = [s, w, b, d];
+        move || {
+            let [s, w, b, d] = &buffers;
+            self.fwd.run(&[
+                arg(ffi::ARG_SRC, s.0),
+                arg(ffi::ARG_WEIGHTS, w.0),
+                arg(ffi::ARG_BIAS, b.0),
+                arg(ffi::ARG_DST, d.0),
+            ])
+        }
+    }
+
     /// `out = conv(x)`; every slice has the shape's size.
     pub fn run(&self, x: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) {
         let s = self.src.load(x.as_ptr());

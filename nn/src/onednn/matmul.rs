@@ -8,7 +8,7 @@ use super::{Mem, Precision, Prim, Stage, api, arg, dt_of, md, ok};
 /// (the conversions and calls cost more than the product saves).
 pub(crate) const MIN_MACS: usize = 1 << 21;
 
-fn matmul(
+pub(super) fn matmul(
     src: &MemoryDesc,
     wei: &MemoryDesc,
     bias: Option<&MemoryDesc>,

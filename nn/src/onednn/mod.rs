@@ -685,3 +685,54 @@ impl Stage {
         }
     }
 }
+
+/// The machine's roof at the crate's thread count, in GFLOP/s: the larger
+/// of a 2048^3 matrix product and a large 3x3 convolution (64 to 64
+/// channels on 32x32 frames, batch 64) on oneDNN at `precision`, each the
+/// best of a few runs (primitive time only; inputs converted once).
+pub fn roof_gflops(precision: Precision) -> Result<f64, String> {
+    ctx()?;
+    let best = |f: &dyn Fn(), flop: f64| {
+        f();
+        (0..5)
+            .map(|_| {
+                let t = std::time::Instant::now();
+                f();
+                flop / t.elapsed().as_secs_f64() / 1e9
+            })
+            .fold(0.0f64, f64::max)
+    };
+    let dt = dt_of(precision);
+    let n = 2048;
+    let a = md(&[n, n], dt, ffi::TAG_AB);
+    let b = md(&[n, n], dt, ffi::TAG_ANY);
+    let c = md(&[n, n], ffi::DT_F32, ffi::TAG_AB);
+    let mm = matmul::matmul(&a, &b, None, &c, "");
+    let (ma, mb, mc) = (
+        Mem::alloc(&a),
+        Mem::alloc(&mm.md(ffi::QUERY_WEIGHTS_MD)),
+        Mem::alloc(&c),
+    );
+    let matmul_gflops = best(
+        &|| {
+            mm.run(&[
+                arg(ffi::ARG_SRC, ma.0),
+                arg(ffi::ARG_WEIGHTS, mb.0),
+                arg(ffi::ARG_DST, mc.0),
+            ])
+        },
+        2.0 * (n * n * n) as f64,
+    );
+    let shape = conv::ConvShape {
+        n: 64,
+        c: 64,
+        h: 32,
+        w: 32,
+        o: 64,
+        stride: 1,
+    };
+    let conv = conv::ConvInfer::new(shape, precision);
+    let run = conv.prepared();
+    let conv_gflops = best(&run, 2.0 * (64usize * 64 * 64 * 9 * 32 * 32) as f64);
+    Ok(matmul_gflops.max(conv_gflops))
+}
