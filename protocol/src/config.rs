@@ -124,10 +124,23 @@ pub struct EnvConfig {
     /// term and of the success predicate ([`DEFAULT_TARGET_SPEED`] = 8,
     /// dm_control's "run"; dm_control's "walk" is 1).
     pub target_speed: f64,
+    /// Frames per observation (1..=8; default 1, a single frame). With
+    /// `k > 1` the agent observes the channel-concatenation of the last `k`
+    /// frames of the episode, oldest first (`S * S * 3k` bytes, HWC: each
+    /// pixel's 3 channels of the oldest frame, then the next frame's, ...);
+    /// the first `k - 1` observations of an episode repeat its first frame.
+    /// Frames still travel and are stored one per step: the replay server
+    /// assembles the stacks of every batch, the actor's
+    /// `agent::FrameStacker` those it acts on, and the learner stacks
+    /// expert frames the same way. `env.observation = "state"` needs 1.
+    pub frame_stack: usize,
 }
 
 /// The walker's default target speed (m/s): dm_control's "run".
 pub const DEFAULT_TARGET_SPEED: f64 = 8.0;
+
+/// Most frames `env.frame_stack` may stack.
+pub const MAX_FRAME_STACK: usize = 8;
 
 impl Default for EnvConfig {
     fn default() -> Self {
@@ -137,6 +150,7 @@ impl Default for EnvConfig {
             episode_steps: 500,
             observation: Observation::Pixels,
             target_speed: DEFAULT_TARGET_SPEED,
+            frame_stack: 1,
         }
     }
 }
@@ -163,6 +177,32 @@ impl Config {
             Observation::Pixels => (self.env.image_size, self.env.image_size, 3),
             Observation::State => (self.observation_len() as u32, 1, 1),
         }
+    }
+
+    /// Frames per observation the agent sees: `env.frame_stack` for
+    /// frames, 1 for a state vector.
+    pub fn frame_stack(&self) -> usize {
+        match self.env.observation {
+            Observation::Pixels => self.env.frame_stack.max(1),
+            Observation::State => 1,
+        }
+    }
+
+    /// Bytes of one observation as the learner and the networks take it
+    /// (replay batches, expert frames, the actor's acting input): `k`
+    /// stacked frames ([`Config::frame_stack`]), so
+    /// `k * observation_len`; equal to [`Config::observation_len`] without
+    /// stacking.
+    pub fn stacked_observation_len(&self) -> usize {
+        self.frame_stack() * self.observation_len()
+    }
+
+    /// `(width, height, channels)` of a stacked observation (their product
+    /// is [`Config::stacked_observation_len`]): `(S, S, 3k)`, the geometry
+    /// of a frame in a replay batch.
+    pub fn stacked_observation_geometry(&self) -> (u32, u32, u32) {
+        let (w, h, c) = self.observation_geometry();
+        (w, h, c * self.frame_stack() as u32)
     }
 }
 
@@ -211,6 +251,16 @@ pub struct D4pgConfig {
     pub critic_clip_norm: f32,
     /// Std of the Gaussian exploration noise added to actions by actors.
     pub exploration_sigma: f32,
+    /// DrQ's random shift, in pixels (0 = off, the default; DrQ uses 4 at
+    /// 84x84). Each learner update pads every replay observation by this
+    /// many pixels on each side, replicating the edge pixels, and crops it
+    /// back to `S x S` at a random offset: one offset per sample, the same
+    /// for `s_t` and its bootstrap state `s_{t+k}`; expert (and goal)
+    /// frames get their own offsets, so `D` sees shifted frames on both
+    /// sides. The offsets derive from `run.seed` and the learner step
+    /// (reproducible). Frames only: `env.observation = "state"` needs 0;
+    /// less than `env.image_size`.
+    pub augment_shift: u32,
 }
 
 impl Default for D4pgConfig {
@@ -227,6 +277,7 @@ impl Default for D4pgConfig {
             target_update_period: 100,
             critic_clip_norm: 40.0,
             exploration_sigma: 0.3,
+            augment_shift: 0,
         }
     }
 }
@@ -530,6 +581,34 @@ impl Config {
                  (\"dense\" or \"sparse\"): the discriminators see frames",
             ));
         }
+        if !(1..=MAX_FRAME_STACK).contains(&self.env.frame_stack) {
+            return Err(invalid(
+                "env.frame_stack",
+                self.env.frame_stack.to_string(),
+                "must be in 1..=8",
+            ));
+        }
+        if self.env.observation == Observation::State && self.env.frame_stack != 1 {
+            return Err(invalid(
+                "env.frame_stack",
+                format!("{} with env.observation = \"state\"", self.env.frame_stack),
+                "frames are stacked, state vectors are not: must be 1",
+            ));
+        }
+        if self.env.observation == Observation::State && d.augment_shift != 0 {
+            return Err(invalid(
+                "d4pg.augment_shift",
+                format!("{} with env.observation = \"state\"", d.augment_shift),
+                "shifts frames, not state vectors: must be 0",
+            ));
+        }
+        if d.augment_shift >= self.env.image_size {
+            return Err(invalid(
+                "d4pg.augment_shift",
+                d.augment_shift.to_string(),
+                "must be less than env.image_size",
+            ));
+        }
         if !(self.env.target_speed.is_finite() && self.env.target_speed > 0.0) {
             return Err(invalid(
                 "env.target_speed",
@@ -644,6 +723,48 @@ mod tests {
             Config::from_toml_str("[env]\ntarget_speed = 1.0\n", Path::new("w.toml")).unwrap();
         assert_eq!(walk.env.target_speed, 1.0);
         assert_eq!(Config::default().env.target_speed, DEFAULT_TARGET_SPEED);
+    }
+
+    #[test]
+    fn frame_stack_and_augment_shift_are_validated_and_size_the_observation() {
+        let c = Config::from_toml_str(
+            "[env]\nimage_size = 32\nframe_stack = 3\n[d4pg]\naugment_shift = 4\n",
+            Path::new("k.toml"),
+        )
+        .unwrap();
+        assert_eq!(c.frame_stack(), 3);
+        assert_eq!(c.observation_len(), 32 * 32 * 3, "one frame travels");
+        assert_eq!(c.stacked_observation_len(), 32 * 32 * 9);
+        assert_eq!(c.stacked_observation_geometry(), (32, 32, 9));
+        assert_eq!(c.d4pg.augment_shift, 4);
+        let d = Config::default();
+        assert_eq!((d.env.frame_stack, d.d4pg.augment_shift), (1, 0));
+        assert_eq!(d.stacked_observation_len(), d.observation_len());
+        assert_eq!(d.stacked_observation_geometry(), d.observation_geometry());
+        for (text, file, key) in [
+            ("[env]\nframe_stack = 0\n", "a.toml", "env.frame_stack"),
+            ("[env]\nframe_stack = 9\n", "b.toml", "env.frame_stack"),
+            (
+                "[env]\nobservation = \"state\"\nframe_stack = 2\n[imitation]\nreward = \"dense\"\n",
+                "c.toml",
+                "env.frame_stack",
+            ),
+            (
+                "[env]\nobservation = \"state\"\n[d4pg]\naugment_shift = 2\n[imitation]\nreward = \"dense\"\n",
+                "d.toml",
+                "d4pg.augment_shift",
+            ),
+            (
+                "[d4pg]\naugment_shift = 64\n",
+                "e.toml",
+                "d4pg.augment_shift",
+            ),
+        ] {
+            let err = Config::from_toml_str(text, Path::new(file))
+                .unwrap_err()
+                .to_string();
+            assert!(err.contains(file) && err.contains(key), "{err}");
+        }
     }
 
     #[test]
