@@ -193,6 +193,7 @@ fn table_with(size: u32, capacity: usize, n_step: usize, codec: FrameCodec) -> R
         frame_width: size,
         frame_height: size,
         frame_channels: 3,
+        frame_stack: 1,
     })
     .expect("valid table")
 }

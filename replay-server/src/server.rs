@@ -270,7 +270,7 @@ pub fn run<S: Service>(
     }
     let mut server = ReplayServer::new(config)?;
     server.table.set_decode_threads(options.decode_threads);
-    let frame_bytes = server.table.config().frame_bytes();
+    let frame_bytes = server.table.config().stacked_frame_bytes();
     let max_batch = protocol::replay_to_learner::BatchLayout::new(
         server.batch_size,
         config.d4pg.n_step,

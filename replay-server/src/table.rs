@@ -25,6 +25,20 @@
 //! Discounts and truncation: the per-step discount is stored as the actor
 //! sent it (0 at a terminal state, 1 otherwise, including the step limit and
 //! early termination by `D(s') < beta`, which therefore bootstrap).
+//!
+//! Frame stacking (`env.frame_stack = k > 1`): a slot also links to its
+//! predecessor in the episode, and every frame of a batch (`s_t` and each
+//! `s_{t+j}`) is the stack of the stored frames `t+j-k+1 .. t+j` of the
+//! same episode, channel-concatenated oldest first in the frames' HWC
+//! layout (`k * channels` channels per pixel); steps before the episode's
+//! first stored frame repeat that frame, so no frame of another episode
+//! enters a stack. The first slot of an episode (or of a chain restarted
+//! after a sequence gap) has no predecessor. An item needs its `k - 1`
+//! predecessors resident: when a slot is evicted, the items of the next
+//! `k - 1` slots of its episode are evicted with it (they are the next to
+//! go anyway), and an item whose history is gone before it completes is
+//! abandoned. With `k = 1` none of this applies and batches are the
+//! stored frames.
 
 use crate::sum_tree::SumTree;
 use protocol::PROTOCOL_VERSION;
@@ -87,6 +101,8 @@ pub struct TableConfig {
     pub frame_width: u32,
     pub frame_height: u32,
     pub frame_channels: u32,
+    /// Stored frames per batch observation (`env.frame_stack`; 1: none).
+    pub frame_stack: usize,
 }
 
 impl TableConfig {
@@ -117,11 +133,18 @@ impl TableConfig {
             frame_width,
             frame_height,
             frame_channels,
+            frame_stack: config.frame_stack(),
         })
     }
 
+    /// Bytes of one stored frame (as the transport carries it).
     pub fn frame_bytes(&self) -> usize {
         (self.frame_width * self.frame_height * self.frame_channels) as usize
+    }
+
+    /// Bytes of one frame of a batch: `frame_stack` stored frames.
+    pub fn stacked_frame_bytes(&self) -> usize {
+        self.frame_bytes() * self.frame_stack
     }
 }
 
@@ -191,6 +214,9 @@ struct Slot {
     generation: u64,
     /// Generation of the next step of the same episode, or `NONE`.
     next: u64,
+    /// Generation of the previous step of the same episode, or `NONE` at
+    /// the start of its chain.
+    prev: u64,
     /// Steps of the item starting here once complete (0: no item).
     item_steps: u8,
     meta: StepMeta,
@@ -233,8 +259,12 @@ pub struct ReplayTable {
     frame_bytes_stored: u64,
     frames_in_store: u64,
     picks: Vec<(usize, f64)>,
-    /// Source slot of every frame of a batch, item-major (`NO_FRAME`: pad).
+    /// Source slot of every stored frame a batch reads, item-major: per
+    /// item `frame_stack - 1` history frames, then `s_t .. s_{t+N}`
+    /// (`NO_FRAME`: pad).
     frame_sources: Vec<u32>,
+    /// One item's decoded frames before they are stacked (`frame_stack > 1`).
+    stack_scratch: Vec<u8>,
     decode_threads: usize,
 }
 
@@ -258,6 +288,13 @@ impl ReplayTable {
                 reason: "must be in 1..=255",
             });
         }
+        if config.frame_stack == 0 {
+            return Err(TableError::Invalid {
+                field: "env.frame_stack",
+                value: "0".into(),
+                reason: "must be at least 1",
+            });
+        }
         let empty_meta = StepMeta {
             action: [0.0; ACTION_CAPACITY],
             sparse_reward: 0.0,
@@ -270,6 +307,7 @@ impl ReplayTable {
             .map(|_| Slot {
                 generation: NONE,
                 next: NONE,
+                prev: NONE,
                 item_steps: 0,
                 meta: empty_meta,
                 frame: Vec::new(),
@@ -294,6 +332,7 @@ impl ReplayTable {
             frames_in_store: 0,
             picks: Vec::new(),
             frame_sources: Vec::new(),
+            stack_scratch: Vec::new(),
             decode_threads: 1,
             config,
         })
@@ -433,6 +472,8 @@ impl ReplayTable {
         if continues {
             let prev = (stream.last_generation % self.config.capacity as u64) as usize;
             self.slots[prev].next = generation;
+            let this = (generation % self.config.capacity as u64) as usize;
+            self.slots[this].prev = stream.last_generation;
             for p in stream.pending.iter_mut() {
                 p.1 += 1;
             }
@@ -470,6 +511,7 @@ impl ReplayTable {
                 self.tree.set(i, 0.0);
                 self.counters.items_evicted += 1;
             }
+            self.evict_stacks_over(i);
         }
         let n = match self.config.codec {
             FrameCodec::Lz4 => lz4_flex::block::compress_into_with_table(
@@ -495,6 +537,7 @@ impl ReplayTable {
         self.frames_in_store += 1;
         slot.generation = generation;
         slot.next = NONE;
+        slot.prev = NONE;
         slot.item_steps = 0;
         slot.meta = StepMeta {
             action: header.action,
@@ -507,10 +550,47 @@ impl ReplayTable {
         generation
     }
 
+    /// With frame stacking, evicts the items of the `frame_stack - 1`
+    /// successors of slot `i` (about to be overwritten): their stacks
+    /// would reach back to it.
+    fn evict_stacks_over(&mut self, i: usize) {
+        let mut cur = self.slots[i].next;
+        for _ in 1..self.config.frame_stack {
+            if !self.resident(cur) {
+                break;
+            }
+            let si = (cur % self.config.capacity as u64) as usize;
+            if self.slots[si].item_steps > 0 {
+                self.tree.set(si, 0.0);
+                self.slots[si].item_steps = 0;
+                self.counters.items_evicted += 1;
+            }
+            cur = self.slots[si].next;
+        }
+    }
+
+    /// Whether the `frame_stack - 1` predecessors of `start` are resident
+    /// (or its episode's chain starts within them).
+    fn history_resident(&self, start: u64) -> bool {
+        let mut cur = start;
+        for _ in 1..self.config.frame_stack {
+            let prev = self.slots[(cur % self.config.capacity as u64) as usize].prev;
+            if prev == NONE {
+                return true;
+            }
+            if !self.resident(prev) {
+                return false;
+            }
+            cur = prev;
+        }
+        true
+    }
+
     /// Makes the item starting at `start` sampleable; false if its start
-    /// slot was overwritten meanwhile.
+    /// slot (or, with frame stacking, a frame of its first stack) was
+    /// overwritten meanwhile.
     fn complete(&mut self, start: u64, steps: u8) -> bool {
-        if !self.resident(start) || steps == 0 {
+        if !self.resident(start) || steps == 0 || !self.history_resident(start) {
             self.counters.items_abandoned += 1;
             return false;
         }
@@ -536,13 +616,14 @@ impl ReplayTable {
         true
     }
 
-    /// The layout of a batch of `batch_size` from this table.
+    /// The layout of a batch of `batch_size` from this table (frames of
+    /// [`TableConfig::stacked_frame_bytes`]).
     pub fn layout(&self, batch_size: usize) -> BatchLayout {
         BatchLayout::new(
             batch_size,
             self.config.n_step,
             self.action_dim,
-            self.config.frame_bytes(),
+            self.config.stacked_frame_bytes(),
         )
     }
 
@@ -557,7 +638,7 @@ impl ReplayTable {
             action_dim: self.action_dim as u32,
             frame_width: self.config.frame_width,
             frame_height: self.config.frame_height,
-            frame_channels: self.config.frame_channels,
+            frame_channels: self.config.frame_channels * self.config.frame_stack as u32,
             reserved: 0,
             replay_size: self.items() as u64,
             inserts: self.counters.items_inserted,
@@ -567,8 +648,9 @@ impl ReplayTable {
 
     /// Draws `layout.batch_size` items proportionally to priority
     /// (stratified: one draw per equal slice of the total) and writes them,
-    /// frames decompressed, into `out`. Importance weights are
-    /// `(n P(i))^-importance_exponent`, normalised by the batch maximum.
+    /// frames decompressed (and stacked, see the module docs), into `out`.
+    /// Importance weights are `(n P(i))^-importance_exponent`, normalised
+    /// by the batch maximum.
     pub fn sample_into<R: Rng>(
         &mut self,
         rng: &mut R,
@@ -577,7 +659,7 @@ impl ReplayTable {
         let b = out.layout.batch_size;
         let n_step = self.config.n_step;
         if out.layout.n_step != n_step
-            || out.layout.frame_bytes != self.config.frame_bytes()
+            || out.layout.frame_bytes != self.config.stacked_frame_bytes()
             || out.layout.action_dim != self.action_dim
         {
             return Err(TableError::Layout(format!(
@@ -586,7 +668,7 @@ impl ReplayTable {
                 out.layout.frame_bytes,
                 out.layout.action_dim,
                 n_step,
-                self.config.frame_bytes(),
+                self.config.stacked_frame_bytes(),
                 self.action_dim
             )));
         }
@@ -609,16 +691,30 @@ impl ReplayTable {
         }
         let ad = self.action_dim;
         let per_item = n_step + 1;
+        let history = self.config.frame_stack - 1;
+        let window = history + per_item;
         let mut sources = std::mem::take(&mut self.frame_sources);
         sources.clear();
-        sources.resize(b * per_item, NO_FRAME);
+        sources.resize(b * window, NO_FRAME);
         for (k, &(i, w)) in picks.iter().enumerate() {
             let slot = &self.slots[i];
             let steps = slot.item_steps as usize;
             out.keys[k] = slot.generation;
             out.weights[k] = (w / max_w) as f32;
             out.steps[k] = steps as u32;
-            sources[k * per_item] = i as u32;
+            // The history, newest first; before the chain's first slot its
+            // frame repeats.
+            let item_sources = &mut sources[k * window..(k + 1) * window];
+            item_sources[history] = i as u32;
+            let mut earliest = i;
+            for h in (0..history).rev() {
+                let prev = self.slots[earliest].prev;
+                if prev != NONE {
+                    debug_assert!(self.resident(prev), "history of a live item is live");
+                    earliest = (prev % self.config.capacity as u64) as usize;
+                }
+                item_sources[h] = earliest as u32;
+            }
             let mut cur = slot.next;
             let mut last_flags = 0;
             for j in 0..n_step {
@@ -635,7 +731,7 @@ impl ReplayTable {
                     out.discounts[r] = s.meta.discount;
                     out.d_scores[r] = s.meta.d_score;
                     last_flags = s.meta.flags;
-                    sources[k * per_item + j + 1] = si as u32;
+                    sources[k * window + history + j + 1] = si as u32;
                     cur = s.next;
                 } else {
                     out.sparse_rewards[r] = 0.0;
@@ -646,9 +742,10 @@ impl ReplayTable {
             }
             out.last_flags[k] = last_flags;
         }
-        let fb = self.config.frame_bytes();
+        let sfb = self.config.stacked_frame_bytes();
+        let mut scratch = std::mem::take(&mut self.stack_scratch);
         let result = if self.decode_threads <= 1 {
-            self.decode_all(&sources, out.frames, fb)
+            self.decode_all(&sources, out.frames, &mut scratch)
         } else {
             let threads = self.decode_threads.min(b);
             let items_per_thread = b.div_ceil(threads);
@@ -656,10 +753,10 @@ impl ReplayTable {
             std::thread::scope(|scope| {
                 let handles: Vec<_> = out
                     .frames
-                    .chunks_mut(items_per_thread * per_item * fb)
-                    .zip(sources.chunks(items_per_thread * per_item))
+                    .chunks_mut(items_per_thread * per_item * sfb)
+                    .zip(sources.chunks(items_per_thread * window))
                     .map(|(frames, sources)| {
-                        scope.spawn(move || this.decode_all(sources, frames, fb))
+                        scope.spawn(move || this.decode_all(sources, frames, &mut Vec::new()))
                     })
                     .collect();
                 handles
@@ -669,6 +766,7 @@ impl ReplayTable {
         };
         self.picks = picks;
         self.frame_sources = sources;
+        self.stack_scratch = scratch;
         result?;
         self.counters.items_sampled += b as u64;
         Ok(SampleInfo {
@@ -677,13 +775,47 @@ impl ReplayTable {
         })
     }
 
-    /// Decodes `sources[f]` into frame `f` of `frames` (zero for padding).
-    fn decode_all(&self, sources: &[u32], frames: &mut [u8], fb: usize) -> Result<(), TableError> {
-        for (&src, frame) in sources.iter().zip(frames.chunks_exact_mut(fb)) {
-            if src == NO_FRAME {
-                frame.fill(0);
-            } else {
-                self.decode(src as usize, frame)?;
+    /// Decodes the frames of whole items: without stacking `sources[f]`
+    /// into frame `f` of `frames`; with it, each item's window of
+    /// `sources` into `scratch`, then the stack of each of its frames into
+    /// `frames` (zero for padding, whose source is `NO_FRAME`).
+    fn decode_all(
+        &self,
+        sources: &[u32],
+        frames: &mut [u8],
+        scratch: &mut Vec<u8>,
+    ) -> Result<(), TableError> {
+        let fb = self.config.frame_bytes();
+        let k = self.config.frame_stack;
+        if k == 1 {
+            for (&src, frame) in sources.iter().zip(frames.chunks_exact_mut(fb)) {
+                if src == NO_FRAME {
+                    frame.fill(0);
+                } else {
+                    self.decode(src as usize, frame)?;
+                }
+            }
+            return Ok(());
+        }
+        let per_item = self.config.n_step + 1;
+        let window = k - 1 + per_item;
+        let channels = self.config.frame_channels as usize;
+        scratch.resize(window * fb, 0);
+        for (item_sources, item_frames) in sources
+            .chunks_exact(window)
+            .zip(frames.chunks_exact_mut(per_item * k * fb))
+        {
+            for (&src, frame) in item_sources.iter().zip(scratch.chunks_exact_mut(fb)) {
+                if src != NO_FRAME {
+                    self.decode(src as usize, frame)?;
+                }
+            }
+            for (j, stacked) in item_frames.chunks_exact_mut(k * fb).enumerate() {
+                if item_sources[k - 1 + j] == NO_FRAME {
+                    stacked.fill(0);
+                } else {
+                    stack_frames(&scratch[j * fb..(j + k) * fb], k, channels, stacked);
+                }
             }
         }
         Ok(())
@@ -727,6 +859,22 @@ impl ReplayTable {
             .map_err(|e| TableError::Layout(e.to_string()))?;
         self.sample_into(rng, &mut view)?;
         Ok(header)
+    }
+}
+
+/// Writes `k` consecutive frames (`frames`, oldest first, each of pixels
+/// of `channels` bytes) as one frame of `k * channels` channels per pixel:
+/// each pixel holds the oldest frame's channels first, the newest's last.
+pub fn stack_frames(frames: &[u8], k: usize, channels: usize, out: &mut [u8]) {
+    let fb = frames.len() / k;
+    debug_assert_eq!(frames.len(), out.len());
+    for (f, frame) in frames.chunks_exact(fb).enumerate() {
+        for (dst, src) in out
+            .chunks_exact_mut(k * channels)
+            .zip(frame.chunks_exact(channels))
+        {
+            dst[f * channels..(f + 1) * channels].copy_from_slice(src);
+        }
     }
 }
 

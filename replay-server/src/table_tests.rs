@@ -18,6 +18,7 @@ fn cfg(capacity: usize, n_step: usize, codec: FrameCodec) -> TableConfig {
         frame_width: SIDE,
         frame_height: SIDE,
         frame_channels: 3,
+        frame_stack: 1,
     }
 }
 
@@ -549,4 +550,148 @@ fn state_observations_are_stored_with_their_own_length() {
         assert!(step < 3, "item starts before the last step");
         assert_eq!(s0, &state(step)[..]);
     }
+}
+
+fn stacked_cfg(capacity: usize, n_step: usize, k: usize) -> TableConfig {
+    TableConfig {
+        frame_stack: k,
+        ..cfg(capacity, n_step, FrameCodec::Lz4)
+    }
+}
+
+/// The `k` frames of a stacked frame (HWC, `3k` channels), oldest first.
+fn unstack(stacked: &[u8], k: usize) -> Vec<Vec<u8>> {
+    (0..k)
+        .map(|f| {
+            stacked
+                .chunks_exact(3 * k)
+                .flat_map(|px| px[3 * f..3 * f + 3].to_vec())
+                .collect()
+        })
+        .collect()
+}
+
+/// Checks that frame `j` of every item of `view` is the stack of the
+/// episode's frames `t0+j-k+1 .. t0+j`, the first frame standing in for
+/// steps before 0, and returns (episode, start step) per item.
+fn check_stacks(view: &BatchView<'_>, k: usize) -> Vec<(u64, u32)> {
+    let mut out = Vec::new();
+    for b in 0..view.header.batch_size as usize {
+        let newest = unstack(view.frame(b, 0), k).pop().unwrap();
+        let (actor, ep, t0) = (
+            u32::from(newest[0]),
+            u64::from(newest[1]),
+            u32::from(newest[2]),
+        );
+        for j in 0..=view.steps[b] as usize {
+            let tj = t0 as i64 + j as i64;
+            for (f, got) in unstack(view.frame(b, j), k).iter().enumerate() {
+                let want = (tj - (k - 1 - f) as i64).max(0) as u32;
+                assert_eq!(
+                    got,
+                    &frame(actor, ep, want),
+                    "episode {ep}, item at {t0}, frame {j}: stack entry {f} is step {want}"
+                );
+            }
+        }
+        out.push((ep, t0));
+    }
+    out
+}
+
+#[test]
+fn frame_stacks_repeat_the_first_frame_and_never_cross_episodes() {
+    let k = 3;
+    let mut t = ReplayTable::new(stacked_cfg(100, 2, k)).unwrap();
+    let mut a = Actor::new(4);
+    a.episode(&mut t, 7, 6, flags::TRUNCATED, 1.0);
+    a.episode(&mut t, 8, 5, 0, 0.0);
+    // 6 + 5 items of equal priority: a batch of 11 draws each once.
+    assert_eq!(t.items(), 11);
+    let (h, buf) = sample(&mut t, 11, 3);
+    assert_eq!(h.frame_channels, 9, "3 channels per stacked frame");
+    assert_eq!(h.layout().frame_bytes, 3 * FB);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let mut items = check_stacks(&v, k);
+    items.sort();
+    let want: Vec<(u64, u32)> = (0..6)
+        .map(|s| (7, s))
+        .chain((0..5).map(|s| (8, s)))
+        .collect();
+    assert_eq!(items, want);
+    // The first stack of episode 8 is its first frame three times (no frame
+    // of episode 7), and the stack at step 4 is steps 2, 3, 4.
+    let first = (0..11).find(|&b| v.frame(b, 0)[7..9] == [8, 0]).unwrap();
+    assert_eq!(unstack(v.frame(first, 0), k), vec![frame(4, 8, 0); 3]);
+    let at4 = (0..11).find(|&b| v.frame(b, 0)[7..9] == [8, 4]).unwrap();
+    assert_eq!(
+        unstack(v.frame(at4, 0), k),
+        vec![frame(4, 8, 2), frame(4, 8, 3), frame(4, 8, 4)]
+    );
+    // Its last stack (s_{t+1}, the terminal frame 5) is steps 3, 4, 5;
+    // padding after it is zero.
+    assert_eq!(v.steps[at4], 1);
+    assert_eq!(
+        unstack(v.frame(at4, 1), k),
+        vec![frame(4, 8, 3), frame(4, 8, 4), frame(4, 8, 5)]
+    );
+    assert!(v.frame(at4, 2).iter().all(|&p| p == 0));
+}
+
+#[test]
+fn the_newest_channels_of_a_stack_are_the_unstacked_batch() {
+    let build = |k: usize| {
+        let mut t = ReplayTable::new(stacked_cfg(100, 3, k)).unwrap();
+        let mut a = Actor::new(0);
+        a.episode(&mut t, 0, 9, flags::TRUNCATED, 1.0);
+        a.episode(&mut t, 1, 4, flags::TRUNCATED, 1.0);
+        t
+    };
+    let (mut plain, mut stacked) = (build(1), build(4));
+    let (hp, bp) = sample(&mut plain, 8, 11);
+    let (hs, bs) = sample(&mut stacked, 8, 11);
+    let (vp, vs) = (
+        BatchView::new(&hp, bp.as_bytes()).unwrap(),
+        BatchView::new(&hs, bs.as_bytes()).unwrap(),
+    );
+    assert_eq!(vp.keys, vs.keys);
+    assert_eq!(vp.sparse_rewards, vs.sparse_rewards);
+    for b in 0..8 {
+        for j in 0..=vp.steps[b] as usize {
+            assert_eq!(unstack(vs.frame(b, j), 4)[3], vp.frame(b, j));
+        }
+    }
+    check_stacks(&vs, 4);
+    // More decode threads, the same stacked bytes.
+    let mut threaded = build(4);
+    threaded.set_decode_threads(3);
+    let (_, bt) = sample(&mut threaded, 8, 11);
+    assert_eq!(bt.as_bytes(), bs.as_bytes());
+}
+
+#[test]
+fn items_whose_stack_reaches_an_evicted_frame_are_evicted() {
+    let capacity = 8;
+    let k = 3;
+    let mut t = ReplayTable::new(stacked_cfg(capacity, 1, k)).unwrap();
+    let mut a = Actor::new(0);
+    a.episode(&mut t, 0, 20, flags::TRUNCATED, 1.0);
+    // The ring holds steps 13..=20; items start at 13..=19, but those at 13
+    // and 14 would stack the evicted steps 11 and 12.
+    assert_eq!(t.items(), 5);
+    let (h, buf) = sample(&mut t, 32, 2);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let items = check_stacks(&v, k);
+    assert!(
+        items.iter().all(|&(_, t0)| (15..=19).contains(&t0)),
+        "{items:?}"
+    );
+    let c = t.counters();
+    assert_eq!(c.items_inserted, c.items_evicted + t.items() as u64);
+    // An episode longer than the ring whose pending item loses its history
+    // before completing is abandoned, not served with a broken stack.
+    let mut t = ReplayTable::new(stacked_cfg(4, 3, k)).unwrap();
+    a.episode(&mut t, 1, 12, flags::TRUNCATED, 1.0);
+    let (h, buf) = sample(&mut t, 16, 1);
+    check_stacks(&BatchView::new(&h, buf.as_bytes()).unwrap(), k);
 }

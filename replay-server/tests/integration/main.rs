@@ -447,6 +447,7 @@ fn steady_state_insert_sample_and_update_allocate_nothing() {
         frame_width: size,
         frame_height: size,
         frame_channels: 3,
+        frame_stack: 1,
     })
     .unwrap();
     let mut seqs = [Sequencer::new(0, 1), Sequencer::new(1, 2)];
