@@ -98,6 +98,9 @@ fn main() {
             .map(|i| ((i % 251) as f32 / 125.0) - 1.0)
             .collect(),
     );
+    // NN_BACKEND / NN_PRECISION pick the backend (faer by default).
+    let backend = select_backend(BackendRequest::Faer, Precision::Bf16).expect("backend");
+    eprintln!("bench_conv: {}", backend.detail);
     for threads in [1, 2] {
         set_threads(threads);
         let mut net = encoder(&[16, 32, 32], 3, image, 256, &mut rng);
@@ -113,7 +116,8 @@ fn main() {
             net.backward(&g);
         });
         println!(
-            "{{\"what\":\"encoder 16/32/32 x3\",\"batch\":{batch},\"image\":{image},\"threads\":{threads},\"forward_ms\":{fwd:.2},\"infer_ms\":{infer:.2},\"forward_backward_ms\":{fwd_bwd:.2}}}"
+            "{{\"what\":\"encoder 16/32/32 x3\",\"backend\":\"{}\",\"batch\":{batch},\"image\":{image},\"threads\":{threads},\"forward_ms\":{fwd:.2},\"infer_ms\":{infer:.2},\"forward_backward_ms\":{fwd_bwd:.2}}}",
+            backend.detail
         );
         for (what, shape) in [
             ("[64,16,32,32]", [batch, 16, image / 2, image / 2]),

@@ -178,6 +178,7 @@ impl Runner {
             Shape::Image { c, h, w } => out.resize(&[n, c, h, w]),
             Shape::Flat(d) => out.resize(&[n, d]),
         }
+        out.layout = crate::Layout::Nchw;
         let (in_len, out_len) = (in_shape.len(), out_shape.len());
         if n == 0 {
             return;

@@ -104,7 +104,7 @@ pub use onednn::{
 pub use optim::{
     Adam, clip_grad_global_norm, clip_grad_global_norm_many, global_grad_norm, zero_grad,
 };
-pub use tensor::Tensor;
+pub use tensor::{Layout, Tensor};
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 

@@ -1,10 +1,27 @@
-/// A dense row-major f32 tensor. Images are NCHW.
+/// A dense f32 tensor, row-major. Images are NCHW: `shape` is always
+/// `[N, C, H, W]`; `layout` says how their elements are ordered in `data`.
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Tensor {
-    /// The dimensions, outermost first.
+    /// The dimensions, outermost first (images: `[N, C, H, W]`, whatever
+    /// the layout).
     pub shape: Vec<usize>,
-    /// The elements, row-major; `data.len()` is the product of `shape`.
+    /// The elements; `data.len()` is the product of `shape`.
     pub data: Vec<f32>,
+    /// The order of a 4-D tensor's elements (row-major for every other).
+    pub layout: Layout,
+}
+
+/// The element order of an image tensor `[N, C, H, W]`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Layout {
+    /// Row-major over `[N, C, H, W]`: what every constructor makes, what
+    /// the faer layers take and give.
+    #[default]
+    Nchw,
+    /// Row-major over `[N, H, W, C]`: what the oneDNN convolutions give
+    /// (channels innermost, so no conversion sits between them and the
+    /// norms and activations that follow).
+    Nhwc,
 }
 
 impl Tensor {
@@ -15,6 +32,7 @@ impl Tensor {
         Tensor {
             shape,
             data: vec![0.0; len],
+            layout: Layout::Nchw,
         }
     }
 
@@ -28,7 +46,11 @@ impl Tensor {
             "Tensor::from_vec: shape {shape:?} needs {len} elements, got {}",
             data.len()
         );
-        Tensor { shape, data }
+        Tensor {
+            shape,
+            data,
+            layout: Layout::Nchw,
+        }
     }
 
     /// The number of elements.
@@ -65,10 +87,34 @@ impl Tensor {
         self.data.resize(len, 0.0);
     }
 
-    /// Copies shape and elements from `other`, reusing the allocation.
+    /// Copies shape, elements and layout from `other`, reusing the allocation.
     pub fn copy_from(&mut self, other: &Tensor) {
         self.resize(&other.shape);
         self.data.copy_from_slice(&other.data);
+        self.layout = other.layout;
+    }
+
+    /// This tensor with its elements in NCHW order (a copy).
+    pub fn to_nchw(&self) -> Tensor {
+        self.to_layout(Layout::Nchw)
+    }
+
+    /// This tensor with its elements in `layout` (a copy; a tensor that is
+    /// not 4-D is only ever NCHW).
+    pub fn to_layout(&self, layout: Layout) -> Tensor {
+        let mut t = Tensor::default();
+        t.copy_from(self);
+        if self.layout != layout {
+            let &[n, c, h, w] = self.shape.as_slice() else {
+                panic!("only a 4-D tensor has an NHWC layout, got {:?}", self.shape);
+            };
+            match layout {
+                Layout::Nchw => permute(&self.data, &mut t.data, n, h * w, c),
+                Layout::Nhwc => permute(&self.data, &mut t.data, n, c, h * w),
+            }
+            t.layout = layout;
+        }
+        t
     }
 
     /// Sets every element to `value`.
@@ -87,5 +133,21 @@ impl Tensor {
     /// The last dimension (1 for a 0-D tensor).
     pub fn cols(&self) -> usize {
         self.shape.last().copied().unwrap_or(1)
+    }
+}
+
+/// `dst[s][j][i] = src[s][i][j]` for `n` samples of `a x b` matrices: NCHW
+/// to NHWC with `(a, b) = (C, H*W)`, NHWC to NCHW with `(H*W, C)`.
+pub(crate) fn permute(src: &[f32], dst: &mut [f32], n: usize, a: usize, b: usize) {
+    for (s, d) in src
+        .chunks_exact(a * b)
+        .zip(dst.chunks_exact_mut(a * b))
+        .take(n)
+    {
+        for i in 0..a {
+            for j in 0..b {
+                d[j * a + i] = s[i * b + j];
+            }
+        }
     }
 }

@@ -58,10 +58,18 @@ struct Pass {
 
 fn pass(net: &mut dyn Module, x: &Tensor, gy_seed: u64) -> Pass {
     zero_grad(net);
-    let out = net.forward(x).clone();
-    let gy = random(&out.shape, gy_seed);
-    let inferred = net.infer(x).data.clone();
-    let grad_in = net.backward(&gy).data.clone();
+    let y = net.forward(x).clone();
+    let out = y.to_nchw();
+    // The output gradient in the output's layout (NHWC after a oneDNN
+    // convolution), the same values as on faer.
+    let gy = random(&out.shape, gy_seed).to_layout(y.layout);
+    let inferred = net.infer(x).to_nchw().data;
+    let gi = net.backward(&gy);
+    assert_eq!(
+        gi.layout, x.layout,
+        "the input gradient has the input's layout"
+    );
+    let grad_in = gi.to_nchw().data;
     let mut grads = Vec::new();
     net.visit_params(&mut |p| grads.extend_from_slice(&p.grad));
     Pass {
@@ -74,14 +82,22 @@ fn pass(net: &mut dyn Module, x: &Tensor, gy_seed: u64) -> Pass {
 
 /// Runs `make()`'s network on faer and on oneDNN at `precision` with the
 /// same parameters and input, and checks every output of [`pass`].
-fn compare(label: &str, make: &dyn Fn() -> Box<dyn Module>, x: &Tensor, threads: usize) {
+fn compare_in(
+    label: &str,
+    make: &dyn Fn() -> Box<dyn Module>,
+    x: &Tensor,
+    threads: usize,
+    layout: Layout,
+) {
     set_threads(threads);
     let want = with_backend(Backend::Faer, Precision::F32, || {
         pass(make().as_mut(), x, 7)
     })
     .unwrap();
+    let xl = x.to_layout(layout);
     for precision in [Precision::F32, Precision::Bf16] {
-        let got = with_backend(Backend::OneDnn, precision, || pass(make().as_mut(), x, 7)).unwrap();
+        let got =
+            with_backend(Backend::OneDnn, precision, || pass(make().as_mut(), &xl, 7)).unwrap();
         let tol = tolerance(precision);
         for (what, g, w) in [
             ("forward", &got.out, &want.out),
@@ -99,6 +115,10 @@ fn compare(label: &str, make: &dyn Fn() -> Box<dyn Module>, x: &Tensor, threads:
         }
     }
     set_threads(1);
+}
+
+fn compare(label: &str, make: &dyn Fn() -> Box<dyn Module>, x: &Tensor, threads: usize) {
+    compare_in(label, make, x, threads, Layout::Nchw);
 }
 
 fn conv(c: usize, o: usize, stride: usize, seed: u64) -> Box<dyn Module> {
@@ -122,12 +142,17 @@ fn convolutions_agree_with_faer() {
     ] {
         for threads in [1, 2] {
             let x = random(&[n, c, side, side], 1);
-            compare(
-                &format!("conv {c}->{o} {side}x{side} stride {stride} batch {n}"),
-                &|| conv(c, o, stride, 3),
-                &x,
-                threads,
-            );
+            for layout in [Layout::Nchw, Layout::Nhwc] {
+                compare_in(
+                    &format!(
+                        "conv {c}->{o} {side}x{side} stride {stride} batch {n} {layout:?} input"
+                    ),
+                    &|| conv(c, o, stride, 3),
+                    &x,
+                    threads,
+                    layout,
+                );
+            }
         }
     }
 }
@@ -210,6 +235,28 @@ fn an_encoder_agrees_with_faer() {
     let x = random(&[8, 3, 32, 32], 6);
     for threads in [1, 2] {
         compare("encoder", &|| encoder(11), &x, threads);
+    }
+    // Above the 16-sample chunk of a oneDNN infer, not a multiple of it.
+    let x = random(&[37, 3, 32, 32], 7);
+    compare("encoder, batch 37", &|| encoder(12), &x, 2);
+}
+
+#[test]
+fn instance_norm_on_nhwc_agrees_with_nchw() {
+    if !have_onednn() {
+        return;
+    }
+    // An instance norm with a non-trivial scale and shift, then an ELU, on
+    // an NHWC input (what follows a oneDNN convolution).
+    let make = || -> Box<dyn Module> {
+        let mut n = InstanceNorm2d::new("n", 5);
+        n.weight.value = vec![0.5, 1.5, 1.0, 2.0, 0.7];
+        n.bias.value = vec![0.1, -0.2, 0.0, 0.3, -0.4];
+        Box::new(Sequential::new(vec![Box::new(n), Box::new(Elu::new())]))
+    };
+    let x = random(&[3, 5, 6, 7], 8);
+    for threads in [1, 2] {
+        compare_in("instance norm + ELU", &make, &x, threads, Layout::Nhwc);
     }
 }
 

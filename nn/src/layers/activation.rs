@@ -37,6 +37,7 @@ impl Elementwise {
             "{layer}: grad_output shape"
         );
         self.grad_in.resize(&grad_output.shape);
+        self.grad_in.layout = grad_output.layout;
         let (dx, g, y) = (
             &mut self.grad_in.data[..],
             &grad_output.data[..],
@@ -70,6 +71,7 @@ impl Elementwise {
 #[inline(always)]
 fn map_into(out: &mut Tensor, input: &Tensor, f: impl Fn(f32) -> f32 + Sync) {
     out.resize(&input.shape);
+    out.layout = input.layout;
     let (out, x) = (&mut out.data[..], &input.data[..]);
     let map = |out: &mut [f32], x: &[f32]| {
         kernels::dispatch(

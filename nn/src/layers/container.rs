@@ -1,5 +1,5 @@
 use crate::infer::{Runner, SampleSteps, Step};
-use crate::{Module, Param, Tensor, kernels};
+use crate::{Layout, Module, Param, Tensor, kernels};
 
 /// Modules applied in order.
 pub struct Sequential {
@@ -8,7 +8,16 @@ pub struct Sequential {
     runner: Runner,
     /// The outputs of `infer`'s compiled runs (at most one per module).
     inferred: Vec<Tensor>,
+    /// oneDNN `infer` in chunks of samples: one chunk's input, and the
+    /// whole batch's output.
+    chunk: Tensor,
+    chunked: Tensor,
 }
+
+/// Samples per chunk of a oneDNN `infer` of image batches: a chunk's
+/// activations stay in the L2 cache between layers (a 64-sample batch of
+/// 32x32x32 activations is 8 MB, a 16-sample chunk 2 MB).
+const INFER_CHUNK: usize = 16;
 
 impl Sequential {
     /// A chain of `modules` (empty: the identity).
@@ -18,7 +27,38 @@ impl Sequential {
             identity: Tensor::default(),
             runner: Runner::default(),
             inferred: Vec::new(),
+            chunk: Tensor::default(),
+            chunked: Tensor::default(),
         }
+    }
+
+    /// `infer` on oneDNN of a batch of images larger than a chunk: each
+    /// chunk of samples through every module in turn (every module of this
+    /// crate computes each sample's output from that sample alone).
+    fn infer_chunked(&mut self, input: &Tensor) -> &Tensor {
+        let n = input.shape[0];
+        let per = input.len() / n;
+        let mut first = 0;
+        while first < n {
+            let m = INFER_CHUNK.min(n - first);
+            self.chunk.resize(&[&[m][..], &input.shape[1..]].concat());
+            self.chunk.layout = input.layout;
+            self.chunk
+                .data
+                .copy_from_slice(&input.data[first * per..(first + m) * per]);
+            let mut x: &Tensor = &self.chunk;
+            for module in self.modules.iter_mut() {
+                x = module.infer(x);
+            }
+            let out_per = x.len() / m;
+            if first == 0 {
+                self.chunked.resize(&[&[n][..], &x.shape[1..]].concat());
+                self.chunked.layout = x.layout;
+            }
+            self.chunked.data[first * out_per..(first + m) * out_per].copy_from_slice(&x.data);
+            first += m;
+        }
+        &self.chunked
     }
 
     /// Appends a module.
@@ -77,11 +117,19 @@ impl Module for Sequential {
     /// by sample (see the crate's `infer` module); every other module by its
     /// own `infer`.
     fn infer(&mut self, input: &Tensor) -> &Tensor {
+        if crate::onednn::active().is_some()
+            && input.shape.len() == 4
+            && input.shape[0] > INFER_CHUNK
+            && !self.modules.is_empty()
+        {
+            return self.infer_chunked(input);
+        }
         let Sequential {
             modules,
             identity,
             runner,
             inferred,
+            ..
         } = self;
         if modules.is_empty() {
             identity.copy_from(input);
@@ -202,14 +250,24 @@ impl Module for Residual {
             y.shape, input.shape,
             "Residual: the inner module changed the shape"
         );
+        assert_eq!(
+            y.layout, input.layout,
+            "Residual: the inner module changed the layout"
+        );
         self.out.resize(&input.shape);
+        self.out.layout = input.layout;
         add_into(&mut self.out.data, &input.data, &y.data);
         &self.out
     }
 
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
         let g = self.inner.backward(grad_output);
+        assert_eq!(
+            g.layout, grad_output.layout,
+            "Residual: the inner module changed the gradient's layout"
+        );
         self.grad_in.resize(&grad_output.shape);
+        self.grad_in.layout = grad_output.layout;
         add_into(&mut self.grad_in.data, &grad_output.data, &g.data);
         &self.grad_in
     }
@@ -227,10 +285,13 @@ impl Module for Residual {
             y.shape, input.shape,
             "Residual: the inner module changed the shape"
         );
+        assert_eq!(
+            y.layout, input.layout,
+            "Residual: the inner module changed the layout"
+        );
         self.inferred.resize(&input.shape);
-        for ((o, &a), &b) in self.inferred.data.iter_mut().zip(&input.data).zip(&y.data) {
-            *o = a + b;
-        }
+        self.inferred.layout = input.layout;
+        add_into(&mut self.inferred.data, &input.data, &y.data);
         &self.inferred
     }
 
@@ -276,6 +337,7 @@ fn add_into(out: &mut [f32], a: &[f32], b: &[f32]) {
 #[derive(Default)]
 pub struct Flatten {
     in_shape: Vec<usize>,
+    in_layout: Layout,
     out: Tensor,
     grad_in: Tensor,
     inferred: Tensor,
@@ -293,10 +355,12 @@ impl Module for Flatten {
         assert!(!input.shape.is_empty(), "Flatten: 0-D input");
         self.in_shape.clear();
         self.in_shape.extend_from_slice(&input.shape);
+        self.in_layout = input.layout;
         let n = input.shape[0];
         let rest = input.shape[1..].iter().product();
         self.out.resize(&[n, rest]);
-        self.out.data.copy_from_slice(&input.data);
+        self.out.layout = Layout::Nchw;
+        flatten_into(input, &mut self.out.data);
         &self.out
     }
 
@@ -307,7 +371,13 @@ impl Module for Flatten {
             "Flatten: grad_output size"
         );
         self.grad_in.resize(&self.in_shape);
-        self.grad_in.data.copy_from_slice(&grad_output.data);
+        self.grad_in.layout = self.in_layout;
+        match (self.in_layout, self.in_shape.as_slice()) {
+            (Layout::Nhwc, &[n, c, h, w]) => {
+                crate::tensor::permute(&grad_output.data, &mut self.grad_in.data, n, c, h * w)
+            }
+            _ => self.grad_in.data.copy_from_slice(&grad_output.data),
+        }
         &self.grad_in
     }
 
@@ -315,11 +385,16 @@ impl Module for Flatten {
         assert!(!input.shape.is_empty(), "Flatten: 0-D input");
         let rest = input.shape[1..].iter().product();
         self.inferred.resize(&[input.shape[0], rest]);
-        self.inferred.data.copy_from_slice(&input.data);
+        self.inferred.layout = Layout::Nchw;
+        flatten_into(input, &mut self.inferred.data);
         &self.inferred
     }
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        // On oneDNN the image tensors before it may be NHWC.
+        if crate::onednn::active().is_some() {
+            return false;
+        }
         steps.push(Step::Flatten);
         true
     }
@@ -327,4 +402,13 @@ impl Module for Flatten {
     fn visit_params(&self, _: &mut dyn FnMut(&Param)) {}
 
     fn visit_params_mut(&mut self, _: &mut dyn FnMut(&mut Param)) {}
+}
+
+/// `input`'s elements in NCHW order (an NHWC image tensor is permuted, so
+/// a layer after the flatten sees the same features on every backend).
+fn flatten_into(input: &Tensor, out: &mut [f32]) {
+    match (input.layout, input.shape.as_slice()) {
+        (Layout::Nhwc, &[n, c, h, w]) => crate::tensor::permute(&input.data, out, n, h * w, c),
+        _ => out.copy_from_slice(&input.data),
+    }
 }

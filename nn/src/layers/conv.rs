@@ -1,6 +1,6 @@
 use crate::infer::{Runner, SampleSteps, Step};
 use crate::onednn::{ConvInfer, ConvTrain, conv::ConvShape};
-use crate::{Module, Param, Tensor, init};
+use crate::{Layout, Module, Param, Tensor, init};
 use rand::Rng;
 
 /// A 3x3 convolution with padding 1 and a stride, on NCHW input.
@@ -179,7 +179,7 @@ impl Conv2d {
         g.n * self.out_ch * g.pixels() * g.c * 9
     }
 
-    fn dnnl_shape(&self, n: usize, h: usize, w: usize) -> ConvShape {
+    fn dnnl_shape(&self, n: usize, h: usize, w: usize, layout: Layout) -> ConvShape {
         ConvShape {
             n,
             c: self.in_ch,
@@ -187,6 +187,7 @@ impl Conv2d {
             w,
             o: self.out_ch,
             stride: self.stride,
+            src_nhwc: layout == Layout::Nhwc,
         }
     }
 
@@ -228,7 +229,7 @@ impl Conv2d {
             "{}: input has {c} channels, expected {}",
             self.weight.name, self.in_ch
         );
-        let shape = self.dnnl_shape(n, h, w);
+        let shape = self.dnnl_shape(n, h, w, input.layout);
         let at = match self
             .dnnl_infer
             .iter()
@@ -246,6 +247,7 @@ impl Conv2d {
         let (ho, wo) = self.output_size(h, w);
         crate::count_flops(n * self.out_ch * ho * wo * c * 9);
         self.inferred.resize(&[n, self.out_ch, ho, wo]);
+        self.inferred.layout = Layout::Nhwc;
         self.dnnl_infer[at].run(
             &input.data,
             &self.weight.value,
@@ -316,7 +318,7 @@ impl Module for Conv2d {
         crate::count_flops(self.macs(&g));
         self.out.resize(&[n, self.out_ch, ho, wo]);
         if let Some(precision) = crate::onednn::active() {
-            let shape = self.dnnl_shape(n, h, w);
+            let shape = self.dnnl_shape(n, h, w, input.layout);
             if !matches!(&self.dnnl_train, Some(t) if t.shape == shape && t.precision() == precision)
             {
                 self.dnnl_train = Some(ConvTrain::new(shape, precision, self.input_grad));
@@ -329,8 +331,18 @@ impl Module for Conv2d {
                 &mut self.out.data,
             );
             self.dnnl_forward = true;
+            self.out.layout = Layout::Nhwc;
+            self.grad_in.layout = input.layout;
             return &self.out;
         }
+        assert_eq!(
+            input.layout,
+            Layout::Nchw,
+            "{}: the faer convolution takes NCHW input",
+            self.weight.name
+        );
+        self.out.layout = Layout::Nchw;
+        self.grad_in.layout = Layout::Nchw;
         self.dnnl_forward = false;
         self.input.copy_from(input);
         let (threads, per) = Self::split(n);
@@ -468,6 +480,12 @@ impl Module for Conv2d {
             self.infer_dnnl(input, precision);
             return &self.inferred;
         }
+        assert_eq!(
+            input.layout,
+            Layout::Nchw,
+            "{}: the faer convolution takes NCHW input",
+            self.weight.name
+        );
         // Runner and output leave `self` while its program borrows it.
         let mut runner = std::mem::take(&mut self.runner);
         let mut out = std::mem::take(&mut self.inferred);

@@ -1,5 +1,5 @@
 use crate::infer::{Runner, SampleSteps, Step};
-use crate::{Module, Param, Tensor, kernels};
+use crate::{Layout, Module, Param, Tensor, kernels};
 use rayon::prelude::*;
 
 /// PyTorch's default epsilon for both norms.
@@ -38,6 +38,11 @@ pub struct InstanceNorm2d {
     grad_in: Tensor,
     runner: Runner,
     inferred: Tensor,
+    /// The layout of the last forward's input.
+    layout: Layout,
+    /// Scratch for `infer` on the batch path.
+    infer_xhat: Vec<f32>,
+    infer_rstd: Vec<f32>,
 }
 
 impl InstanceNorm2d {
@@ -54,6 +59,61 @@ impl InstanceNorm2d {
             grad_in: Tensor::default(),
             runner: Runner::default(),
             inferred: Tensor::default(),
+            layout: Layout::Nchw,
+            infer_xhat: Vec::new(),
+            infer_rstd: Vec::new(),
+        }
+    }
+
+    /// Forward over a whole batch into `out` (NCHW or NHWC, as `input`),
+    /// keeping `xhat` and `rstd` (the training forward, and `infer` on the
+    /// oneDNN path, which has no per-sample program).
+    fn batch_forward(
+        &self,
+        input: &Tensor,
+        xhat: &mut Vec<f32>,
+        rstd: &mut Vec<f32>,
+        out: &mut Tensor,
+    ) {
+        let &[n, c, h, w] = input.shape.as_slice() else {
+            panic!(
+                "{}: InstanceNorm2d expects NCHW input, got {:?}",
+                self.weight.name, input.shape
+            );
+        };
+        assert_eq!(c, self.weight.len(), "{}: channel count", self.weight.name);
+        let p = h * w;
+        xhat.resize(input.len(), 0.0);
+        rstd.resize(n * c, 0.0);
+        out.resize(&input.shape);
+        out.layout = input.layout;
+        let nhwc = input.layout == Layout::Nhwc;
+        let (gammas, betas) = (&self.weight.value[..], &self.bias.value[..]);
+        let run = |x: &[f32], xhat: &mut [f32], out: &mut [f32], rstd: &mut [f32]| {
+            kernels::dispatch(
+                #[inline(always)]
+                || {
+                    if nhwc {
+                        instance_forward_nhwc(x, xhat, out, rstd, p, gammas, betas)
+                    } else {
+                        instance_forward(x, xhat, out, rstd, p, gammas, betas)
+                    }
+                },
+            )
+        };
+        let threads = kernels::threads_for(input.len()).min(n.max(1));
+        let (xhat, rstd, out) = (&mut xhat[..], &mut rstd[..], &mut out.data[..]);
+        if threads == 1 {
+            run(&input.data, xhat, out, rstd);
+        } else {
+            let planes = n.div_ceil(threads) * c;
+            input
+                .data
+                .par_chunks(planes * p)
+                .zip(xhat.par_chunks_mut(planes * p))
+                .zip(out.par_chunks_mut(planes * p))
+                .zip(rstd.par_chunks_mut(planes))
+                .for_each(|(((x, xh), o), r)| run(x, xh, o, r));
         }
     }
 
@@ -112,6 +172,102 @@ fn instance_forward(
     }
 }
 
+/// [`instance_forward`] on NHWC samples (`rstd` of sample `s`, channel `c`
+/// at `s * C + c`, as there).
+#[inline(always)]
+fn instance_forward_nhwc(
+    x: &[f32],
+    xhat: &mut [f32],
+    out: &mut [f32],
+    rstd: &mut [f32],
+    p: usize,
+    gammas: &[f32],
+    betas: &[f32],
+) {
+    let c = gammas.len();
+    let mut mean = vec![0.0f32; c];
+    let mut var = vec![0.0f32; c];
+    let len = p * c;
+    for (s, r) in rstd.chunks_exact_mut(c).enumerate() {
+        let xs = &x[s * len..][..len];
+        mean.fill(0.0);
+        for px in xs.chunks_exact(c) {
+            for (m, &v) in mean.iter_mut().zip(px) {
+                *m += v;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= p as f32);
+        var.fill(0.0);
+        for px in xs.chunks_exact(c) {
+            for ((v, &m), &x) in var.iter_mut().zip(&mean).zip(px) {
+                let d = x - m;
+                *v += d * d;
+            }
+        }
+        for (r, &v) in r.iter_mut().zip(&var) {
+            *r = 1.0 / (v / p as f32 + EPS).sqrt();
+        }
+        let (xh, o) = (&mut xhat[s * len..][..len], &mut out[s * len..][..len]);
+        for ((opx, hpx), px) in o
+            .chunks_exact_mut(c)
+            .zip(xh.chunks_exact_mut(c))
+            .zip(xs.chunks_exact(c))
+        {
+            for i in 0..c {
+                let h = (px[i] - mean[i]) * r[i];
+                hpx[i] = h;
+                opx[i] = gammas[i] * h + betas[i];
+            }
+        }
+    }
+}
+
+/// [`instance_backward`] on NHWC samples.
+#[inline(always)]
+fn instance_backward_nhwc(
+    g: &[f32],
+    xhat: &[f32],
+    rstd: &[f32],
+    grad_in: &mut [f32],
+    partial: &mut [f32],
+    p: usize,
+    gammas: &[f32],
+) {
+    let c = gammas.len();
+    let (wgrad, bgrad) = partial.split_at_mut(c);
+    let mut gsum = vec![0.0f32; c];
+    let mut gxsum = vec![0.0f32; c];
+    let len = p * c;
+    for (s, r) in rstd.chunks_exact(c).enumerate() {
+        let (gs, xs) = (&g[s * len..][..len], &xhat[s * len..][..len]);
+        gsum.fill(0.0);
+        gxsum.fill(0.0);
+        for (gpx, xpx) in gs.chunks_exact(c).zip(xs.chunks_exact(c)) {
+            for i in 0..c {
+                gsum[i] += gpx[i];
+                gxsum[i] += gpx[i] * xpx[i];
+            }
+        }
+        for i in 0..c {
+            wgrad[i] += gxsum[i];
+            bgrad[i] += gsum[i];
+            // Reused below as the per-channel mean terms.
+            gsum[i] /= p as f32;
+            gxsum[i] /= p as f32;
+        }
+        let d = &mut grad_in[s * len..][..len];
+        for ((dpx, gpx), xpx) in d
+            .chunks_exact_mut(c)
+            .zip(gs.chunks_exact(c))
+            .zip(xs.chunks_exact(c))
+        {
+            for i in 0..c {
+                dpx[i] = gammas[i] * r[i] * (gpx[i] - gsum[i] - xpx[i] * gxsum[i]);
+            }
+        }
+    }
+}
+
 /// Backward over whole samples; adds the scale and shift gradients into
 /// `partial` (`[weight grad; c] ++ [bias grad; c]`).
 #[inline(always)]
@@ -144,42 +300,14 @@ fn instance_backward(
 
 impl Module for InstanceNorm2d {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
-        let &[n, c, h, w] = input.shape.as_slice() else {
-            panic!(
-                "{}: InstanceNorm2d expects NCHW input, got {:?}",
-                self.weight.name, input.shape
-            );
-        };
-        assert_eq!(c, self.weight.len(), "{}: channel count", self.weight.name);
-        let p = h * w;
-        self.xhat.resize(input.len(), 0.0);
-        self.rstd.resize(n * c, 0.0);
-        self.out.resize(&input.shape);
-        let (xhat, rstd, out) = (
-            &mut self.xhat[..],
-            &mut self.rstd[..],
-            &mut self.out.data[..],
+        let (mut xhat, mut rstd, mut out) = (
+            std::mem::take(&mut self.xhat),
+            std::mem::take(&mut self.rstd),
+            std::mem::take(&mut self.out),
         );
-        let (gammas, betas) = (&self.weight.value[..], &self.bias.value[..]);
-        let run = |x: &[f32], xhat: &mut [f32], out: &mut [f32], rstd: &mut [f32]| {
-            kernels::dispatch(
-                #[inline(always)]
-                || instance_forward(x, xhat, out, rstd, p, gammas, betas),
-            )
-        };
-        let threads = kernels::threads_for(input.len()).min(n.max(1));
-        if threads == 1 {
-            run(&input.data, xhat, out, rstd);
-        } else {
-            let planes = n.div_ceil(threads) * c;
-            input
-                .data
-                .par_chunks(planes * p)
-                .zip(xhat.par_chunks_mut(planes * p))
-                .zip(out.par_chunks_mut(planes * p))
-                .zip(rstd.par_chunks_mut(planes))
-                .for_each(|(((x, xh), o), r)| run(x, xh, o, r));
-        }
+        self.batch_forward(input, &mut xhat, &mut rstd, &mut out);
+        (self.xhat, self.rstd, self.out) = (xhat, rstd, out);
+        self.layout = input.layout;
         &self.out
     }
 
@@ -199,6 +327,8 @@ impl Module for InstanceNorm2d {
         self.partial.clear();
         self.partial.resize(shares * 2 * c, 0.0);
         let gammas = &self.weight.value[..];
+        let nhwc = self.layout == Layout::Nhwc;
+        self.grad_in.layout = self.layout;
         let (xhat, rstd, grad_in, partial) = (
             &self.xhat[..],
             &self.rstd[..],
@@ -208,7 +338,13 @@ impl Module for InstanceNorm2d {
         let run = |g: &[f32], xh: &[f32], r: &[f32], gi: &mut [f32], part: &mut [f32]| {
             kernels::dispatch(
                 #[inline(always)]
-                || instance_backward(g, xh, r, gi, part, p, gammas),
+                || {
+                    if nhwc {
+                        instance_backward_nhwc(g, xh, r, gi, part, p, gammas)
+                    } else {
+                        instance_backward(g, xh, r, gi, part, p, gammas)
+                    }
+                },
             )
         };
         if shares == 1 {
@@ -233,6 +369,16 @@ impl Module for InstanceNorm2d {
     }
 
     fn infer(&mut self, input: &Tensor) -> &Tensor {
+        if input.layout == Layout::Nhwc || crate::onednn::active().is_some() {
+            let (mut xhat, mut rstd, mut out) = (
+                std::mem::take(&mut self.infer_xhat),
+                std::mem::take(&mut self.infer_rstd),
+                std::mem::take(&mut self.inferred),
+            );
+            self.batch_forward(input, &mut xhat, &mut rstd, &mut out);
+            (self.infer_xhat, self.infer_rstd, self.inferred) = (xhat, rstd, out);
+            return &self.inferred;
+        }
         // Runner and output leave `self` while its program borrows it.
         let mut runner = std::mem::take(&mut self.runner);
         let mut out = std::mem::take(&mut self.inferred);
@@ -242,6 +388,10 @@ impl Module for InstanceNorm2d {
     }
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
+        // On oneDNN its input may be NHWC: the batch path handles both.
+        if crate::onednn::active().is_some() {
+            return false;
+        }
         steps.push(Step::InstanceNorm(self));
         true
     }

@@ -13,6 +13,8 @@ pub(crate) struct ConvShape {
     pub w: usize,
     pub o: usize,
     pub stride: usize,
+    /// Whether the input is NHWC (else NCHW); the output always is NHWC.
+    pub src_nhwc: bool,
 }
 
 impl ConvShape {
@@ -38,11 +40,15 @@ impl ConvShape {
             md(
                 &[self.n, self.c, self.h, self.w],
                 ffi::DT_F32,
-                ffi::TAG_ABCD,
+                if self.src_nhwc {
+                    ffi::TAG_ACDB
+                } else {
+                    ffi::TAG_ABCD
+                },
             ),
             md(&[self.o, self.c, 3, 3], ffi::DT_F32, ffi::TAG_ABCD),
             md(&[self.o], ffi::DT_F32, ffi::TAG_A),
-            md(&[self.n, self.o, ho, wo], ffi::DT_F32, ffi::TAG_ABCD),
+            md(&[self.n, self.o, ho, wo], ffi::DT_F32, ffi::TAG_ACDB),
         ]
     }
 
@@ -53,7 +59,7 @@ impl ConvShape {
             md(&[self.n, self.c, self.h, self.w], dt, ffi::TAG_ANY),
             md(&[self.o, self.c, 3, 3], dt, ffi::TAG_ANY),
             md(&[self.o], ffi::DT_F32, ffi::TAG_A),
-            md(&[self.n, self.o, ho, wo], ffi::DT_F32, ffi::TAG_ANY),
+            md(&[self.n, self.o, ho, wo], ffi::DT_F32, ffi::TAG_ACDB),
         ]
     }
 }
@@ -202,7 +208,7 @@ impl ConvTrain {
                     (api().api.dnnl_convolution_backward_data_desc_init)(
                         &mut desc,
                         ffi::CONVOLUTION_DIRECT,
-                        &f32_any[0],
+                        &u_src,
                         &a_wei,
                         &a_ddst,
                         strides.as_ptr(),

@@ -74,6 +74,7 @@ pub const TAG_A: c_int = 2;
 pub const TAG_AB: c_int = 3;
 pub const TAG_ABCD: c_int = 5;
 pub const TAG_BA: c_int = 22;
+pub const TAG_ACDB: c_int = 20;
 pub const FORWARD_TRAINING: c_int = 64;
 pub const FORWARD_INFERENCE: c_int = 96;
 pub const CONVOLUTION_DIRECT: c_int = 1;

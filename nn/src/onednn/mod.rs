@@ -730,6 +730,7 @@ pub fn roof_gflops(precision: Precision) -> Result<f64, String> {
         w: 32,
         o: 64,
         stride: 1,
+        src_nhwc: true,
     };
     let conv = conv::ConvInfer::new(shape, precision);
     let run = conv.prepared();
