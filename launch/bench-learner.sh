@@ -7,9 +7,13 @@
 #
 # PyTorch lives in a cached virtual environment (TORCH_VENV, default
 # /root/.venv-torch), created with `pip install torch numpy` when missing.
+# The twin runs twice: in f32, and under torch.autocast("cpu", bfloat16).
 # Ends with one JSON line:
 #   {"profile": ..., "ours_update_ms": ..., "pytorch_update_ms": ..., "ratio": ours/pytorch,
+#    "pytorch_bf16_update_ms": ..., "ratio_bf16": ours/pytorch-bf16, "backend", "precision",
+#    "gflop_per_update", "gflops", "roof_f32_gflops", "roof_bf16_gflops", "fraction_of_roof",
 #    "load_before": ..., "load_after": ..., ...}
+# NN_BACKEND / NN_PRECISION select our backend as for every binary.
 # (the 1-minute load average before and after: on a shared machine another
 # process's load slows both runs, PyTorch's far more, so read a ratio taken
 # under load with that in mind).
@@ -45,11 +49,14 @@ for ((i = 0; i < ${#extra[@]}; i += 2)); do
 done
 theirs=$("$venv/bin/python" learner/pytorch/bench_update.py --config "$config" \
     --threads "$threads" --batch-size "$batch" "${iters[@]}" | tail -n 1)
+theirs_bf16=$("$venv/bin/python" learner/pytorch/bench_update.py --config "$config" \
+    --threads "$threads" --batch-size "$batch" --bf16 "${iters[@]}" | tail -n 1)
 
 load_after=$(cut -d' ' -f1 /proc/loadavg)
-"$venv/bin/python" - "$ours" "$theirs" "$load_before" "$load_after" <<'PY'
+"$venv/bin/python" - "$ours" "$theirs" "$load_before" "$load_after" "$theirs_bf16" <<'PY'
 import json, sys
 ours, theirs = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+bf16 = json.loads(sys.argv[5])
 print(json.dumps({
     "profile": ours["profile"],
     "batch_size": ours["batch_size"],
@@ -58,6 +65,15 @@ print(json.dumps({
     "ours_update_ms": round(ours["update_ms"], 2),
     "pytorch_update_ms": round(theirs["pytorch_update_ms"], 2),
     "ratio": round(ours["update_ms"] / theirs["pytorch_update_ms"], 3),
+    "pytorch_bf16_update_ms": round(bf16["pytorch_update_ms"], 2),
+    "ratio_bf16": round(ours["update_ms"] / bf16["pytorch_update_ms"], 3),
+    "backend": ours["backend"],
+    "precision": ours["precision"],
+    "gflop_per_update": round(ours["gflop_per_update"], 3),
+    "gflops": round(ours["gflops"], 1),
+    "roof_f32_gflops": ours["roof_f32_gflops"],
+    "roof_bf16_gflops": ours["roof_bf16_gflops"],
+    "fraction_of_roof": ours["fraction_of_roof"],
     "torch": theirs["torch"],
     "load_before": float(sys.argv[3]),
     "load_after": float(sys.argv[4]),

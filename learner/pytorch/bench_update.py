@@ -114,6 +114,8 @@ def main():
     ap.add_argument("--batch-size", type=int)
     ap.add_argument("--iters", type=int)
     ap.add_argument("--threads", type=int)
+    ap.add_argument("--bf16", action="store_true",
+                    help='run the update under torch.autocast("cpu", dtype=torch.bfloat16)')
     args = ap.parse_args()
     cfg = load_config(args.config)
     net, d, im = cfg["network"], cfg["d4pg"], cfg["imitation"]
@@ -227,6 +229,12 @@ def main():
         disc_opt.step()
         return float(critic_loss.detach())
 
+    plain_update = update
+
+    def update():
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=args.bf16):
+            return plain_update()
+
     t0 = time.perf_counter()
     update()
     warm_ms = (time.perf_counter() - t0) * 1e3
@@ -239,7 +247,8 @@ def main():
     profile = os.path.splitext(os.path.basename(args.config))[0] if args.config else "default"
     print(json.dumps({
         "profile": profile, "batch_size": b, "image_size": size, "threads": threads,
-        "torch": torch.__version__, "pytorch_update_ms": statistics.median(times),
+        "torch": torch.__version__, "precision": "bf16-autocast" if args.bf16 else "f32",
+        "pytorch_update_ms": statistics.median(times),
         "pytorch_update_ms_min": min(times), "updates": iters, "last_critic_loss": loss,
     }))
 
