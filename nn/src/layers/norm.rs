@@ -213,10 +213,17 @@ fn instance_forward_nhwc(
             .zip(xh.chunks_exact_mut(c))
             .zip(xs.chunks_exact(c))
         {
-            for i in 0..c {
-                let h = (px[i] - mean[i]) * r[i];
-                hpx[i] = h;
-                opx[i] = gammas[i] * h + betas[i];
+            for (((((o, hv), &x), &m), &r), (&g, &b)) in opx
+                .iter_mut()
+                .zip(hpx.iter_mut())
+                .zip(px)
+                .zip(&mean)
+                .zip(r.iter())
+                .zip(gammas.iter().zip(betas))
+            {
+                let h = (x - m) * r;
+                *hv = h;
+                *o = g * h + b;
             }
         }
     }
@@ -237,23 +244,31 @@ fn instance_backward_nhwc(
     let (wgrad, bgrad) = partial.split_at_mut(c);
     let mut gsum = vec![0.0f32; c];
     let mut gxsum = vec![0.0f32; c];
+    let mut scale = vec![0.0f32; c];
     let len = p * c;
     for (s, r) in rstd.chunks_exact(c).enumerate() {
         let (gs, xs) = (&g[s * len..][..len], &xhat[s * len..][..len]);
         gsum.fill(0.0);
         gxsum.fill(0.0);
         for (gpx, xpx) in gs.chunks_exact(c).zip(xs.chunks_exact(c)) {
-            for i in 0..c {
-                gsum[i] += gpx[i];
-                gxsum[i] += gpx[i] * xpx[i];
+            for (((s, sx), &g), &x) in gsum.iter_mut().zip(gxsum.iter_mut()).zip(gpx).zip(xpx) {
+                *s += g;
+                *sx += g * x;
             }
         }
-        for i in 0..c {
-            wgrad[i] += gxsum[i];
-            bgrad[i] += gsum[i];
+        for ((((w, b), s), sx), (sc, (&g, &r))) in wgrad
+            .iter_mut()
+            .zip(bgrad.iter_mut())
+            .zip(gsum.iter_mut())
+            .zip(gxsum.iter_mut())
+            .zip(scale.iter_mut().zip(gammas.iter().zip(r)))
+        {
+            *w += *sx;
+            *b += *s;
             // Reused below as the per-channel mean terms.
-            gsum[i] /= p as f32;
-            gxsum[i] /= p as f32;
+            *s /= p as f32;
+            *sx /= p as f32;
+            *sc = g * r;
         }
         let d = &mut grad_in[s * len..][..len];
         for ((dpx, gpx), xpx) in d
@@ -261,8 +276,15 @@ fn instance_backward_nhwc(
             .zip(gs.chunks_exact(c))
             .zip(xs.chunks_exact(c))
         {
-            for i in 0..c {
-                dpx[i] = gammas[i] * r[i] * (gpx[i] - gsum[i] - xpx[i] * gxsum[i]);
+            for (((((d, &g), &x), &s), &sx), &sc) in dpx
+                .iter_mut()
+                .zip(gpx)
+                .zip(xpx)
+                .zip(&gsum)
+                .zip(&gxsum)
+                .zip(&scale)
+            {
+                *d = sc * (g - s - x * sx);
             }
         }
     }
