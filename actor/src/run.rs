@@ -1167,6 +1167,78 @@ mod tests {
         assert_eq!((s.env_steps, s.published, s.delivered), (6, 7, 7));
     }
 
+    /// A learner that publishes a blob on every step, far faster than the
+    /// actor applies them (each pull loads one into the networks): a pull
+    /// must never hold one sample while it takes the next, since the
+    /// parameter service lets a subscriber borrow one sample only (the
+    /// `ExceedsMaxBorrows` exit of actors in a 2-actor smoke run).
+    #[test]
+    fn parameters_published_every_step_never_exceed_the_borrows() {
+        use protocol::transport::LearnerLink;
+        use std::sync::Arc;
+        use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+        let mut config = smoke_config();
+        config.actor.param_pull_interval = 1;
+        let run_id = RunId::new(&format!("actor-params-{}", std::process::id())).unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let published = Arc::new(AtomicU64::new(0));
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let learner = {
+            let (config, run_id) = (config.clone(), run_id.clone());
+            let (stop, published) = (stop.clone(), published.clone());
+            std::thread::spawn(move || {
+                let learner = agent::Learner::new(&config).unwrap();
+                let mut blob = vec![0u8; learner.blob_len()];
+                learner.write_blob(&mut blob).unwrap();
+                let link = LearnerLink::<local::Service>::open(
+                    &run_id,
+                    config.d4pg.batch_size,
+                    blob.len(),
+                )
+                .unwrap();
+                ready_tx.send(()).unwrap();
+                let mut version = 0u64;
+                while !stop.load(Ordering::Relaxed) {
+                    version += 1;
+                    let mut loan = link.loan_params(blob.len()).unwrap();
+                    loan.blob_mut().copy_from_slice(&blob);
+                    link.publish_params(loan, version, agent::PARAM_BLOB_VERSION, version)
+                        .unwrap();
+                    published.store(version, Ordering::Relaxed);
+                }
+            })
+        };
+        ready_rx.recv().unwrap();
+        let mut actor =
+            Actor::<ShmSink<local::Service>>::connect(config.clone(), &run_id, 0, false).unwrap();
+        let result = (|| -> Result<(), RunError> {
+            // Pulls back to back until 200 blobs arrived (the learner thread
+            // may wait for a core), then episodes that pull on every step.
+            let deadline = Instant::now() + Duration::from_secs(120);
+            while actor.stats().params_received < 200 && Instant::now() < deadline {
+                actor.pull_params()?;
+            }
+            for seed in 0..3 {
+                actor.run_episode(seed, config.env.episode_steps, true)?;
+            }
+            Ok(())
+        })();
+        stop.store(true, Ordering::Relaxed);
+        learner.join().unwrap();
+        if let Err(e) = result {
+            panic!("a pull failed: {e}");
+        }
+        let s = actor.stats();
+        assert!(s.params_received >= 200, "{s:?}");
+        assert_eq!(s.params_rejected, 0, "{s:?}");
+        assert!(s.param_version_applied > 1, "{s:?}");
+        assert!(
+            published.load(Ordering::Relaxed) > s.params_received,
+            "the learner published faster than the actor received: {s:?}"
+        );
+    }
+
     #[test]
     fn stats_record_is_valid_json_after_rewrites() {
         let dir = tempfile::tempdir().unwrap();

@@ -800,6 +800,23 @@ impl<S: Service> ActorLink<S> {
     pub fn latest_params(&mut self) -> Result<Option<ParamsSample<S>>, TransportError> {
         let mut newest = None;
         loop {
+            // A subscriber may borrow one sample of this service: the one
+            // held is released before the next is taken (a blob published
+            // between two receives would otherwise fail the second with
+            // ExceedsMaxBorrows).
+            if newest.is_some() {
+                let more = self
+                    .params
+                    .has_samples()
+                    .map_err(|e| TransportError::Receive {
+                        service: self.params_service.clone(),
+                        message: msg(e),
+                    })?;
+                if !more {
+                    return Ok(newest);
+                }
+                newest = None;
+            }
             match self.params.receive() {
                 Ok(Some(sample)) => {
                     self.counters.params_received += 1;
