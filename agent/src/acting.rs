@@ -195,8 +195,10 @@ impl ActingNetworks {
     }
 
     /// The deterministic policy action `pi(s)` (in `[-1, 1]`, no
-    /// exploration noise) for one observation: an RGB frame `[S, S, 3]`,
-    /// or a state vector's bytes (see [`ObsSpec`]).
+    /// exploration noise) for one observation: `env.frame_stack` stacked
+    /// RGB frames `[S, S, 3k]` ([`crate::FrameStacker::observation`]; one
+    /// frame `[S, S, 3]` without stacking), or a state vector's bytes (see
+    /// [`ObsSpec`]).
     pub fn act(&mut self, frame: &[u8]) -> Result<&[f32], AgentError> {
         self.check_frame(frame)?;
         self.obs.to_tensor(frame, 1, &mut self.frame);
@@ -206,8 +208,8 @@ impl ActingNetworks {
         Ok(&self.action)
     }
 
-    /// `D(s)` in (0, 1) for one RGB frame (the actor compares `D(s')` with
-    /// `imitation.early_termination_beta`).
+    /// `D(s)` in (0, 1) for one observation, stacked like [`Self::act`]'s
+    /// (the actor compares `D(s')` with `imitation.early_termination_beta`).
     pub fn discriminator_score(&mut self, frame: &[u8]) -> Result<f32, AgentError> {
         self.check_frame(frame)?;
         self.obs.to_tensor(frame, 1, &mut self.frame);

@@ -65,11 +65,13 @@ pub trait FeatureExtractor: Module {
 /// One sampled batch of N-step sequences, borrowed from wherever it lies
 /// (the replay server's shared-memory sample, or a [`BatchBuffers`]).
 ///
-/// Frames are RGB u8, `[S, S, 3]` each (NHWC, row 0 at the top). `B` is
-/// `d4pg.batch_size`, `N` is `d4pg.n_step`, `A` the action dimension.
+/// Observations are RGB u8 frames, `[S, S, 3k]` each for `k =
+/// env.frame_stack` stacked frames (NHWC, row 0 at the top, see
+/// [`crate::frame_stack`]), or state vectors. `B` is `d4pg.batch_size`,
+/// `N` is `d4pg.n_step`, `A` the action dimension.
 #[derive(Debug, Clone, Copy)]
 pub struct Batch<'a> {
-    /// `s_t`: `[B, S, S, 3]`.
+    /// `s_t`: `[B, S, S, 3k]`.
     pub obs: &'a [u8],
     /// `a_t`: `[B, A]`, in `[-1, 1]`.
     pub actions: &'a [f32],
@@ -77,7 +79,7 @@ pub struct Batch<'a> {
     pub sparse_rewards: &'a [f32],
     /// Dense task reward of each step: `[B, N]`.
     pub dense_rewards: &'a [f32],
-    /// `s_{t+1} .. s_{t+N}`: `[B, N, S, S, 3]`. Entries past a sequence's
+    /// `s_{t+1} .. s_{t+N}`: `[B, N, S, S, 3k]`. Entries past a sequence's
     /// `steps` are padding (any frame; repeating the last is customary) and
     /// are ignored.
     pub next_obs: &'a [u8],
@@ -138,10 +140,11 @@ impl BatchBuffers {
     }
 }
 
-/// Bytes of one observation of the config (a frame of `env.image_size`,
-/// or a state vector: [`Config::observation_len`]).
+/// Bytes of one observation of the config as the networks take it
+/// (`env.frame_stack` frames of `env.image_size`, or a state vector:
+/// [`Config::stacked_observation_len`]).
 pub fn frame_len(config: &Config) -> usize {
-    config.observation_len()
+    config.stacked_observation_len()
 }
 
 /// What one update measured.
@@ -615,8 +618,9 @@ impl Learner {
         Ok(())
     }
 
-    /// One learner step on `batch`, with `expert_frames` (`[B, S, S, 3]`,
-    /// sampled from the demonstrations) and `goal_frames` (the same shape,
+    /// One learner step on `batch`, with `expert_frames` (`[B, S, S, 3k]`,
+    /// sampled from the demonstrations and stacked like the batch's, see
+    /// [`crate::ExpertFrames::with_frame_stack`]) and `goal_frames` (the same shape,
     /// from the last 1/M of each demonstration; may be empty unless the
     /// reward is `goal-imitation`). On success the parameters have moved and
     /// [`Learner::priorities`] holds the new priorities; on a non-finite loss
@@ -1069,7 +1073,7 @@ impl Learner {
         }
     }
 
-    /// The deterministic policy `pi(s)` for `B` frames (`[B, S, S, 3]`),
+    /// The deterministic policy `pi(s)` for `B` observations (`[B, S, S, 3k]`),
     /// written into `out` (`[B, A]`).
     pub fn policy_actions(&mut self, frames: &[u8], out: &mut [f32]) -> Result<(), AgentError> {
         let b = self.config.d4pg.batch_size;
@@ -1081,7 +1085,7 @@ impl Learner {
         Ok(())
     }
 
-    /// `D(s)` for `B` frames (`[B, S, S, 3]`), with the current
+    /// `D(s)` for `B` observations (`[B, S, S, 3k]`), with the current
     /// discriminator; written into `out` (`[B]`). Used by tests and
     /// evaluation; the actor uses [`crate::ActingNetworks`].
     pub fn discriminator_scores(

@@ -12,6 +12,8 @@
 //! - [`blob`]: the parameter blob layout ([`PARAM_BLOB_VERSION`]).
 //! - [`checkpoint`]: atomic checkpoints of the whole learner state.
 //! - [`expert`]: sampling expert and goal frames from demonstrations.
+//! - [`frame_stack`]: [`FrameStacker`], the actor's stacked observation
+//!   (`env.frame_stack`), and the stacking rule shared with the expert frames.
 //!
 //! # Using it
 //!
@@ -20,7 +22,9 @@
 //!           let m = l.update(&batch, &expert_frames, &goal_frames)?;   // UpdateMetrics
 //!           send(l.priorities());  l.write_blob(loaned_slice)?;  l.save_checkpoint(dir)?;
 //! actor:    let mut p = ActingNetworks::from_blob(blob, &config)?;
-//!           let a = p.act(frame)?;  let d = p.discriminator_score(next_frame)?;  p.load(newer_blob)?;
+//!           let mut stack = FrameStacker::new(&config);
+//!           let obs = if t == 0 { stack.reset(frame)? } else { stack.push(frame)? };
+//!           let a = p.act(obs)?;  let d = p.discriminator_score(obs)?;  p.load(newer_blob)?;
 //! ```
 //!
 //! # Tests and fixtures
@@ -40,6 +44,7 @@ pub mod checkpoint;
 pub mod distributional;
 mod error;
 pub mod expert;
+pub mod frame_stack;
 pub mod learning;
 pub mod networks;
 pub mod reward;
@@ -48,6 +53,7 @@ pub use acting::ActingNetworks;
 pub use blob::{PARAM_BLOB_VERSION, ParamBlob};
 pub use error::AgentError;
 pub use expert::ExpertFrames;
+pub use frame_stack::FrameStacker;
 pub use learning::{Batch, BatchBuffers, FeatureExtractor, Learner, PhaseTimes, UpdateMetrics};
 
 /// Sets the process's math backend from `learner.backend` and

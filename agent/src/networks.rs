@@ -3,8 +3,10 @@
 //!
 //! # Encoder (the shared torso)
 //!
-//! Input: `[N, 3, S, S]` frames scaled to `[0, 1]`. One block per entry `C`
-//! of `encoder_channels`, each of `convs_per_block` 3x3 convolutions:
+//! Input: `[N, 3k, S, S]` frames scaled to `[0, 1]` (`k` = `env.frame_stack`
+//! stacked RGB frames, oldest first; 3 channels without stacking). One
+//! block per entry `C` of `encoder_channels`, each of `convs_per_block` 3x3
+//! convolutions:
 //!
 //! ```text
 //! block b:  conv(stride 2, -> C) -> InstanceNorm -> ELU
@@ -56,19 +58,23 @@ pub fn action_dim(task: Task) -> usize {
 /// What the networks take in, and how observation bytes become a tensor.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ObsSpec {
-    /// RGB u8 frames `[S, S, 3]` (NHWC, row 0 at the top), fed to the
-    /// residual [`encoder`] as NCHW in `[0, 1]`.
-    Pixels { size: usize },
+    /// `stack` RGB u8 frames stacked along the channels, `[S, S, 3 * stack]`
+    /// (NHWC, row 0 at the top; each pixel holds the oldest frame's RGB
+    /// first, see [`crate::FrameStacker`]), fed to the residual [`encoder`]
+    /// as NCHW in `[0, 1]`. `stack = 1` is one RGB frame `[S, S, 3]`.
+    Pixels { size: usize, stack: usize },
     /// `dim` f32 values, little-endian, fed to the [`state_encoder`].
     State { dim: usize },
 }
 
 impl ObsSpec {
-    /// The observation of a run configuration (`env.observation`).
+    /// The observation of a run configuration (`env.observation`,
+    /// `env.frame_stack`).
     pub fn from_config(config: &Config) -> Self {
         match config.env.observation {
             Observation::Pixels => ObsSpec::Pixels {
                 size: config.env.image_size as usize,
+                stack: config.frame_stack(),
             },
             Observation::State => ObsSpec::State {
                 dim: protocol::config::state_dim(config.env.task),
@@ -76,18 +82,26 @@ impl ObsSpec {
         }
     }
 
-    /// Bytes of one observation.
+    /// Bytes of one observation (for frames, all `stack` of them).
     pub fn bytes(&self) -> usize {
         match *self {
-            ObsSpec::Pixels { size } => size * size * 3,
+            ObsSpec::Pixels { size, stack } => size * size * 3 * stack,
             ObsSpec::State { dim } => dim * 4,
+        }
+    }
+
+    /// Frames per observation (1 for a state vector).
+    pub fn stack(&self) -> usize {
+        match *self {
+            ObsSpec::Pixels { stack, .. } => stack,
+            ObsSpec::State { .. } => 1,
         }
     }
 
     /// The input tensor's shape for `n` observations.
     pub fn shape(&self, n: usize) -> Vec<usize> {
         match *self {
-            ObsSpec::Pixels { size } => vec![n, 3, size, size],
+            ObsSpec::Pixels { size, stack } => vec![n, 3 * stack, size, size],
             ObsSpec::State { dim } => vec![n, dim],
         }
     }
@@ -96,7 +110,7 @@ impl ObsSpec {
     /// input, reusing `out`'s allocation.
     pub fn to_tensor(&self, obs: &[u8], n: usize, out: &mut Tensor) {
         match *self {
-            ObsSpec::Pixels { size } => frames_to_tensor(obs, n, size, out),
+            ObsSpec::Pixels { size, stack } => frames_to_tensor(obs, n, size, 3 * stack, out),
             ObsSpec::State { dim } => states_to_tensor(obs, n, dim, out),
         }
     }
@@ -127,7 +141,7 @@ pub fn state_to_bytes(state: &[f32], out: &mut [u8]) {
 /// Checks the torso's shape against the observation.
 pub fn check_torso_config(net: &NetworkConfig, obs: ObsSpec) -> Result<(), AgentError> {
     match obs {
-        ObsSpec::Pixels { size } => check_encoder_config(net, size as u32),
+        ObsSpec::Pixels { size, .. } => check_encoder_config(net, size as u32),
         ObsSpec::State { .. } if net.feature_dim == 0 => Err(AgentError::Config {
             field: "network.feature_dim",
             value: "0".into(),
@@ -146,7 +160,7 @@ pub fn torso<R: Rng + ?Sized>(
     rng: &mut R,
 ) -> Sequential {
     match obs {
-        ObsSpec::Pixels { size } => encoder(prefix, net, size as u32, rng),
+        ObsSpec::Pixels { size, stack } => encoder(prefix, net, size as u32, 3 * stack, rng),
         ObsSpec::State { dim } => state_encoder(prefix, dim, net.feature_dim, rng),
     }
 }
@@ -198,17 +212,19 @@ pub fn check_encoder_config(net: &NetworkConfig, image_size: u32) -> Result<(), 
     Ok(())
 }
 
-/// Builds the residual encoder (see the module docs) with parameters named
+/// Builds the residual encoder (see the module docs) on frames of
+/// `in_channels` channels (3 per stacked RGB frame), with parameters named
 /// `{prefix}.block{b}.conv{i}.*`, `{prefix}.block{b}.norm{i}.*`,
 /// `{prefix}.fc.*` and `{prefix}.fc_norm.*`.
 pub fn encoder<R: Rng + ?Sized>(
     prefix: &str,
     net: &NetworkConfig,
     image_size: u32,
+    in_channels: usize,
     rng: &mut R,
 ) -> Sequential {
     let mut layers: Vec<Box<dyn Module>> = Vec::new();
-    let mut in_ch = 3;
+    let mut in_ch = in_channels;
     for (b, &ch) in net.encoder_channels.iter().enumerate() {
         let p = format!("{prefix}.block{b}");
         let first = Conv2d::new(format!("{p}.conv0"), in_ch, ch, 2, rng).with_input_grad(b > 0);
@@ -293,28 +309,37 @@ pub fn discriminator_head<R: Rng + ?Sized>(
     mlp(prefix, feature_dim, &hidden_widths, 1, false, rng)
 }
 
-/// Converts `n` RGB u8 frames (`[N, S, S, 3]`, row 0 at the top, as the
-/// renderer writes them) into an NCHW tensor scaled to `[0, 1]`, reusing
+/// Converts `n` u8 frames of `channels` channels (`[N, S, S, C]`, row 0 at
+/// the top, as the renderer writes RGB frames; `C = 3k` for `k` stacked
+/// frames) into an NCHW tensor `[N, C, S, S]` scaled to `[0, 1]`, reusing
 /// `out`'s allocation.
-pub fn frames_to_tensor(frames: &[u8], n: usize, size: usize, out: &mut Tensor) {
+pub fn frames_to_tensor(frames: &[u8], n: usize, size: usize, channels: usize, out: &mut Tensor) {
     let plane = size * size;
     assert_eq!(
         frames.len(),
-        n * plane * 3,
-        "frames: expected {n} frames of {size}x{size}x3"
+        n * plane * channels,
+        "frames: expected {n} frames of {size}x{size}x{channels}"
     );
-    out.resize(&[n, 3, size, size]);
+    out.resize(&[n, channels, size, size]);
     const SCALE: f32 = 1.0 / 255.0;
     for (frame, dst) in frames
-        .chunks_exact(plane * 3)
-        .zip(out.data.chunks_exact_mut(plane * 3))
+        .chunks_exact(plane * channels)
+        .zip(out.data.chunks_exact_mut(plane * channels))
     {
-        let (r, rest) = dst.split_at_mut(plane);
-        let (g, b) = rest.split_at_mut(plane);
-        for (i, px) in frame.chunks_exact(3).enumerate() {
-            r[i] = f32::from(px[0]) * SCALE;
-            g[i] = f32::from(px[1]) * SCALE;
-            b[i] = f32::from(px[2]) * SCALE;
+        if channels == 3 {
+            let (r, rest) = dst.split_at_mut(plane);
+            let (g, b) = rest.split_at_mut(plane);
+            for (i, px) in frame.chunks_exact(3).enumerate() {
+                r[i] = f32::from(px[0]) * SCALE;
+                g[i] = f32::from(px[1]) * SCALE;
+                b[i] = f32::from(px[2]) * SCALE;
+            }
+        } else {
+            for (i, px) in frame.chunks_exact(channels).enumerate() {
+                for (c, &v) in px.iter().enumerate() {
+                    dst[c * plane + i] = f32::from(v) * SCALE;
+                }
+            }
         }
     }
 }
@@ -353,7 +378,7 @@ mod tests {
         // Count parameters named conv*.weight without building the huge
         // network twice: build it once.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let enc = encoder("encoder", &net, 128, &mut rng);
+        let enc = encoder("encoder", &net, 128, 3, &mut rng);
         let mut convs = 0;
         let mut fc_in = 0;
         enc.visit_params(&mut |p| {
@@ -392,16 +417,64 @@ mod tests {
             head_hidden: vec![8],
         };
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-        let mut enc = encoder("e", &net, 16, &mut rng);
+        let mut enc = encoder("e", &net, 16, 3, &mut rng);
         let frames: Vec<u8> = (0..2 * 16 * 16 * 3).map(|i| (i * 7 % 256) as u8).collect();
         let mut x = Tensor::default();
-        frames_to_tensor(&frames, 2, 16, &mut x);
+        frames_to_tensor(&frames, 2, 16, 3, &mut x);
         assert_eq!(x.shape, vec![2, 3, 16, 16]);
         // channel planes: pixel 1 of frame 0, green = frames[4] / 255
         assert!((x.data[16 * 16 + 1] - frames[4] as f32 / 255.0).abs() < 1e-6);
         let y = enc.forward(&x);
         assert_eq!(y.shape, vec![2, 10]);
         assert!(y.data.iter().all(|v| v.abs() <= 1.0));
+    }
+
+    /// Three stacked frames: the torso's first convolution takes 9
+    /// channels, channel `3f + c` is channel `c` of frame `f` (oldest
+    /// first), and the encoder reads every frame of the stack.
+    #[test]
+    fn the_encoder_takes_three_channels_per_stacked_frame() {
+        let net = NetworkConfig {
+            encoder_channels: vec![4, 8],
+            convs_per_block: 3,
+            feature_dim: 10,
+            head_hidden: vec![8],
+        };
+        let spec = ObsSpec::Pixels { size: 16, stack: 3 };
+        assert_eq!(spec.bytes(), 16 * 16 * 9);
+        assert_eq!(spec.shape(2), vec![2, 9, 16, 16]);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut enc = torso("e", &net, spec, &mut rng);
+        let mut conv0_shape = Vec::new();
+        enc.visit_params(&mut |p| {
+            if p.name == "e.block0.conv0.weight" {
+                conv0_shape = p.shape.clone();
+            }
+        });
+        assert_eq!(conv0_shape[..2], [4, 9], "out x in channels");
+        // Frame f of the stack holds the value 10 * f + c in channel c.
+        let obs: Vec<u8> = (0..2 * 16 * 16)
+            .flat_map(|_| (0..3).flat_map(|f| (0..3).map(move |c| (10 * f + c) as u8)))
+            .collect();
+        let mut x = Tensor::default();
+        spec.to_tensor(&obs, 2, &mut x);
+        assert_eq!(x.shape, vec![2, 9, 16, 16]);
+        for ch in 0..9 {
+            let want = (10 * (ch / 3) + ch % 3) as f32 / 255.0;
+            assert!((x.data[ch * 256 + 17] - want).abs() < 1e-7, "channel {ch}");
+        }
+        let y = enc.forward(&x).clone();
+        assert_eq!(y.shape, vec![2, 10]);
+        // Changing only the oldest frame changes the features.
+        let mut older = obs.clone();
+        for px in older.chunks_exact_mut(9) {
+            px[0] = 255;
+        }
+        spec.to_tensor(&older, 2, &mut x);
+        assert_ne!(enc.forward(&x).data, y.data);
+        // One frame is the 3-channel encoder of before.
+        let one = ObsSpec::Pixels { size: 16, stack: 1 };
+        assert_eq!(one.shape(1), vec![1, 3, 16, 16]);
     }
 
     #[test]
