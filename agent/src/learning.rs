@@ -26,6 +26,15 @@
 //!    critic gradient (torso + head), Adam steps, and every
 //!    `target_update_period` steps a copy into the target networks.
 //!
+//! With `d4pg.augment_shift = p > 0` (DrQ, [`crate::augment`]) the replay
+//! observations `s_t` (steps 3 to 5) and the bootstrap states `s_{t+steps}`
+//! (step 2) are randomly shifted, one offset per sample for both, and the
+//! expert and goal observations of step 5 by offsets of their own, so `D`
+//! sees shifted frames on both sides and cannot tell them apart by the
+//! replicated borders. The next states scored for the reward (step 1) are
+//! not shifted, as the actor's `D(s')` is not. Offsets derive from
+//! `run.seed` and the learner step.
+//!
 //! All losses and gradients are computed from the parameters as they were
 //! before this update (as Acme's D4PG learner does). Every pass no backward
 //! follows (steps 1 and 2, expert and goal features without a gradient,
@@ -45,6 +54,7 @@
 //! `D_goal` sees the same features as `D`, detached: only its head learns.
 
 use crate::AgentError;
+use crate::augment::{ShiftOffset, ShiftStream, shift_batch, shift_offsets};
 use crate::distributional::{Support, softmax};
 use crate::networks::{self, ObsSpec, action_dim, copy_params};
 use crate::reward::{StepSignals, mix_reward, uses_discriminator, uses_goal_discriminator};
@@ -242,6 +252,22 @@ struct Buffers {
     zeros: Vec<f32>,
     ones: Vec<f32>,
     priorities: Vec<f32>,
+    /// `d4pg.augment_shift > 0` only (empty otherwise): the shifted
+    /// observations and their offsets ([`crate::augment`]).
+    shift: ShiftBuffers,
+}
+
+#[derive(Default)]
+struct ShiftBuffers {
+    /// One offset per replay sample (for `s_t` and its bootstrap state),
+    /// per expert and per goal observation.
+    replay_offsets: Vec<ShiftOffset>,
+    expert_offsets: Vec<ShiftOffset>,
+    goal_offsets: Vec<ShiftOffset>,
+    obs: Vec<u8>,
+    bootstrap: Vec<u8>,
+    expert: Vec<u8>,
+    goal: Vec<u8>,
 }
 
 /// The learner's networks, optimisers and counters.
@@ -374,6 +400,15 @@ impl Learner {
         let im = &config.imitation;
         let obs = ObsSpec::from_config(config);
         networks::check_torso_config(net, obs)?;
+        if d.augment_shift > 0
+            && !matches!(obs, ObsSpec::Pixels { size, .. } if (d.augment_shift as usize) < size)
+        {
+            return Err(AgentError::Config {
+                field: "d4pg.augment_shift",
+                value: d.augment_shift.to_string(),
+                reason: "shifts frames: needs env.observation = \"pixels\" and less than env.image_size",
+            });
+        }
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.run.seed);
         let a = action_dim(config.env.task);
         let f = net.feature_dim;
@@ -471,6 +506,19 @@ impl Learner {
             zeros: vec![0.0; b],
             ones: vec![1.0; b],
             priorities: vec![0.0; b],
+            shift: if d.augment_shift > 0 {
+                ShiftBuffers {
+                    replay_offsets: vec![(0, 0); b],
+                    expert_offsets: vec![(0, 0); b],
+                    goal_offsets: vec![(0, 0); b],
+                    obs: vec![0; b * frame],
+                    bootstrap: vec![0; b * frame],
+                    expert: vec![0; b * frame],
+                    goal: vec![0; b * frame],
+                }
+            } else {
+                ShiftBuffers::default()
+            },
         };
         Ok(Self {
             config: config.clone(),
@@ -666,6 +714,8 @@ impl Learner {
         let a = self.action_dim;
         let atoms = cfg.d4pg.atoms;
         let step = self.step;
+        let shift_pad = cfg.d4pg.augment_shift as usize;
+        let seed = cfg.run.seed;
         let buf = &mut self.buf;
 
         for m in [
@@ -723,6 +773,43 @@ impl Learner {
 
         phases.next_state_scores_ms = lap(&mut clock);
 
+        // The random shift of s_t and the bootstrap states (one offset per
+        // sample for both), and of the expert and goal observations.
+        let (shift, obs_bytes, expert_frames, goal_frames) = if shift_pad > 0 {
+            let ObsSpec::Pixels { size, stack } = obs else {
+                unreachable!("Learner::build refuses d4pg.augment_shift without frames")
+            };
+            let sh = &mut buf.shift;
+            let channels = 3 * stack;
+            for (stream, offsets) in [
+                (ShiftStream::Replay, &mut sh.replay_offsets),
+                (ShiftStream::Expert, &mut sh.expert_offsets),
+                (ShiftStream::Goal, &mut sh.goal_offsets),
+            ] {
+                shift_offsets(seed, step, stream, shift_pad, offsets);
+            }
+            let o = &sh.replay_offsets;
+            shift_batch(batch.obs, size, channels, shift_pad, o, &mut sh.obs);
+            let o = &sh.expert_offsets;
+            shift_batch(expert_frames, size, channels, shift_pad, o, &mut sh.expert);
+            if use_goal {
+                let o = &sh.goal_offsets;
+                shift_batch(goal_frames, size, channels, shift_pad, o, &mut sh.goal);
+            }
+            (
+                Some((size, channels)),
+                &buf.shift.obs[..],
+                &buf.shift.expert[..],
+                if use_goal {
+                    &buf.shift.goal[..]
+                } else {
+                    goal_frames
+                },
+            )
+        } else {
+            (None, batch.obs, expert_frames, goal_frames)
+        };
+
         // 2. The projected N-step target distribution.
         for s in 0..b {
             let last = batch.steps[s] as usize - 1;
@@ -730,7 +817,15 @@ impl Learner {
             buf.gather[s * frame..(s + 1) * frame]
                 .copy_from_slice(&batch.next_obs[src..src + frame]);
         }
-        obs.to_tensor(&buf.gather[..b * frame], b, &mut buf.frames);
+        let bootstrap = match shift {
+            Some((size, channels)) => {
+                let (o, out) = (&buf.shift.replay_offsets, &mut buf.shift.bootstrap);
+                shift_batch(&buf.gather[..b * frame], size, channels, shift_pad, o, out);
+                &buf.shift.bootstrap[..]
+            }
+            None => &buf.gather[..b * frame],
+        };
+        obs.to_tensor(bootstrap, b, &mut buf.frames);
         let target_feats = self.target_encoder.infer(&buf.frames);
         let target_actions = self.target_policy.infer(target_feats);
         concat_rows(
@@ -791,7 +886,7 @@ impl Learner {
         phases.expert_features_ms = lap(&mut clock);
 
         // 3. The torso on s_t (kept for its backward), then the policy loss.
-        obs.to_tensor(batch.obs, b, &mut buf.obs);
+        obs.to_tensor(obs_bytes, b, &mut buf.obs);
         buf.features.copy_from(self.encoder.forward(&buf.obs));
         let policy_actions = self.policy.forward(&buf.features);
         concat_rows(
@@ -1143,6 +1238,76 @@ mod tests {
         assert_eq!(next_state_steps_per_pass(4, 5), 5);
         assert_eq!(next_state_steps_per_pass(100, 5), 2);
         assert_eq!(next_state_steps_per_pass(8, 1), 1);
+    }
+
+    /// `d4pg.augment_shift`: a single bright pixel of `s_t` and the same
+    /// pixel of its bootstrap state land at the same shifted place (the
+    /// offset drawn for the sample), in observations of the same shape;
+    /// the networks read the shifted `s_t`; the same seed gives the same
+    /// update, bit for bit.
+    #[test]
+    fn random_shift_moves_s_and_its_bootstrap_state_alike() {
+        let mut c = Config::default();
+        c.env.image_size = 8;
+        c.env.frame_stack = 2;
+        c.network.encoder_channels = vec![4];
+        c.network.feature_dim = 6;
+        c.network.head_hidden = vec![8];
+        c.d4pg.batch_size = 16;
+        c.d4pg.n_step = 2;
+        c.d4pg.augment_shift = 2;
+        c.run.seed = 9;
+        let (b, n, size, ch, pad) = (16, 2, 8, 6, 2);
+        let frame = frame_len(&c);
+        assert_eq!(frame, size * size * ch);
+        let mut batch = BatchBuffers::zeros(&c);
+        let lit = |s: usize| (2 + s % 4, 2 + (s / 4) % 4);
+        for s in 0..b {
+            let (y, x) = lit(s);
+            let at = (y * size + x) * ch;
+            batch.obs[s * frame + at..s * frame + at + ch].fill(255);
+            // steps = n: the bootstrap state is next_obs[s, n - 1].
+            let boot = (s * n + n - 1) * frame + at;
+            batch.next_obs[boot..boot + ch].fill(255);
+        }
+        let expert = vec![7u8; b * frame];
+        let mut learner = Learner::new(&c).unwrap();
+        let m1 = learner.update(&batch.as_batch(), &expert, &[]).unwrap();
+        let sh = &learner.buf.shift;
+        assert_eq!(sh.obs.len(), batch.obs.len());
+        assert_eq!(sh.bootstrap.len(), b * frame);
+        let find = |obs: &[u8]| -> Vec<(usize, usize)> {
+            (0..size * size)
+                .filter(|&p| obs[p * ch..(p + 1) * ch].iter().all(|&v| v == 255))
+                .map(|p| (p / size, p % size))
+                .collect()
+        };
+        let mut moved = 0;
+        for s in 0..b {
+            let (y, x) = lit(s);
+            let (dx, dy) = sh.replay_offsets[s];
+            let want = (y + pad - dy, x + pad - dx);
+            let got_s = find(&sh.obs[s * frame..(s + 1) * frame]);
+            let got_next = find(&sh.bootstrap[s * frame..(s + 1) * frame]);
+            assert_eq!(got_s, vec![want], "sample {s}: s_t");
+            assert_eq!(got_next, vec![want], "sample {s}: its bootstrap state");
+            moved += usize::from(want != (y, x));
+            // The torso's input is the shifted s_t (NCHW, channel 0).
+            let plane = size * size;
+            let v = learner.buf.obs.data[s * ch * plane + want.0 * size + want.1];
+            assert!(
+                (v - 1.0).abs() < 1e-6,
+                "sample {s}: the network reads the shifted frame"
+            );
+        }
+        assert!(moved > b / 2, "most samples move ({moved} of {b})");
+        // The same seed: the same update; another seed: other offsets.
+        let mut again = Learner::new(&c).unwrap();
+        let m2 = again.update(&batch.as_batch(), &expert, &[]).unwrap();
+        assert_eq!(m1, m2);
+        let mut o = vec![(0, 0); b];
+        crate::augment::shift_offsets(10, 0, ShiftStream::Replay, pad, &mut o);
+        assert_ne!(o, learner.buf.shift.replay_offsets);
     }
 
     /// The scores of step 1, several steps per pass, are `D(s')` of each

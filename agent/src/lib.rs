@@ -14,6 +14,8 @@
 //! - [`expert`]: sampling expert and goal frames from demonstrations.
 //! - [`frame_stack`]: [`FrameStacker`], the actor's stacked observation
 //!   (`env.frame_stack`), and the stacking rule shared with the expert frames.
+//! - [`augment`]: DrQ's random shift of the learner's observations
+//!   (`d4pg.augment_shift`).
 //!
 //! # Using it
 //!
@@ -39,6 +41,7 @@
 //! `python learner/pytorch/make_update_fixture.py`.
 
 pub mod acting;
+pub mod augment;
 pub mod blob;
 pub mod checkpoint;
 pub mod distributional;
