@@ -46,7 +46,10 @@
 //! last step, and whether it ever held), the dense stage reached (the
 //! highest dense reward) and the parameter version. It publishes nothing:
 //! evaluation transitions are not training data, and the evaluator must not
-//! be throttled by the replay server's rate limiter.
+//! be throttled by the replay server's rate limiter. Its episode `i` starts
+//! from [`eval_episode_seed`]`(run.seed, i)`: evaluation seeds have
+//! [`EVAL_SEED_BIT`] set, training seeds have it clear.
+//!
 //!
 //! # Counters
 //!
@@ -399,6 +402,20 @@ pub struct EpisodeOutcome {
     pub interrupted: bool,
 }
 
+/// Set in every evaluation episode's seed and clear in every training
+/// episode's ([`Actor::next_episode_seed`]): the two sets of initial states
+/// never meet. (`actor record-demos` seeds its episodes `S + i`, small
+/// numbers with this bit clear.)
+pub const EVAL_SEED_BIT: u64 = 1 << 63;
+
+/// The seed of evaluation episode `episode` of the series `seed`:
+/// `EVAL_SEED_BIT | mix(mix(seed ^ 0x5EED_E7A1) + episode)` (splitmix64).
+/// The evaluation actor of a run uses the series `run.seed`, so
+/// `actor eval --seed <run.seed>` replays its episodes.
+pub fn eval_episode_seed(seed: u64, episode: u64) -> u64 {
+    EVAL_SEED_BIT | mix(mix(seed ^ 0x5EED_E7A1).wrapping_add(episode))
+}
+
 /// splitmix64: decorrelates seeds derived from (seed, actor id, ...).
 fn mix(mut x: u64) -> u64 {
     x = x.wrapping_add(0x9E37_79B9_7F4A_7C15);
@@ -570,9 +587,10 @@ impl<K: Sink> Actor<K> {
         self.policy.is_some()
     }
 
-    /// Draws the seed of the next training episode.
+    /// Draws the seed of the next training episode ([`EVAL_SEED_BIT`]
+    /// clear).
     pub fn next_episode_seed(&mut self) -> u64 {
-        self.rng.random()
+        self.rng.random::<u64>() & !EVAL_SEED_BIT
     }
 
     /// Runs one episode of at most `max_steps` steps from `seed`, stopping
@@ -936,7 +954,6 @@ fn eval_loop(
     };
     let per_round = u64::from(config.eval.episodes.max(1));
     let mut episode = 0u64;
-    let base_seed = mix(config.run.seed ^ 0x5EED_E7A1);
     let every = config.eval.round_every_learner_steps;
     let mut last_round_version: Option<u64> = None;
     while !actor.termination_requested() {
@@ -957,7 +974,7 @@ fn eval_loop(
             }
             last_round_version = Some(version);
         }
-        let seed = mix(base_seed.wrapping_add(episode));
+        let seed = eval_episode_seed(config.run.seed, episode);
         let version = actor.stats.param_version_applied;
         let started = Instant::now();
         let out = actor.run_episode(seed, config.eval.episode_steps, false)?;
@@ -1237,6 +1254,24 @@ mod tests {
             published.load(Ordering::Relaxed) > s.params_received,
             "the learner published faster than the actor received: {s:?}"
         );
+    }
+
+    #[test]
+    fn evaluation_and_training_seeds_never_meet() {
+        let config = smoke_config();
+        let mut actor = Actor::new(
+            config.clone(),
+            NullSink::new(config.observation_len()),
+            0,
+            false,
+        )
+        .unwrap();
+        for i in 0..1000 {
+            assert_eq!(actor.next_episode_seed() & EVAL_SEED_BIT, 0);
+            assert_ne!(eval_episode_seed(config.run.seed, i) & EVAL_SEED_BIT, 0);
+        }
+        assert_ne!(eval_episode_seed(1, 0), eval_episode_seed(1, 1));
+        assert_ne!(eval_episode_seed(1, 0), eval_episode_seed(2, 0));
     }
 
     #[test]
