@@ -193,10 +193,13 @@ pub fn load_expert_frames(path: &Path, image_size: u32) -> Result<ExpertFrames, 
 
 /// The expert frames `config` needs: those of `run.demos` when the reward
 /// uses a discriminator, none (`Ok(None)`, the file is not opened) for the
-/// task rewards alone.
+/// task rewards alone. They are sampled as observations of
+/// `env.frame_stack` frames of one demonstration, stacked as the replay
+/// server stacks the agent's.
 pub fn expert_frames_for(config: &Config) -> Result<Option<ExpertFrames>, TrainError> {
     if agent::reward::uses_discriminator(config.imitation.reward) {
-        load_expert_frames(&config.run.demos, config.env.image_size).map(Some)
+        let frames = load_expert_frames(&config.run.demos, config.env.image_size)?;
+        Ok(Some(frames.with_frame_stack(config.frame_stack())?))
     } else {
         Ok(None)
     }
@@ -236,6 +239,16 @@ impl Trainer {
         let learner = Learner::new(config)?;
         let b = config.d4pg.batch_size;
         let frame = agent::learning::frame_len(config);
+        if let Some(e) = &expert
+            && e.observation_len() != frame
+        {
+            return Err(agent::AgentError::LengthMismatch {
+                name: "expert observation bytes (env.frame_stack frames)",
+                expected: frame,
+                got: e.observation_len(),
+            }
+            .into());
+        }
         let goal_len = if agent::reward::uses_goal_discriminator(config.imitation.reward) {
             b * frame
         } else {

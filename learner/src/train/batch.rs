@@ -12,7 +12,8 @@ use agent::BatchBuffers;
 use protocol::Config;
 use protocol::replay_to_learner::BatchView;
 
-/// Checks that a batch has the shape the config (and so the learner) expects.
+/// Checks that a batch has the shape the config (and so the learner)
+/// expects: frames of `env.frame_stack` stacked frames each.
 pub fn check_shape(view: &BatchView<'_>, config: &Config) -> Result<(), TrainError> {
     let l = &view.layout;
     let checks = [
@@ -23,7 +24,11 @@ pub fn check_shape(view: &BatchView<'_>, config: &Config) -> Result<(), TrainErr
             agent::networks::action_dim(config.env.task),
             l.action_dim,
         ),
-        ("frame_bytes", config.observation_len(), l.frame_bytes),
+        (
+            "frame_bytes",
+            config.stacked_observation_len(),
+            l.frame_bytes,
+        ),
     ];
     for (field, expected, got) in checks {
         if expected != got {
@@ -121,6 +126,31 @@ mod tests {
         assert_eq!(out.steps, vec![3, 2]);
         assert_eq!(out.importance_weights, vec![1.0, 0.5]);
         assert_eq!(out.sparse_rewards[2], 1.0);
+    }
+
+    #[test]
+    fn stacked_frames_are_the_expected_frame_bytes() {
+        let mut config = Config::default();
+        config.env.frame_stack = 3;
+        let header = |channels: u32| BatchHeader {
+            batch_size: 64,
+            n_step: 5,
+            action_dim: 9,
+            frame_width: 64,
+            frame_height: 64,
+            frame_channels: channels,
+            ..Default::default()
+        };
+        for (channels, ok) in [(9, true), (3, false)] {
+            let h = header(channels);
+            let buf = AlignedBuffer::new(h.layout().total_bytes);
+            let view = BatchView::new(&h, buf.as_bytes()).unwrap();
+            assert_eq!(
+                check_shape(&view, &config).is_ok(),
+                ok,
+                "{channels} channels"
+            );
+        }
     }
 
     #[test]
