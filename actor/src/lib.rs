@@ -7,8 +7,14 @@
 //!   ([`preview`]).
 //! - `bench`: physics, rendering and acting throughput ([`bench`]).
 //! - `run`: one actor process of a distributed run ([`run`]).
+//! - `eval`: a checkpoint's deterministic policy on held-out episodes, as
+//!   one summary line, optionally an MCAP video ([`eval`]).
+//! - `export-policy`: a learner checkpoint's policy as a small policy-only
+//!   checkpoint ([`policy`]).
 
 pub mod bench;
+pub mod eval;
+pub mod policy;
 pub mod preview;
 pub mod record;
 pub mod run;
@@ -39,6 +45,10 @@ pub enum Command {
     Bench(bench::BenchArgs),
     /// One actor of a distributed run: act, publish transitions, pick up parameters.
     Run(run::RunArgs),
+    /// Evaluate a checkpoint's deterministic policy on held-out episodes.
+    Eval(eval::EvalArgs),
+    /// Write a learner checkpoint's policy as a policy-only checkpoint.
+    ExportPolicy(policy::ExportArgs),
 }
 
 /// Errors of the actor's commands.
@@ -59,6 +69,21 @@ pub enum ActorError {
         path: PathBuf,
         #[source]
         source: png::EncodingError,
+    },
+    /// (The cause names the file and the tensor; `main` prints the chain.)
+    #[error("checkpoint {path}")]
+    Checkpoint {
+        path: PathBuf,
+        #[source]
+        source: agent::AgentError,
+    },
+    #[error("checkpoint {path}: {reason}")]
+    NotACheckpoint { path: PathBuf, reason: String },
+    #[error("cannot read {path}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
     },
     #[error("cannot create {path}: {source}")]
     Create {
@@ -81,6 +106,8 @@ pub fn run(cli: Cli) -> Result<(), ActorError> {
         Command::Render(args) => preview::run(&args).map(|_| ()),
         Command::Bench(args) => bench::run(&args).map(|_| ()),
         Command::Run(args) => run::run(&args).map_err(ActorError::from),
+        Command::Eval(args) => eval::run(&args).map(|_| ()),
+        Command::ExportPolicy(args) => policy::export(&args).map(|_| ()),
     }
 }
 

@@ -19,13 +19,15 @@
 //! The walker's expert is a trained policy (paper section 7.6: D4PG from
 //! proprioceptive state to match a target velocity): `--policy` is the
 //! checkpoint directory of a `learner train` run (`RUN_DIR/checkpoint`, the
-//! newest checkpoint in it) and `--config` that run's config (its networks,
-//! `env.observation = "state"` and `env.target_speed`). Each episode runs
-//! the deterministic policy `pi(state)` (no noise) for `--max-steps` steps
-//! (default `env.episode_steps`, 300 in configs/walker.toml) and records the
-//! 64x64 frames (`--image-size`) with the state, action and reward of each
-//! step; `success` is the walker's predicate (at or above the target speed
-//! while standing) at the last step. The split is written as given.
+//! newest checkpoint in it; or any checkpoint [`crate::policy::load`]
+//! reads, a policy-only one included) and `--config` that run's config (its
+//! networks, `env.observation = "state"` and `env.target_speed`). Each
+//! episode runs the deterministic policy `pi(state)` (no noise) for
+//! `--max-steps` steps (default `env.episode_steps`, 300 in
+//! configs/walker.toml) and records the 64x64 frames (`--image-size`) with
+//! the state, action and reward of each step; `success` is the walker's
+//! predicate (at or above the target speed while standing) at the last
+//! step. The split is written as given.
 
 use crate::{ActorError, TaskArg, image_size_arg};
 use agent::ActingNetworks;
@@ -241,12 +243,9 @@ fn load_walker_policy(args: &RecordArgs) -> Result<(Config, ActingNetworks, u64)
             reason: "needs env.task = \"walker\" and env.observation = \"state\"".to_string(),
         });
     }
-    let mut learner = agent::Learner::new(&config)?;
-    let step = learner.restore(policy)?;
-    let mut blob = vec![0u8; learner.blob_len()];
-    let n = learner.write_blob(&mut blob)?;
-    let acting = ActingNetworks::from_blob(&blob[..n], &config)?;
-    Ok((config, acting, step))
+    let policy = crate::policy::load(policy, &config)?;
+    let acting = policy.networks(&config)?;
+    Ok((config, acting, policy.learner_step))
 }
 
 fn record_walker(args: &RecordArgs) -> Result<RecordSummary, ActorError> {

@@ -48,8 +48,8 @@
 //! evaluation transitions are not training data, and the evaluator must not
 //! be throttled by the replay server's rate limiter. Its episode `i` starts
 //! from [`eval_episode_seed`]`(run.seed, i)`: evaluation seeds have
-//! [`EVAL_SEED_BIT`] set, training seeds have it clear.
-//!
+//! [`EVAL_SEED_BIT`] set, training seeds have it clear. `actor eval`
+//! ([`crate::eval`]) evaluates a checkpoint the same way, offline.
 //!
 //! # Counters
 //!
@@ -587,6 +587,23 @@ impl<K: Sink> Actor<K> {
         self.policy.is_some()
     }
 
+    /// Acts with `policy` from now on (`actor eval`: networks loaded from a
+    /// checkpoint); its version becomes the applied parameter version.
+    pub fn set_policy(&mut self, policy: ActingNetworks) {
+        self.stats.param_version_applied = policy.param_version();
+        self.policy = Some(policy);
+    }
+
+    /// The environment (`actor eval --video` renders it between steps).
+    pub(crate) fn env_mut(&mut self) -> &mut dyn Env {
+        self.env.as_mut()
+    }
+
+    /// The task's action dimension.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
     /// Draws the seed of the next training episode ([`EVAL_SEED_BIT`]
     /// clear).
     pub fn next_episode_seed(&mut self) -> u64 {
@@ -785,6 +802,19 @@ pub struct Episode {
     /// The last transition (flag `LAST`) was sent.
     pub done: bool,
     pub outcome: EpisodeOutcome,
+}
+
+impl Episode {
+    /// The action of the last environment step (`a_{t-1}`; zeros before
+    /// the first), padded to [`ACTION_CAPACITY`].
+    pub fn last_action(&self) -> &[f32; ACTION_CAPACITY] {
+        &self.action
+    }
+
+    /// What the last environment step returned (rewards, success).
+    pub fn last_result(&self) -> &sim::StepResult {
+        &self.last_result
+    }
 }
 
 fn apply_blob(

@@ -1,4 +1,5 @@
-//! The real `actor` binary: record-demos, render and bad arguments.
+//! The real `actor` binary: record-demos, render, eval, export-policy and
+//! bad arguments.
 
 use demos::{DemoReader, Split};
 use std::path::Path;
@@ -342,7 +343,15 @@ fn walker_policy(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
          [d4pg]\nbatch_size = 4\natoms = 11\n[imitation]\nreward = \"dense\"\n",
     )
     .unwrap();
-    let config = protocol::Config::from_file(&config_path).unwrap();
+    let checkpoint = dir.join("checkpoint");
+    save_checkpoint(&config_path, &checkpoint);
+    (config_path, checkpoint)
+}
+
+/// A learner checkpoint of `config_path`'s networks after one update on a
+/// zero batch (nearly their initialisation) in `checkpoint`.
+fn save_checkpoint(config_path: &Path, checkpoint: &Path) {
+    let config = protocol::Config::from_file(config_path).unwrap();
     let mut learner = agent::Learner::new(&config).unwrap();
     // One update first: the learner checkpoints only after updates (its
     // Adam state exists from the first one on).
@@ -350,9 +359,7 @@ fn walker_policy(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
     batch.steps.iter_mut().for_each(|k| *k = 1);
     let expert = vec![0u8; config.d4pg.batch_size * config.observation_len()];
     learner.update(&batch.as_batch(), &expert, &[]).unwrap();
-    let checkpoint = dir.join("checkpoint");
-    learner.save_checkpoint(&checkpoint).unwrap();
-    (config_path, checkpoint)
+    learner.save_checkpoint(checkpoint).unwrap();
 }
 
 #[test]
@@ -436,4 +443,212 @@ fn record_demos_of_the_walker_runs_its_state_policy() {
     ]);
     assert!(!output.status.success());
     assert!(stderr(&output).contains("--policy"), "{}", stderr(&output));
+}
+
+fn smoke_config() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/smoke.toml")
+}
+
+#[test]
+fn eval_runs_a_checkpoint_policy_and_its_exported_policy_alike() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = smoke_config();
+    let checkpoint = dir.path().join("checkpoint");
+    save_checkpoint(&config, &checkpoint);
+    let eval = |checkpoint: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--config",
+            config.to_str().unwrap(),
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+        ];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let output = eval(&checkpoint, &["--json"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let summary = last_json_line(&output);
+    assert_eq!(summary["episodes"], 2, "{summary}");
+    assert_eq!(summary["seed"], 5);
+    assert_eq!(summary["learner_step"], 1);
+    assert_eq!(summary["task"], "stack");
+    assert_eq!(summary["observation"], "pixels");
+    assert_eq!(
+        summary["episode_steps"], 40,
+        "eval.episode_steps: {summary}"
+    );
+    let rate = summary["success_rate"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&rate), "{summary}");
+    assert!(summary["mean_return"].as_f64().unwrap().is_finite());
+    assert!(summary["mean_dense_stage"].as_f64().is_some(), "{summary}");
+    assert!(summary["mean_velocity"].is_null(), "Jaco: {summary}");
+    assert!(
+        summary["checkpoint"]
+            .as_str()
+            .unwrap()
+            .ends_with("step-000000000001"),
+        "the newest checkpoint of the directory: {summary}"
+    );
+    // The policy and the physics are deterministic.
+    assert_eq!(last_json_line(&eval(&checkpoint, &["--json"])), summary);
+
+    // The policy alone: a fraction of the checkpoint, the same episodes.
+    let policy = dir.path().join("policy");
+    let output = run(&[
+        "export-policy",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--out",
+        policy.to_str().unwrap(),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let export = last_json_line(&output);
+    assert_eq!(export["learner_step"], 1, "{export}");
+    let blob_bytes = std::fs::metadata(policy.join("policy.blob")).unwrap().len();
+    assert_eq!(export["bytes"], blob_bytes);
+    let params_bytes = std::fs::metadata(
+        checkpoint
+            .join("step-000000000001")
+            .join("params.safetensors"),
+    )
+    .unwrap()
+    .len();
+    assert!(
+        blob_bytes * 2 < params_bytes,
+        "policy {blob_bytes} bytes, checkpoint parameters {params_bytes}"
+    );
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(policy.join("policy.json")).unwrap()).unwrap();
+    assert_eq!(manifest["learner_step"], 1);
+    let output = eval(&policy, &["--json"]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let mut from_policy = last_json_line(&output);
+    assert_eq!(from_policy["checkpoint"], policy.to_str().unwrap());
+    from_policy["checkpoint"] = summary["checkpoint"].clone();
+    assert_eq!(from_policy, summary);
+
+    // Without --json: one readable line.
+    let output = eval(&policy, &[]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert_eq!(stdout.lines().count(), 1, "{stdout}");
+    assert!(stdout.contains("success rate"), "{stdout}");
+    assert!(stdout.contains("learner step 1"), "{stdout}");
+}
+
+#[test]
+fn eval_writes_its_episodes_as_a_video_foxglove_plays() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = smoke_config();
+    let checkpoint = dir.path().join("checkpoint");
+    save_checkpoint(&config, &checkpoint);
+    let video = dir.path().join("eval.mcap");
+    let output = run(&[
+        "eval",
+        "--config",
+        config.to_str().unwrap(),
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--json",
+        "--video",
+        video.to_str().unwrap(),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let summary = last_json_line(&output);
+    let reader = DemoReader::open(&video).unwrap();
+    assert!(reader.recovery().is_none());
+    assert_eq!(reader.info().task, "stack");
+    assert_eq!((reader.info().width, reader.info().height), (32, 32));
+    assert_eq!(reader.info().action_dim, 9);
+    let episodes = reader.episodes().to_vec();
+    assert_eq!(episodes.len(), 2);
+    let successes = episodes.iter().filter(|e| e.success).count() as f64;
+    assert_eq!(summary["success_rate"].as_f64().unwrap(), successes / 2.0);
+    for e in &episodes {
+        assert_eq!(e.split, Split::NonExpert);
+        assert_eq!(e.length, 40, "eval.episode_steps frames");
+        assert!(
+            e.seed >= 1 << 63,
+            "an evaluation seed, never a training one"
+        );
+        let frames = reader.load_frames(e.index).unwrap();
+        assert_eq!(frames.data.len(), 40 * 32 * 32 * 3);
+        assert!(frames.data.iter().any(|&p| p != 0), "rendered frames");
+        let steps = reader.load_steps(e.index).unwrap();
+        assert_eq!(steps.actions.len(), 40 * 9);
+        assert!(steps.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+    }
+    assert_ne!(episodes[0].seed, episodes[1].seed);
+}
+
+#[test]
+fn eval_errors_name_the_checkpoint_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = smoke_config();
+    let eval = |config: &Path, checkpoint: &Path| {
+        run(&[
+            "eval",
+            "--config",
+            config.to_str().unwrap(),
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--episodes",
+            "1",
+        ])
+    };
+    let missing = dir.path().join("nothing-here");
+    let output = eval(&config, &missing);
+    assert!(!output.status.success());
+    let text = stderr(&output);
+    assert!(text.contains("nothing-here"), "{text}");
+    assert!(text.contains("no such directory"), "{text}");
+    assert_eq!(text.lines().count(), 1, "one line: {text}");
+
+    let empty = dir.path().join("empty");
+    std::fs::create_dir(&empty).unwrap();
+    let text = stderr(&eval(&config, &empty));
+    assert!(text.contains("empty") && text.contains("LATEST"), "{text}");
+
+    // A checkpoint of other networks than the config's.
+    let checkpoint = dir.path().join("checkpoint");
+    save_checkpoint(&config, &checkpoint);
+    let policy = dir.path().join("policy");
+    assert!(
+        run(&[
+            "export-policy",
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--out",
+            policy.to_str().unwrap(),
+        ])
+        .status
+        .success()
+    );
+    let wider = dir.path().join("wider.toml");
+    let text = std::fs::read_to_string(&config)
+        .unwrap()
+        .replace("feature_dim = 32", "feature_dim = 24");
+    std::fs::write(&wider, text).unwrap();
+    let output = eval(&wider, &checkpoint);
+    assert!(!output.status.success());
+    let text = stderr(&output);
+    assert!(text.contains("params.safetensors"), "{text}");
+    assert!(text.contains("shape"), "{text}");
+    let output = eval(&wider, &policy);
+    assert!(!output.status.success());
+    let text = stderr(&output);
+    assert!(
+        text.contains(policy.join("policy.blob").to_str().unwrap()),
+        "{text}"
+    );
+    assert!(text.contains("shape"), "{text}");
 }
