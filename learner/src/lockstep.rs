@@ -114,13 +114,13 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     let mut config = config.clone();
     let seed = args.seed.unwrap_or(config.run.seed);
     config.run.seed = seed;
-    let backend = agent::select_backend(&config, config.learner.threads)?;
-    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let run_dir: Option<PathBuf> = args.run_dir.clone();
     if let Some(d) = &run_dir {
         std::fs::create_dir_all(d).map_err(crate::train::io_err(d))?;
     }
     let expert = expert_frames_for(&config)?;
+    let backend = agent::select_backend(&config, config.learner.threads)?;
+    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let mut trainer = Trainer::new(&config, expert, seed ^ 0x1EA2)?;
     if let Some(d) = &run_dir {
         trainer.write_metrics_to(&d.join("metrics.jsonl"))?;

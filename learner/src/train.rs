@@ -367,10 +367,10 @@ pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs").join(run_id.as_str()));
     std::fs::create_dir_all(&run_dir).map_err(io_err(&run_dir))?;
-    let backend = agent::select_backend(&config, config.learner.threads)?;
-    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
 
     let expert = expert_frames_for(&config)?;
+    let backend = agent::select_backend(&config, config.learner.threads)?;
+    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     match &expert {
         Some(e) => tracing::info!(
             demos = %config.run.demos.display(),
