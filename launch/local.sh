@@ -23,11 +23,17 @@
 #
 # Supervision: an actor that dies is restarted with the same id (counted as
 # actor_restarts); a learner or replay server that dies stops the run with a
-# message naming its log. On exit, Ctrl-C or the time limit every process
-# gets SIGTERM (actors first, then the learner, then the replay server, which
-# drains its queue), SIGKILL after a grace period, and is reaped; then the
-# run's leftover shared memory is removed and RUN_DIR/summary.json written
-# from the stats files every process writes when it stops.
+# message naming its log. Every exit the launcher reaps is one line of
+# RUN_DIR/exits.jsonl (process, kind, wait status, signal, phase run or
+# shutdown); summary.json counts them per kind as spontaneous_exits (a
+# non-zero status or a crash), killed_exits (SIGKILL, SIGTERM, SIGINT or
+# SIGHUP from a test or the user) and clean_exits.
+#
+# On exit, Ctrl-C or the time limit every process gets SIGTERM (actors
+# first, then the learner, then the replay server, which drains its queue),
+# SIGKILL after a grace period, and is reaped; then the run's leftover
+# shared memory is removed and RUN_DIR/summary.json written from the stats
+# files every process writes when it stops.
 #
 # Exit status: 0 for a run that ended as asked, 1 when a learner or replay
 # server died or a process could not start, 2 for bad arguments.
@@ -69,7 +75,7 @@ while [ $# -gt 0 ]; do
     --no-learner) with_learner=0; shift ;;
     --no-eval) with_eval=0; shift ;;
     --no-build) build=0; shift ;;
-    -h | --help) sed -n '2,32p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    -h | --help) sed -n '2,39p' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) die_usage "unknown argument \`$1\`" ;;
     esac
 done
@@ -147,6 +153,20 @@ declare -A restarts=()   # actor name -> restarts so far
 stopping=0
 exit_status=0
 start_ns=$(date +%s%N)
+exits_log="$run_dir/exits.jsonl"
+: >"$exits_log"
+
+# record_exit NAME STATUS PHASE: one line of exits.jsonl for a reaped
+# process (STATUS as `wait` gave it: 128 + N when signal N ended it).
+record_exit() {
+    local name=$1 status=$2 phase=$3 kind signal=null
+    case "$name" in actor-*) kind=actor ;; *) kind=$name ;; esac
+    if [ "$status" -gt 128 ]; then
+        signal="\"$(kill -l $((status - 128)) 2>/dev/null || echo $((status - 128)))\""
+    fi
+    printf '{"process":"%s","kind":"%s","status":%d,"signal":%s,"phase":"%s"}\n' \
+        "$name" "$kind" "$status" "$signal" "$phase" >>"$exits_log"
+}
 
 # start NAME STATS-FILE CMD...: one process, its output in RUN_DIR/NAME.log.
 start() {
@@ -182,7 +202,10 @@ stop_group() {
             log "$name did not stop within ${grace_s}s; SIGKILL"
             kill -KILL "${pid_of[$name]}" 2>/dev/null
         fi
-        [ -n "${pid_of[$name]:-}" ] && wait "${pid_of[$name]}" 2>/dev/null
+        if [ -n "${pid_of[$name]:-}" ]; then
+            wait "${pid_of[$name]}" 2>/dev/null
+            record_exit "$name" $? shutdown
+        fi
         unset "pid_of[$name]"
     done
 }
@@ -249,6 +272,7 @@ while [ -z "$reason" ]; do
     if ! alive replay; then
         wait "${pid_of[replay]}" 2>/dev/null
         rc=$?
+        record_exit replay "$rc" run
         unset "pid_of[replay]"
         reason="replay-server exited with status $rc; see $run_dir/replay.log"
         exit_status=1
@@ -257,6 +281,7 @@ while [ -z "$reason" ]; do
     if [ "$with_learner" = 1 ] && ! alive learner; then
         wait "${pid_of[learner]}" 2>/dev/null
         rc=$?
+        record_exit learner "$rc" run
         unset "pid_of[learner]"
         if [ "$rc" = 0 ]; then
             reason="learner finished (${learner_steps:-learner.max_steps} steps)"
@@ -271,6 +296,7 @@ while [ -z "$reason" ]; do
         if ! alive "$name"; then
             wait "${pid_of[$name]}" 2>/dev/null
             rc=$?
+            record_exit "$name" "$rc" run
             restarts[$name]=$((${restarts[$name]:-0} + 1))
             if [ "${restarts[$name]}" -gt "$max_restarts_per_actor" ]; then
                 reason="$name died $max_restarts_per_actor times (last status $rc); see $run_dir/$name.log"
@@ -284,6 +310,7 @@ while [ -z "$reason" ]; do
     if [ "$with_eval" = 1 ] && ! alive eval; then
         wait "${pid_of[eval]}" 2>/dev/null
         rc=$?
+        record_exit eval "$rc" run
         restarts[eval]=$((${restarts[eval]:-0} + 1))
         log "evaluation actor exited with status $rc; restarting it"
         start_eval

@@ -6,7 +6,10 @@
 //!   up from 0), kept current while it ran, so a killed one still counts;
 //! - `eval.rR.stats.json` and `eval.jsonl`: the evaluation actor;
 //! - `replay.stats.json`: the replay server's final counters;
-//! - `learner.stats.json`: the learner's.
+//! - `learner.stats.json`: the learner's;
+//! - `exits.jsonl`: one line per process exit the launcher saw (see
+//!   [`ExitRecord`]), counted per process kind as `spontaneous_exits`,
+//!   `killed_exits` and `clean_exits`.
 //!
 //! Every transition an actor published is either stored by the replay
 //! server or dropped for a named reason; `reconciled` checks
@@ -59,6 +62,55 @@ pub struct Dropped {
     pub lost_with_killed_actor: u64,
 }
 
+/// The process kinds of a run, the keys of the exit counts.
+pub const PROCESS_KINDS: [&str; 4] = ["actor", "eval", "learner", "replay"];
+
+/// Signals someone sends to stop a process (a test, the user, the
+/// launcher): a process they end was killed. Any other signal (SEGV, ABRT,
+/// BUS, ...) is the process's own crash.
+pub const STOP_SIGNALS: [&str; 4] = ["KILL", "TERM", "INT", "HUP"];
+
+/// One line of `exits.jsonl`, written by `launch/local.sh` for every
+/// process exit it reaps.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize)]
+pub struct ExitRecord {
+    /// `actor-K`, `eval`, `learner`, `replay`.
+    pub process: String,
+    /// `actor`, `eval`, `learner`, `replay`.
+    pub kind: String,
+    /// The status `wait` gave (128 + N for signal N).
+    pub status: i32,
+    /// The signal's name (`KILL`, `SEGV`, ...) when a signal ended it.
+    pub signal: Option<String>,
+    /// `run`: it exited while the run went on (the launcher restarts an
+    /// actor or the evaluator, and stops the run for the others);
+    /// `shutdown`: while the launcher stopped the run.
+    pub phase: String,
+}
+
+/// How a process ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExitCause {
+    /// By itself with a non-zero status, or by a signal of its own making
+    /// (a crash).
+    Spontaneous,
+    /// By one of [`STOP_SIGNALS`].
+    Killed,
+    /// By itself with status 0 (finished, or stopped cleanly on SIGTERM).
+    Clean,
+}
+
+impl ExitRecord {
+    /// How the process ended.
+    pub fn cause(&self) -> ExitCause {
+        match (&self.signal, self.status) {
+            (Some(signal), _) if STOP_SIGNALS.contains(&signal.as_str()) => ExitCause::Killed,
+            (None, 0) => ExitCause::Clean,
+            _ => ExitCause::Spontaneous,
+        }
+    }
+}
+
 /// `summary.json`.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct Summary {
@@ -89,6 +141,18 @@ pub struct Summary {
     pub actor_restarts: u64,
     /// Incarnations whose stats file was not final (killed).
     pub actor_incarnations_killed: u64,
+    /// Per process kind ([`PROCESS_KINDS`]): exits by the process itself
+    /// with a non-zero status, or crashes (a signal not in
+    /// [`STOP_SIGNALS`]), at any time; a healthy run has none. `null`
+    /// without `exits.jsonl` (a run not supervised by `launch/local.sh`).
+    pub spontaneous_exits: Option<BTreeMap<String, u64>>,
+    /// Per process kind: processes a stop signal ended while the run went
+    /// on (sent by a test or the user; the launcher's own stop at the end
+    /// is not counted).
+    pub killed_exits: Option<BTreeMap<String, u64>>,
+    /// Per process kind: exits with status 0 while the run went on (a
+    /// learner that finished its steps, an actor stopped with SIGTERM).
+    pub clean_exits: Option<BTreeMap<String, u64>>,
     /// Fraction of evaluation episodes that ended in success (null: none ran).
     pub eval_success_rate: Option<f64>,
     pub eval_episodes: u64,
@@ -275,6 +339,9 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
             s.eval_mean_dense_stage = Some(stage / n as f64);
         }
     }
+    if let Ok(text) = std::fs::read_to_string(dir.join("exits.jsonl")) {
+        count_exits(&mut s, &text);
+    }
     // Rates over the time each process was up (startup and the shutdown
     // grace period of the launcher excluded).
     s.env_steps_per_s = acting
@@ -297,6 +364,31 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
     }
     super::write_json_atomic(&dir.join("summary.json"), &s)?;
     Ok(s)
+}
+
+/// Counts the lines of `exits.jsonl` into `s` (lines that do not parse
+/// are skipped: a launcher killed mid-write leaves at most one).
+fn count_exits(s: &mut Summary, text: &str) {
+    let zero =
+        || -> BTreeMap<String, u64> { PROCESS_KINDS.iter().map(|k| (k.to_string(), 0)).collect() };
+    let (mut spontaneous, mut killed, mut clean) = (zero(), zero(), zero());
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let Ok(exit) = serde_json::from_str::<ExitRecord>(line) else {
+            continue;
+        };
+        let during_run = exit.phase == "run";
+        let counts = match exit.cause() {
+            ExitCause::Spontaneous => &mut spontaneous,
+            ExitCause::Killed if during_run => &mut killed,
+            ExitCause::Clean if during_run => &mut clean,
+            // The launcher stopping the run.
+            ExitCause::Killed | ExitCause::Clean => continue,
+        };
+        *counts.entry(exit.kind).or_default() += 1;
+    }
+    s.spontaneous_exits = Some(spontaneous);
+    s.killed_exits = Some(killed);
+    s.clean_exits = Some(clean);
 }
 
 #[cfg(test)]
@@ -421,6 +513,48 @@ mod tests {
             "transitions_lost_in_transit": 2}),
         );
         assert!(!summarize(&args(d)).unwrap().reconciled);
+    }
+
+    #[test]
+    fn spontaneous_exits_are_counted_apart_from_kills() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        replay(d, 0, 0, 0);
+        assert_eq!(summarize(&args(d)).unwrap().spontaneous_exits, None);
+        let line = |process: &str, kind: &str, status: i32, signal: Option<&str>, phase: &str| {
+            json!({"process": process, "kind": kind, "status": status,
+                   "signal": signal, "phase": phase})
+            .to_string()
+        };
+        let lines = [
+            // The ExceedsMaxBorrows exits: status 1, restarted.
+            line("actor-1", "actor", 1, None, "run"),
+            line("eval", "eval", 1, None, "run"),
+            // A test's kill -9, a user's SIGTERM (the actor exits 0).
+            line("actor-0", "actor", 137, Some("KILL"), "run"),
+            line("actor-0", "actor", 0, None, "run"),
+            // A crash is spontaneous, whatever the phase.
+            line("actor-1", "actor", 134, Some("ABRT"), "run"),
+            line("learner", "learner", 139, Some("SEGV"), "shutdown"),
+            // The launcher's stop: neither.
+            line("actor-1", "actor", 0, None, "shutdown"),
+            line("replay", "replay", 137, Some("KILL"), "shutdown"),
+            "{\"process\": \"actor-0\", \"kind\"".to_string(),
+        ];
+        std::fs::write(d.join("exits.jsonl"), lines.join("\n")).unwrap();
+        let s = summarize(&args(d)).unwrap();
+        let counts = |m: Option<BTreeMap<String, u64>>| {
+            let m = m.expect("exits.jsonl was read");
+            PROCESS_KINDS.map(|k| m[k])
+        };
+        // actor, eval, learner, replay
+        assert_eq!(counts(s.spontaneous_exits), [2, 1, 1, 0]);
+        assert_eq!(counts(s.killed_exits), [1, 0, 0, 0]);
+        assert_eq!(counts(s.clean_exits), [1, 0, 0, 0]);
+        let v: Value =
+            serde_json::from_str(&std::fs::read_to_string(d.join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(v["spontaneous_exits"]["eval"], 1);
     }
 
     #[test]
