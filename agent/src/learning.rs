@@ -870,8 +870,9 @@ impl Learner {
 
         phases.target_ms = lap(&mut clock);
 
-        // Expert and goal features that do not need the torso's cache.
-        let value_feats = matches!(self.disc_features, DiscFeatures::Value);
+        // Expert and goal features that do not need the torso's cache
+        // (none when the reward uses no discriminator: D is not trained then).
+        let value_feats = use_d && matches!(self.disc_features, DiscFeatures::Value);
         if value_feats {
             if !grad_to_torso {
                 obs.to_tensor(expert_frames, b, &mut buf.frames);
@@ -924,7 +925,7 @@ impl Learner {
         // 5a. D's agent half on value features (before the torso's backward).
         let mut d_loss = 0.0;
         let mut acc_agent = 0.0;
-        let acc_expert;
+        let mut acc_expert = 0.0;
         if value_feats {
             let (l, acc) = disc_half(
                 &mut self.disc,
@@ -972,8 +973,14 @@ impl Learner {
         phases.critic_ms = lap(&mut clock);
 
         // 5b. The rest of D (and D_goal).
-        match &mut self.disc_features {
-            DiscFeatures::Value => {
+        let disc_features = if use_d {
+            Some(&mut self.disc_features)
+        } else {
+            None
+        };
+        match disc_features {
+            None => {}
+            Some(DiscFeatures::Value) => {
                 if grad_to_torso {
                     obs.to_tensor(expert_frames, b, &mut buf.frames);
                     buf.expert_feats
@@ -994,7 +1001,7 @@ impl Learner {
                     self.encoder.backward(&buf.d_expert_grad);
                 }
             }
-            DiscFeatures::Own { net, trainable } => {
+            Some(DiscFeatures::Own { net, trainable }) => {
                 let trainable = *trainable;
                 buf.agent_feats.copy_from(if trainable {
                     net.forward(&buf.obs)

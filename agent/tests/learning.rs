@@ -160,7 +160,12 @@ fn discriminator_loss_gradient_matches_finite_differences() {
 #[test]
 fn discriminator_gradient_reaches_the_torso_only_when_asked() {
     let mut c = tiny_config();
-    c.imitation.reward = RewardKind::Sparse;
+    // A reward with D in it (with a task-only reward D is not trained),
+    // weighted so that the critic's target does not depend on D(s') (the
+    // finite differences below would see it; the target is a constant to
+    // the gradient).
+    c.imitation.reward = RewardKind::SparseImitation;
+    c.imitation.alpha = 1.0;
     let batch = random_batch(&c, 7);
     let expert = random_frames(&c, 8);
     let torso_grad = |c: &Config| {
@@ -798,4 +803,41 @@ fn cpc_features_plug_in_through_the_extension_point() {
         .discriminator_score(&frames[..frame_len(&c)])
         .unwrap();
     assert!((s - scores[0]).abs() < 1e-5, "{s} vs {}", scores[0]);
+}
+
+/// A reward with no discriminator (dense, sparse) runs no D pass at all:
+/// D's parameters are untouched by updates, its loss is 0, and an update
+/// costs fewer FLOPs than the same update with `sparse-imitation` (no
+/// expert-frame features, no D(s') on the next states).
+#[test]
+fn a_reward_without_a_discriminator_runs_no_discriminator() {
+    let mut c = tiny_config();
+    c.imitation.reward = RewardKind::Dense;
+    let batch = random_batch(&c, 3);
+    let expert = random_frames(&c, 4);
+    let mut l = Learner::new(&c).unwrap();
+    let disc = |l: &Learner| {
+        let mut v = Vec::new();
+        l.visit_params(&mut |p| {
+            if p.name.starts_with("discriminator.") {
+                v.extend_from_slice(&p.value)
+            }
+        });
+        v
+    };
+    let before = disc(&l);
+    assert!(!before.is_empty());
+    let f0 = nn::flops();
+    let m = l.update(&batch.as_batch(), &expert, &expert).unwrap();
+    let dense_flops = nn::flops() - f0;
+    l.update(&batch.as_batch(), &expert, &expert).unwrap();
+    assert_eq!(disc(&l), before);
+    assert_eq!(m.d_loss, 0.0);
+
+    c.imitation.reward = RewardKind::SparseImitation;
+    let mut l = Learner::new(&c).unwrap();
+    let f0 = nn::flops();
+    l.update(&batch.as_batch(), &expert, &expert).unwrap();
+    assert!(nn::flops() - f0 > dense_flops);
+    assert_ne!(disc(&l), before);
 }

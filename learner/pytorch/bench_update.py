@@ -194,7 +194,7 @@ def main():
             tf = t_enc(frames_to_tensor(boot))
             t_logits = t_critic(torch.cat([tf, t_policy(tf)], 1))
             target = project(torch.softmax(t_logits, 1), returns, boot_discount, z, d["v_min"], d["v_max"])
-            expert_feats = enc(frames_to_tensor(expert))
+            expert_feats = enc(frames_to_tensor(expert)) if use_d else None
             goal_feats = enc(frames_to_tensor(goal)) if use_goal else None
         # 3. Torso on s_t, policy loss (gradient into the policy only).
         feats = enc(frames_to_tensor(obs))
@@ -207,9 +207,12 @@ def main():
         per_sample = -(target * F.log_softmax(logits, 1)).sum(1)
         critic_loss = (weights * per_sample).mean()
         # 5. D (and D_goal).
-        la, le = disc(fd)[:, 0], disc(expert_feats)[:, 0]
-        d_loss = F.binary_cross_entropy_with_logits(la, torch.zeros(b)) + \
-            F.binary_cross_entropy_with_logits(le, torch.ones(b))
+        # (none when the reward uses no discriminator, as in ours)
+        d_loss = torch.zeros(())
+        if use_d:
+            la, le = disc(fd)[:, 0], disc(expert_feats)[:, 0]
+            d_loss = F.binary_cross_entropy_with_logits(la, torch.zeros(b)) + \
+                F.binary_cross_entropy_with_logits(le, torch.ones(b))
         if use_goal:
             ga, ge = goal_disc(fd)[:, 0], goal_disc(goal_feats)[:, 0]
             d_loss = d_loss + F.binary_cross_entropy_with_logits(ga, torch.zeros(b)) + \
