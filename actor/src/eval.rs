@@ -186,6 +186,7 @@ fn task_name(task: Task) -> &'static str {
 /// Runs `actor eval`, prints its line on stdout and returns the summary.
 pub fn run(args: &EvalArgs) -> Result<EvalSummary, ActorError> {
     let config = Config::from_file(&args.config)?;
+    agent::select_backend(&config, 1)?;
     let policy = crate::policy::load(&args.checkpoint, &config)?;
     let networks = policy.networks(&config)?;
     let steps = config.eval.episode_steps;

@@ -437,6 +437,9 @@ pub struct Actor<K: Sink> {
     early_termination: bool,
     /// `Some(state buffer)` when the observation is the state vector.
     state: Option<Vec<f32>>,
+    /// The policy's and D's input: the last `env.frame_stack` frames of the
+    /// episode (one frame travels to the replay server per step).
+    stacker: agent::FrameStacker,
     stats: ActorStats,
     stats_file: Option<StatsFile>,
     started: Instant,
@@ -501,6 +504,7 @@ impl<K: Sink> Actor<K> {
             early_termination,
             state: (config.env.observation == Observation::State)
                 .then(|| vec![0.0; protocol::config::state_dim(config.env.task)]),
+            stacker: agent::FrameStacker::new(&config),
             stats: ActorStats {
                 actor_id,
                 eval,
@@ -671,6 +675,7 @@ impl<K: Sink> Actor<K> {
             rng,
             noise,
             state,
+            stacker,
             stats,
             stats_file,
             started,
@@ -684,8 +689,13 @@ impl<K: Sink> Actor<K> {
                 agent::networks::state_to_bytes(state, frame);
             }
         }
+        let obs = if t == 0 {
+            stacker.reset(frame)?
+        } else {
+            stacker.push(frame)?
+        };
         let d_score = match (policy.as_mut(), early_termination) {
-            (Some(p), true) if t > 0 => p.discriminator_score(frame)?,
+            (Some(p), true) if t > 0 => p.discriminator_score(obs)?,
             _ => f32::NAN,
         };
         let mut step_flags = if t == 0 { flags::FIRST } else { 0 };
@@ -709,7 +719,7 @@ impl<K: Sink> Actor<K> {
                 policy.as_mut(),
                 rng,
                 noise,
-                frame,
+                obs,
                 &mut next_action[..action_dim],
             )?;
         }
@@ -900,6 +910,9 @@ fn choose_action(
 /// `actor run`: the whole process (also the body of `main`).
 pub fn run(args: &RunArgs) -> Result<(), RunError> {
     let config = Config::from_file(&args.config)?;
+    // Acting is one frame at a time on one thread, beside the learner's.
+    let backend = agent::select_backend(&config, 1)?;
+    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let run_id = RunId::new(&args.run_id)?;
     let mut actor =
         Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, args.actor_id, args.eval)?;

@@ -311,7 +311,8 @@ pub fn discriminator_head<R: Rng + ?Sized>(
 
 /// Converts `n` u8 frames of `channels` channels (`[N, S, S, C]`, row 0 at
 /// the top, as the renderer writes RGB frames; `C = 3k` for `k` stacked
-/// frames) into an NCHW tensor `[N, C, S, S]` scaled to `[0, 1]`, reusing
+/// frames) into a tensor `[N, C, S, S]` scaled to `[0, 1]` (NCHW on faer,
+/// NHWC, the frames' own order, when oneDNN runs the convolutions), reusing
 /// `out`'s allocation.
 pub fn frames_to_tensor(frames: &[u8], n: usize, size: usize, channels: usize, out: &mut Tensor) {
     let plane = size * size;
@@ -322,6 +323,15 @@ pub fn frames_to_tensor(frames: &[u8], n: usize, size: usize, channels: usize, o
     );
     out.resize(&[n, channels, size, size]);
     const SCALE: f32 = 1.0 / 255.0;
+    // oneDNN's convolutions read NHWC as it is: the frames' own order.
+    if nn::current_backend().0 == nn::Backend::OneDnn {
+        out.layout = nn::Layout::Nhwc;
+        for (d, &v) in out.data.iter_mut().zip(frames) {
+            *d = f32::from(v) * SCALE;
+        }
+        return;
+    }
+    out.layout = nn::Layout::Nchw;
     for (frame, dst) in frames
         .chunks_exact(plane * channels)
         .zip(out.data.chunks_exact_mut(plane * channels))

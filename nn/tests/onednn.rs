@@ -236,7 +236,7 @@ fn an_encoder_agrees_with_faer() {
     for threads in [1, 2] {
         compare("encoder", &|| encoder(11), &x, threads);
     }
-    // Above the 16-sample chunk of a oneDNN infer, not a multiple of it.
+    // A batch that is no power of two.
     let x = random(&[37, 3, 32, 32], 7);
     compare("encoder, batch 37", &|| encoder(12), &x, 2);
 }

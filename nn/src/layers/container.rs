@@ -8,16 +8,7 @@ pub struct Sequential {
     runner: Runner,
     /// The outputs of `infer`'s compiled runs (at most one per module).
     inferred: Vec<Tensor>,
-    /// oneDNN `infer` in chunks of samples: one chunk's input, and the
-    /// whole batch's output.
-    chunk: Tensor,
-    chunked: Tensor,
 }
-
-/// Samples per chunk of a oneDNN `infer` of image batches: a chunk's
-/// activations stay in the L2 cache between layers (a 64-sample batch of
-/// 32x32x32 activations is 8 MB, a 16-sample chunk 2 MB).
-const INFER_CHUNK: usize = 16;
 
 impl Sequential {
     /// A chain of `modules` (empty: the identity).
@@ -27,38 +18,7 @@ impl Sequential {
             identity: Tensor::default(),
             runner: Runner::default(),
             inferred: Vec::new(),
-            chunk: Tensor::default(),
-            chunked: Tensor::default(),
         }
-    }
-
-    /// `infer` on oneDNN of a batch of images larger than a chunk: each
-    /// chunk of samples through every module in turn (every module of this
-    /// crate computes each sample's output from that sample alone).
-    fn infer_chunked(&mut self, input: &Tensor) -> &Tensor {
-        let n = input.shape[0];
-        let per = input.len() / n;
-        let mut first = 0;
-        while first < n {
-            let m = INFER_CHUNK.min(n - first);
-            self.chunk.resize(&[&[m][..], &input.shape[1..]].concat());
-            self.chunk.layout = input.layout;
-            self.chunk
-                .data
-                .copy_from_slice(&input.data[first * per..(first + m) * per]);
-            let mut x: &Tensor = &self.chunk;
-            for module in self.modules.iter_mut() {
-                x = module.infer(x);
-            }
-            let out_per = x.len() / m;
-            if first == 0 {
-                self.chunked.resize(&[&[n][..], &x.shape[1..]].concat());
-                self.chunked.layout = x.layout;
-            }
-            self.chunked.data[first * out_per..(first + m) * out_per].copy_from_slice(&x.data);
-            first += m;
-        }
-        &self.chunked
     }
 
     /// Appends a module.
@@ -117,13 +77,6 @@ impl Module for Sequential {
     /// by sample (see the crate's `infer` module); every other module by its
     /// own `infer`.
     fn infer(&mut self, input: &Tensor) -> &Tensor {
-        if crate::onednn::active().is_some()
-            && input.shape.len() == 4
-            && input.shape[0] > INFER_CHUNK
-            && !self.modules.is_empty()
-        {
-            return self.infer_chunked(input);
-        }
         let Sequential {
             modules,
             identity,
