@@ -6,6 +6,7 @@ set -euo pipefail
 debian_packages=(
     libmujoco-dev       # MuJoCo 2.2.2 headers and libmujoco.so (FFI in sim/)
     libmujoco-samples   # mujoco-testspeed, the baseline of `actor bench`
+    libdnnl-dev         # oneDNN 2.6 (libdnnl.so.2): the bf16/AMX backend of nn (loaded at run time; faer without it)
     mesa-vulkan-drivers # lavapipe: software Vulkan for the wgpu renderer
     libvulkan1          # the Vulkan loader
     libegl1             # EGL loader for wgpu's GL backend
