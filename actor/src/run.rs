@@ -1227,6 +1227,65 @@ mod tests {
         assert_eq!((s.env_steps, s.published, s.delivered), (6, 7, 7));
     }
 
+    /// Early termination (Algorithm 1), as decided: the first step whose
+    /// `D(s')` falls below `beta` ends the episode there, sent with flags
+    /// `LAST | EARLY_TERMINATION` and discount 0 (terminal: no bootstrap).
+    /// A D that scores every state near 1 never ends an episode early.
+    #[test]
+    fn a_discriminator_score_below_beta_ends_the_episode_as_terminal() {
+        let mut config = smoke_config();
+        config.imitation.reward = protocol::config::RewardKind::SparseImitation;
+        config.imitation.early_termination = true;
+        config.imitation.early_termination_beta = 0.1;
+        // Networks whose D is a constant: sigmoid(bias) for every state.
+        let policy_with_d_bias = |bias: f32| {
+            let mut learner = agent::Learner::new(&config).unwrap();
+            learner.visit_params_mut(&mut |p| {
+                if p.name.starts_with("discriminator.") {
+                    let v = if p.name.ends_with(".bias") { bias } else { 0.0 };
+                    p.value.iter_mut().for_each(|x| *x = v);
+                }
+            });
+            let mut blob = vec![0u8; learner.blob_len()];
+            learner.write_blob(&mut blob).unwrap();
+            ActingNetworks::from_blob(&blob, &config).unwrap()
+        };
+        for (bias, ends_early) in [(-6.0, true), (6.0, false)] {
+            let run_id = RunId::new(&format!(
+                "actor-et-{}-{}",
+                std::process::id(),
+                ends_early as u8
+            ))
+            .unwrap();
+            let replay = ReplayLink::<local::Service>::open(&run_id, 1).unwrap();
+            let mut actor =
+                Actor::<ShmSink<local::Service>>::connect(config.clone(), &run_id, 0, false)
+                    .unwrap();
+            actor.set_policy(policy_with_d_bias(bias));
+            let out = actor.run_episode(11, 6, true).unwrap();
+            let mut seen = Vec::new();
+            while let Some(t) = replay.recv_transition().unwrap() {
+                seen.push(*t.header());
+            }
+            if ends_early {
+                // s_0 is never scored; s_1 already scores sigmoid(-6) < 0.1.
+                assert!(out.early_terminated);
+                assert_eq!(seen.len(), 2, "the reset frame and the terminated step");
+                let last = seen[1];
+                assert_eq!(last.flags, flags::LAST | flags::EARLY_TERMINATION);
+                assert_eq!(last.discount, 0.0);
+                assert!(last.d_score < 0.1);
+                assert_eq!(actor.stats().early_terminations, 1);
+            } else {
+                assert!(!out.early_terminated);
+                assert_eq!(seen.len(), 7);
+                assert_eq!(seen[6].flags, flags::LAST | flags::TRUNCATED);
+                assert_eq!(seen[6].discount, 1.0);
+                assert!(seen[1..].iter().all(|h| h.d_score > 0.9));
+            }
+        }
+    }
+
     /// A learner that publishes a blob on every step, far faster than the
     /// actor applies them (each pull loads one into the networks): a pull
     /// must never hold one sample while it takes the next, since the

@@ -102,6 +102,10 @@ pub struct Batch<'a> {
     /// Prioritized-replay importance weights (normalised by the replay
     /// server, typically to a maximum of 1): `[B]`.
     pub importance_weights: &'a [f32],
+    /// The `D(s_{t+j+1})` each actor computed for early termination, NaN
+    /// where it computed none: `[B, N]`. Read only with
+    /// `imitation.reward_from_actor_scores`.
+    pub actor_scores: &'a [f32],
 }
 
 /// An owned batch, for tests, benchmarks and the lockstep mode.
@@ -115,6 +119,7 @@ pub struct BatchBuffers {
     pub steps: Vec<u32>,
     pub bootstrap_discount: Vec<f32>,
     pub importance_weights: Vec<f32>,
+    pub actor_scores: Vec<f32>,
 }
 
 impl BatchBuffers {
@@ -132,6 +137,7 @@ impl BatchBuffers {
             steps: vec![n as u32; b],
             bootstrap_discount: vec![config.d4pg.discount.powi(n as i32); b],
             importance_weights: vec![1.0; b],
+            actor_scores: vec![f32::NAN; b * n],
         }
     }
 
@@ -146,6 +152,7 @@ impl BatchBuffers {
             steps: &self.steps,
             bootstrap_discount: &self.bootstrap_discount,
             importance_weights: &self.importance_weights,
+            actor_scores: &self.actor_scores,
         }
     }
 }
@@ -652,6 +659,7 @@ impl Learner {
             b,
             batch.importance_weights.len(),
         )?;
+        check_len("batch.actor_scores", b * n, batch.actor_scores.len())?;
         check_len("expert_frames", b * frame, expert.len())?;
         if uses_goal_discriminator(self.config.imitation.reward) {
             check_len("goal_frames", b * frame, goal.len())?;
@@ -735,8 +743,19 @@ impl Learner {
         let mut phases = PhaseTimes::default();
 
         // 1. D(s') and D_goal(s') on the next states, a few steps per pass
-        //    (each frame's score is the same per-sample computation).
-        if use_d {
+        //    (each frame's score is the same per-sample computation); or,
+        //    with imitation.reward_from_actor_scores, the actors' own scores
+        //    when every step of the batch has one.
+        let actor_scored = use_d
+            && !use_goal
+            && cfg.imitation.reward_from_actor_scores
+            && (0..b).all(|s| {
+                (0..batch.steps[s] as usize).all(|k| batch.actor_scores[s * n + k].is_finite())
+            });
+        if actor_scored {
+            buf.d_next[..b * n].copy_from_slice(&batch.actor_scores[..b * n]);
+        }
+        if use_d && !actor_scored {
             let steps_per_pass = next_state_steps_per_pass(b, n);
             for first in (0..n).step_by(steps_per_pass) {
                 let steps = first..(first + steps_per_pass).min(n);

@@ -633,6 +633,7 @@ fn update_matches_pytorch() {
             .collect(),
         bootstrap_discount: floats("batch.bootstrap_discount"),
         importance_weights: floats("batch.importance_weights"),
+        actor_scores: vec![f32::NAN; c.d4pg.batch_size * c.d4pg.n_step],
     };
     let m = learner
         .gradients(&batch.as_batch(), &bytes("expert"), &[])
@@ -840,4 +841,48 @@ fn a_reward_without_a_discriminator_runs_no_discriminator() {
     l.update(&batch.as_batch(), &expert, &expert).unwrap();
     assert!(nn::flops() - f0 > dense_flops);
     assert_ne!(disc(&l), before);
+}
+
+/// `imitation.reward_from_actor_scores` (a deviation, off by default): the
+/// imitation reward is the actors' own D(s') when every step has one, and
+/// is recomputed as without the option when one is missing (NaN).
+#[test]
+fn actor_scores_replace_the_recomputed_reward_only_when_all_are_there() {
+    let mut c = tiny_config();
+    c.imitation.reward = RewardKind::Imitation;
+    let mut batch = random_batch(&c, 5);
+    let expert = random_frames(&c, 6);
+    let n = c.d4pg.n_step;
+    for (i, s) in batch.actor_scores.iter_mut().enumerate() {
+        // Around 0.2, far from an untrained D's 0.5.
+        *s = 0.05 + 0.3 * ((i * 7) % 11) as f32 / 10.0;
+    }
+    let recomputed = Learner::new(&c)
+        .unwrap()
+        .gradients(&batch.as_batch(), &expert, &[])
+        .unwrap()
+        .mean_imitation_reward;
+    c.imitation.reward_from_actor_scores = true;
+    let from_actors = Learner::new(&c)
+        .unwrap()
+        .gradients(&batch.as_batch(), &expert, &[])
+        .unwrap()
+        .mean_imitation_reward;
+    let (mut sum, mut count) = (0.0f64, 0usize);
+    for s in 0..c.d4pg.batch_size {
+        for k in 0..batch.steps[s] as usize {
+            sum += f64::from(batch.actor_scores[s * n + k]);
+            count += 1;
+        }
+    }
+    assert!((f64::from(from_actors) - sum / count as f64).abs() < 1e-5);
+    assert!((from_actors - recomputed).abs() > 1e-3);
+    // One valid step unscored: the whole batch is recomputed.
+    batch.actor_scores[0] = f32::NAN;
+    let fallback = Learner::new(&c)
+        .unwrap()
+        .gradients(&batch.as_batch(), &expert, &[])
+        .unwrap()
+        .mean_imitation_reward;
+    assert_eq!(fallback, recomputed);
 }

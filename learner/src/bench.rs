@@ -113,6 +113,11 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
         .importance_weights
         .iter_mut()
         .for_each(|x| *x = rng.random_range(0.2..1.0));
+    // Read only with imitation.reward_from_actor_scores.
+    batch
+        .actor_scores
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(0.0..1.0));
     let frame = agent::learning::frame_len(config);
     let b = config.d4pg.batch_size;
     let expert: Vec<u8> = (0..b * frame).map(|_| rng.random()).collect();

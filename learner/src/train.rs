@@ -295,6 +295,9 @@ impl Trainer {
         let metrics =
             self.learner
                 .update(&self.buffers.as_batch(), &self.expert_buf, &self.goal_buf)?;
+        if metrics.step == 0 && nn::current_backend().0 == nn::Backend::OneDnn {
+            tracing::info!(kernels = ?nn::onednn_kernels(), "oneDNN kernels of the first update");
+        }
         for ((e, &key), &p) in self
             .entries
             .iter_mut()

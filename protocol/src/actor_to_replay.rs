@@ -12,10 +12,13 @@
 //! reason: [`flags::TERMINAL`] (a true terminal state: the actor sends
 //! `discount = 0`, no bootstrap), [`flags::TRUNCATED`] (the step limit) or
 //! [`flags::EARLY_TERMINATION`] (`D(s') < beta`, Algorithm 1 of the paper).
-//! Both truncations are *not* terminal: the actor sends `discount = 1` and
-//! the learner bootstraps from the last state, as Acme does for time limits.
-//! The replay server uses the per-step `discount` exactly as sent, so an
-//! actor that wants early termination to be terminal sends `discount = 0`.
+//! The step limit is *not* terminal: the actor sends `discount = 1` and the
+//! learner bootstraps from the last state, as Acme does for time limits.
+//! Early termination *is* terminal: the actor sends `discount = 0`, so the
+//! agent loses the (non-negative) imitation reward it would have collected,
+//! which is what makes leaving the expert's states costly (the paper is
+//! silent; bootstrapping would make the termination invisible to the
+//! critic). The replay server uses the per-step `discount` exactly as sent.
 
 use iceoryx2::prelude::ZeroCopySend;
 

@@ -332,6 +332,17 @@ pub struct ImitationConfig {
     /// Actors end an episode when D(s') falls below this (Algorithm 1).
     pub early_termination_beta: f32,
     pub early_termination: bool,
+    /// DEVIATION from the paper, off by default: the imitation reward of a
+    /// replayed step is the `D(s')` its actor computed for early
+    /// termination, with the parameters it held then (at most
+    /// `actor.param_pull_interval` steps older than its acting, plus the
+    /// step's age in replay), instead of `D(s')` recomputed with the
+    /// learner's current D. Saves the learner's N-step D(s') pass, about
+    /// half of an update at N = 5. Needs `early_termination = true` (the
+    /// actors score only then); a batch with a step no actor scored (NaN)
+    /// is recomputed as without the option; `goal-imitation` always
+    /// recomputes (D_goal is not scored by actors).
+    pub reward_from_actor_scores: bool,
     /// D_goal positives come from the last 1/M of each demonstration.
     pub goal_fraction_m: u32,
 }
@@ -349,6 +360,7 @@ impl Default for ImitationConfig {
             discriminator_clip_norm: 0.0,
             early_termination_beta: 0.1,
             early_termination: true,
+            reward_from_actor_scores: false,
             goal_fraction_m: 3,
         }
     }

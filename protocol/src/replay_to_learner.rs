@@ -21,8 +21,9 @@
 //!
 //! The N-step target of item `b` is
 //! `sum_{j<k} gamma^j (prod_{i<j} d_i) r_j + gamma^k (prod_{i<k} d_i) Q(s_{t+k})`:
-//! a terminal inside the sequence zeroes the bootstrap; a truncation (step
-//! limit, early termination) bootstraps from `s_{t+k}`.
+//! a terminal inside the sequence zeroes the bootstrap, and so does an early
+//! termination by `D(s') < beta` (the actor sends it with discount 0); a
+//! truncation at the step limit bootstraps from `s_{t+k}`.
 
 use crate::PROTOCOL_VERSION;
 use iceoryx2::prelude::ZeroCopySend;

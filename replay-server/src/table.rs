@@ -23,8 +23,9 @@
 //! slow actor on a small table) is abandoned and counted.
 //!
 //! Discounts and truncation: the per-step discount is stored as the actor
-//! sent it (0 at a terminal state, 1 otherwise, including the step limit and
-//! early termination by `D(s') < beta`, which therefore bootstrap).
+//! sent it: 0 at a terminal state and at an early termination by
+//! `D(s') < beta` (no bootstrap), 1 otherwise, including the step limit
+//! (which therefore bootstraps).
 //!
 //! Frame stacking (`env.frame_stack = k > 1`): a slot also links to its
 //! predecessor in the episode, and every frame of a batch (`s_t` and each

@@ -198,7 +198,9 @@ fn items_become_sampleable_only_when_complete() {
         InsertOutcome::Stored { items: 1 }
     );
     // the episode ends early: the pending items complete with fewer steps
-    let h = a.header(0, 4, flags::LAST | flags::EARLY_TERMINATION, 1.0);
+    // (sent with discount 0, as the actor sends it: early termination is
+    // terminal, see protocol::actor_to_replay)
+    let h = a.header(0, 4, flags::LAST | flags::EARLY_TERMINATION, 0.0);
     assert_eq!(
         t.insert(&h, &frame(0, 0, 4)),
         InsertOutcome::Stored { items: 3 }
@@ -210,8 +212,8 @@ fn items_become_sampleable_only_when_complete() {
     for (b, item) in items.iter().enumerate() {
         if item.2 + item.3 == 4 {
             assert_ne!(v.last_flags[b] & flags::EARLY_TERMINATION, 0);
-            // early termination bootstraps unless the actor said otherwise
-            assert_eq!(v.discounts[b * 3 + item.3 as usize - 1], 1.0);
+            // the table keeps the discount as sent: no bootstrap
+            assert_eq!(v.discounts[b * 3 + item.3 as usize - 1], 0.0);
         }
     }
 }

@@ -70,6 +70,7 @@ pub fn fill(view: &BatchView<'_>, gamma: f32, out: &mut BatchBuffers) {
     out.dense_rewards
         .copy_from_slice(&view.dense_rewards[..b * n]);
     out.importance_weights.copy_from_slice(&view.weights[..b]);
+    out.actor_scores.copy_from_slice(&view.d_scores[..b * n]);
 }
 
 #[cfg(test)]
