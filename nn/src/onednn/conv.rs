@@ -64,30 +64,44 @@ impl ConvShape {
     }
 }
 
+/// The forward primitive, its output NHWC f32 where oneDNN has a fast
+/// kernel for that, else in the layout it picks (`any`, reordered to NHWC
+/// after: in f32 the training forward has only a reference kernel for a
+/// fixed NHWC output).
 fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
-    let [src, wei, bias, dst] = s.any_mds(p);
+    let [src, wei, bias, nhwc_dst] = s.any_mds(p);
+    let (ho, wo) = s.out();
+    let any_dst = md(&[s.n, s.o, ho, wo], ffi::DT_F32, ffi::TAG_ANY);
     let (strides, pl, pr) = s.geometry();
-    let mut desc = ConvDesc([0; 5976]);
-    // SAFETY: valid descriptors and 2-element geometry arrays.
-    ok(
-        unsafe {
-            (api().api.dnnl_convolution_forward_desc_init)(
-                &mut desc,
-                prop,
-                ffi::CONVOLUTION_DIRECT,
-                &src,
-                &wei,
-                &bias,
-                &dst,
-                strides.as_ptr(),
-                pl.as_ptr(),
-                pr.as_ptr(),
-            )
-        },
-        "dnnl_convolution_forward_desc_init",
-    );
-    Prim::from_desc(&desc as *const _ as *const _, None, label)
-        .unwrap_or_else(|| panic!("oneDNN has no convolution for {s:?} in {}", p.name()))
+    let make = |dst: &MemoryDesc| {
+        let mut desc = ConvDesc([0; 5976]);
+        // SAFETY: valid descriptors and 2-element geometry arrays.
+        ok(
+            unsafe {
+                (api().api.dnnl_convolution_forward_desc_init)(
+                    &mut desc,
+                    prop,
+                    ffi::CONVOLUTION_DIRECT,
+                    &src,
+                    &wei,
+                    &bias,
+                    dst,
+                    strides.as_ptr(),
+                    pl.as_ptr(),
+                    pr.as_ptr(),
+                )
+            },
+            "dnnl_convolution_forward_desc_init",
+        );
+        Prim::from_desc(&desc as *const _ as *const _, None, "")
+    };
+    let prim = match make(&nhwc_dst) {
+        Some(prim) if !prim.is_reference() => prim,
+        _ => make(&any_dst)
+            .unwrap_or_else(|| panic!("oneDNN has no convolution for {s:?} in {}", p.name())),
+    };
+    prim.record(label);
+    prim
 }
 
 /// Inference: a forward primitive with its input, weight and output stages.
@@ -201,29 +215,35 @@ impl ConvTrain {
         let (ho, wo) = shape.out();
         let a_ddst = md(&[shape.n, shape.o, ho, wo], dt_of(precision), ffi::TAG_ANY);
         let data = input_grad.then(|| {
-            let mut desc = ConvDesc([0; 5976]);
-            // SAFETY: valid descriptors and geometry arrays.
-            ok(
-                unsafe {
-                    (api().api.dnnl_convolution_backward_data_desc_init)(
-                        &mut desc,
-                        ffi::CONVOLUTION_DIRECT,
-                        &u_src,
-                        &a_wei,
-                        &a_ddst,
-                        strides.as_ptr(),
-                        pl.as_ptr(),
-                        pr.as_ptr(),
-                    )
-                },
-                "dnnl_convolution_backward_data_desc_init",
-            );
-            let prim = Prim::from_desc(
-                &desc as *const _ as *const _,
-                Some(&fwd.fwd),
-                &format!("conv bwd-data {p}"),
-            )
-            .unwrap_or_else(|| panic!("oneDNN has no backward-data convolution for {shape:?}"));
+            // The input gradient in our layout where a fast kernel writes
+            // it, else in the one oneDNN picks (reordered after).
+            let make = |diff_src: &MemoryDesc| {
+                let mut desc = ConvDesc([0; 5976]);
+                // SAFETY: valid descriptors and geometry arrays.
+                ok(
+                    unsafe {
+                        (api().api.dnnl_convolution_backward_data_desc_init)(
+                            &mut desc,
+                            ffi::CONVOLUTION_DIRECT,
+                            diff_src,
+                            &a_wei,
+                            &a_ddst,
+                            strides.as_ptr(),
+                            pl.as_ptr(),
+                            pr.as_ptr(),
+                        )
+                    },
+                    "dnnl_convolution_backward_data_desc_init",
+                );
+                Prim::from_desc(&desc as *const _ as *const _, Some(&fwd.fwd), "")
+            };
+            let prim = match make(&u_src) {
+                Some(prim) if !prim.is_reference() => prim,
+                _ => make(&f32_any[0]).unwrap_or_else(|| {
+                    panic!("oneDNN has no backward-data convolution for {shape:?}")
+                }),
+            };
+            prim.record(&format!("conv bwd-data {p}"));
             let wei = Stage::input(&u_wei, &prim.md(ffi::QUERY_WEIGHTS_MD), false);
             let ddst = Stage::input(&u_dst, &prim.md(ffi::QUERY_DIFF_DST_MD), false);
             let dsrc = Stage::output(&prim.md(ffi::QUERY_DIFF_SRC_MD), &u_src);

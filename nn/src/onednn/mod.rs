@@ -522,6 +522,18 @@ impl Prim {
         Some(prim)
     }
 
+    /// Whether oneDNN fell back to its reference (scalar) implementation.
+    fn is_reference(&self) -> bool {
+        self.impl_name().starts_with("ref")
+    }
+
+    /// Records the implementation under `label` for [`kernels`].
+    fn record(&self, label: &str) {
+        if let Ok(mut k) = KERNELS.lock() {
+            k.insert(format!("{label}: {}", self.impl_name()));
+        }
+    }
+
     fn from_pd(pd: ffi::PrimitiveDesc) -> Prim {
         let mut raw = std::ptr::null_mut();
         // SAFETY: a live primitive descriptor.
