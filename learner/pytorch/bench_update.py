@@ -174,9 +174,9 @@ def main():
             if use_d:
                 for k in range(n):
                     feats = enc(frames_to_tensor(next_obs[:, k]))
-                    d_next[:, k] = torch.sigmoid(disc(feats)[:, 0])
+                    d_next[:, k] = torch.sigmoid(disc(feats)[:, 0].float())
                     if use_goal:
-                        goal_next[:, k] = torch.sigmoid(goal_disc(feats)[:, 0])
+                        goal_next[:, k] = torch.sigmoid(goal_disc(feats)[:, 0].float())
             if reward == "dense":
                 r = dense
             elif reward == "sparse":
@@ -193,28 +193,28 @@ def main():
             boot = next_obs[torch.arange(b), steps - 1]
             tf = t_enc(frames_to_tensor(boot))
             t_logits = t_critic(torch.cat([tf, t_policy(tf)], 1))
-            target = project(torch.softmax(t_logits, 1), returns, boot_discount, z, d["v_min"], d["v_max"])
+            target = project(torch.softmax(t_logits.float(), 1), returns, boot_discount, z, d["v_min"], d["v_max"])
             expert_feats = enc(frames_to_tensor(expert)) if use_d else None
             goal_feats = enc(frames_to_tensor(goal)) if use_goal else None
         # 3. Torso on s_t, policy loss (gradient into the policy only).
         feats = enc(frames_to_tensor(obs))
         fd = feats.detach()
-        q = (torch.softmax(critic(torch.cat([fd, policy(fd)], 1)), 1) * z).sum(1)
+        q = (torch.softmax(critic(torch.cat([fd, policy(fd)], 1)).float(), 1) * z).sum(1)
         policy_loss = -q.mean()
         policy_grads = torch.autograd.grad(policy_loss, list(policy.parameters()))
         # 4. Critic loss.
         logits = critic(torch.cat([feats, actions], 1))
-        per_sample = -(target * F.log_softmax(logits, 1)).sum(1)
+        per_sample = -(target * F.log_softmax(logits.float(), 1)).sum(1)
         critic_loss = (weights * per_sample).mean()
         # 5. D (and D_goal).
         # (none when the reward uses no discriminator, as in ours)
         d_loss = torch.zeros(())
         if use_d:
-            la, le = disc(fd)[:, 0], disc(expert_feats)[:, 0]
+            la, le = disc(fd)[:, 0].float(), disc(expert_feats)[:, 0].float()
             d_loss = F.binary_cross_entropy_with_logits(la, torch.zeros(b)) + \
                 F.binary_cross_entropy_with_logits(le, torch.ones(b))
         if use_goal:
-            ga, ge = goal_disc(fd)[:, 0], goal_disc(goal_feats)[:, 0]
+            ga, ge = goal_disc(fd)[:, 0].float(), goal_disc(goal_feats)[:, 0].float()
             d_loss = d_loss + F.binary_cross_entropy_with_logits(ga, torch.zeros(b)) + \
                 F.binary_cross_entropy_with_logits(ge, torch.ones(b))
         critic_opt.zero_grad(set_to_none=False)
