@@ -241,7 +241,7 @@ done
 log "plotting into $out"
 if [ "$walker" = 1 ]; then
     target_speed=$("$frozen/target/release/learner" config-get --config "$run_dir/config.toml" env.target_speed) || exit 1
-    python3 "$repo/launch/plot_curves.py" --walker --target-speed "$target_speed" --out "$out" \
+    python3 "$repo/launch/plot_curves.py" --walker --target-speed "$target_speed" --out "$out" --config "$config" \
         --minutes "$minutes" --commit "$commit" --load "$(cut -d' ' -f1-3 /proc/loadavg)" "${plot_args[@]}"
 else
     python3 "$repo/launch/plot_curves.py" --out "$out" --minutes "$minutes" --commit "$commit" "${plot_args[@]}"

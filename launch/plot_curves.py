@@ -32,6 +32,7 @@ import argparse
 import json
 import math
 import os
+import re
 import sys
 
 import matplotlib
@@ -166,6 +167,7 @@ def load_variant(name, run_dir, last_k):
             final["last100_mean_imitation_reward"] = mean_of("mean_imitation_reward")
     return {
         "name": name,
+        "dir": run_dir,
         "episodes": episodes,
         "wall_min": [t / 60.0 for t in wall],
         "stages": stages,
@@ -396,7 +398,14 @@ def walker_main(args, name, run_dir):
             if handles:
                 ax.legend(fontsize=8, loc="upper left")
     mins = f"{args.minutes:g} min" if args.minutes is not None else ""
-    title = (f"Walker from proprioceptive state (D4PG, configs/walker.toml, target "
+    # What the agent saw, from the run's own config.
+    run_config = os.path.join(v["dir"], "config.toml") if "dir" in v else None
+    observation = "state"
+    if run_config and os.path.exists(run_config):
+        if re.search(r'^\s*observation\s*=\s*"pixels"', open(run_config).read(), re.M):
+            observation = "pixels"
+    seen = "64x64 video" if observation == "pixels" else "proprioceptive state"
+    title = (f"Walker from {seen} (D4PG, {args.config}, target "
              f"{target:g} m/s), {mins}")
     if args.commit:
         title += f", commit {args.commit}"
@@ -415,7 +424,8 @@ def walker_main(args, name, run_dir):
 
     result = {
         "benchmark": "learning-curves --walker",
-        "task": "walker (state)",
+        "task": f"walker ({observation})",
+        "config": args.config,
         "minutes": args.minutes,
         "commit": args.commit,
         "load_at_end": args.load,
@@ -448,6 +458,7 @@ def main():
     ap.add_argument("--last", type=int, default=10,
                     help="final figures over the last K evaluation episodes (default 10: one round of eval.episodes)")
     ap.add_argument("--commit", default=None)
+    ap.add_argument("--config", default="configs/walker.toml", help="the runs' config (for the title)")
     ap.add_argument("runs", nargs="+", metavar="NAME=RUN_DIR")
     args = ap.parse_args()
 
