@@ -497,8 +497,8 @@ impl Default for EvalConfig {
     fn default() -> Self {
         Self {
             episode_steps: 500,
-            episodes: 10,
-            round_every_learner_steps: 200,
+            episodes: 5,
+            round_every_learner_steps: 1_200,
         }
     }
 }
