@@ -88,6 +88,7 @@ fn compare_in(
     x: &Tensor,
     threads: usize,
     layout: Layout,
+    bf16_products: bool,
 ) {
     set_threads(threads);
     let want = with_backend(Backend::Faer, Precision::F32, || {
@@ -99,6 +100,15 @@ fn compare_in(
         let got =
             with_backend(Backend::OneDnn, precision, || pass(make().as_mut(), &xl, 7)).unwrap();
         let tol = tolerance(precision);
+        // With products on oneDNN, bf16 rounding shows in the output: the
+        // oneDNN path really ran (agreeing with faer alone would also hold
+        // for faer itself).
+        if bf16_products && precision == Precision::Bf16 {
+            assert!(
+                rel_l2(&got.out, &want.out) > 0.0,
+                "{label}: bf16 output equals faer's bit for bit"
+            );
+        }
         for (what, g, w) in [
             ("forward", &got.out, &want.out),
             ("infer", &got.inferred, &want.out),
@@ -118,7 +128,7 @@ fn compare_in(
 }
 
 fn compare(label: &str, make: &dyn Fn() -> Box<dyn Module>, x: &Tensor, threads: usize) {
-    compare_in(label, make, x, threads, Layout::Nchw);
+    compare_in(label, make, x, threads, Layout::Nchw, true);
 }
 
 fn conv(c: usize, o: usize, stride: usize, seed: u64) -> Box<dyn Module> {
@@ -151,6 +161,7 @@ fn convolutions_agree_with_faer() {
                     &x,
                     threads,
                     layout,
+                    true,
                 );
             }
         }
@@ -256,7 +267,14 @@ fn instance_norm_on_nhwc_agrees_with_nchw() {
     };
     let x = random(&[3, 5, 6, 7], 8);
     for threads in [1, 2] {
-        compare_in("instance norm + ELU", &make, &x, threads, Layout::Nhwc);
+        compare_in(
+            "instance norm + ELU",
+            &make,
+            &x,
+            threads,
+            Layout::Nhwc,
+            false,
+        );
     }
 }
 

@@ -38,9 +38,6 @@ pub struct Conv2d {
     dnnl_infer: Vec<ConvInfer>,
 }
 
-/// Inference shapes whose oneDNN primitives a layer keeps.
-const DNNL_INFER_SHAPES: usize = 6;
-
 /// Per-thread working memory.
 #[derive(Default)]
 struct Scratch {
@@ -174,6 +171,22 @@ impl Conv2d {
         conv_sample(&self.weight.value, &self.bias.value, &g, x, out, cols);
     }
 
+    /// `[N, C, H, W]` of an input, checked against the layer.
+    fn check_input(&self, input: &Tensor) -> [usize; 4] {
+        let &[n, c, h, w] = input.shape.as_slice() else {
+            panic!(
+                "{}: Conv2d expects NCHW input, got shape {:?}",
+                self.weight.name, input.shape
+            );
+        };
+        assert_eq!(
+            c, self.in_ch,
+            "{}: input has {c} channels, expected {}",
+            self.weight.name, self.in_ch
+        );
+        [n, c, h, w]
+    }
+
     /// Multiply-adds of one forward at `g`.
     fn macs(&self, g: &Geometry) -> usize {
         g.n * self.out_ch * g.pixels() * g.c * 9
@@ -218,37 +231,18 @@ impl Conv2d {
 
     /// `infer` on oneDNN, with primitives kept for the last few shapes.
     fn infer_dnnl(&mut self, input: &Tensor, precision: crate::onednn::Precision) {
-        let &[n, c, h, w] = input.shape.as_slice() else {
-            panic!(
-                "{}: Conv2d expects NCHW input, got shape {:?}",
-                self.weight.name, input.shape
-            );
-        };
-        assert_eq!(
-            c, self.in_ch,
-            "{}: input has {c} channels, expected {}",
-            self.weight.name, self.in_ch
-        );
+        let [n, c, h, w] = self.check_input(input);
         let shape = self.dnnl_shape(n, h, w, input.layout);
-        let at = match self
-            .dnnl_infer
-            .iter()
-            .position(|p| p.shape == shape && p.precision() == precision)
-        {
-            Some(i) => i,
-            None => {
-                if self.dnnl_infer.len() >= DNNL_INFER_SHAPES {
-                    self.dnnl_infer.remove(0);
-                }
-                self.dnnl_infer.push(ConvInfer::new(shape, precision));
-                self.dnnl_infer.len() - 1
-            }
-        };
         let (ho, wo) = self.output_size(h, w);
+        let plan = crate::onednn::cached_plan(
+            &mut self.dnnl_infer,
+            |p| p.shape == shape && p.precision() == precision,
+            || ConvInfer::new(shape, precision),
+        );
         crate::count_flops(n * self.out_ch * ho * wo * c * 9);
         self.inferred.resize(&[n, self.out_ch, ho, wo]);
         self.inferred.layout = Layout::Nhwc;
-        self.dnnl_infer[at].run(
+        plan.run(
             &input.data,
             &self.weight.value,
             &self.bias.value,
@@ -293,17 +287,7 @@ fn for_each_share<F>(
 
 impl Module for Conv2d {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
-        let &[n, c, h, w] = input.shape.as_slice() else {
-            panic!(
-                "{}: Conv2d expects NCHW input, got shape {:?}",
-                self.weight.name, input.shape
-            );
-        };
-        assert_eq!(
-            c, self.in_ch,
-            "{}: input has {c} channels, expected {}",
-            self.weight.name, self.in_ch
-        );
+        let [n, c, h, w] = self.check_input(input);
         let (ho, wo) = self.output_size(h, w);
         let g = Geometry {
             n,

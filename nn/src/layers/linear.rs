@@ -21,9 +21,6 @@ pub struct Linear {
     dw_scratch: Vec<f32>,
 }
 
-/// Row counts whose oneDNN inference plans a layer keeps.
-const DNNL_INFER_SHAPES: usize = 6;
-
 impl Linear {
     /// A layer with PyTorch's default initialisation; parameters are named
     /// `{name}.weight` and `{name}.bias`.
@@ -92,18 +89,8 @@ fn apply(
     out: &mut Tensor,
 ) {
     let (o, i) = (weight.shape[0], weight.shape[1]);
-    assert_eq!(
-        input.cols(),
-        i,
-        "{}: input shape {:?}, expected last dimension {i}",
-        weight.name,
-        input.shape
-    );
     let rows = input.rows();
-    out_shape.clear();
-    out_shape.extend_from_slice(&input.shape[..input.shape.len().saturating_sub(1)]);
-    out_shape.push(o);
-    out.resize(out_shape);
+    out_shape_of(input, o, out_shape, out);
     gemm(
         &mut out.data,
         rows,
@@ -137,13 +124,13 @@ impl Linear {
 
 impl Module for Linear {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
+        self.check_input(input);
         let rows = input.rows();
         crate::count_flops(rows * self.weight.len());
         if let Some(p) = dnnl_for(&self.weight, rows) {
-            self.check_input(input);
             let (i, o) = (self.in_dim(), self.out_dim());
             if !matches!(&self.dnnl_train, Some(t) if t.rows == rows && t.precision == p) {
-                self.dnnl_train = Some(LinearPlan::new(rows, i, o, p));
+                self.dnnl_train = Some(LinearPlan::new(rows, i, o, p, true));
             }
             out_shape_of(input, o, &mut self.out_shape, &mut self.out);
             let plan = self.dnnl_train.as_ref().expect("made above");
@@ -170,27 +157,18 @@ impl Module for Linear {
     }
 
     fn infer(&mut self, input: &Tensor) -> &Tensor {
+        self.check_input(input);
         let rows = input.rows();
         crate::count_flops(rows * self.weight.len());
         if let Some(p) = dnnl_for(&self.weight, rows) {
-            self.check_input(input);
             let (i, o) = (self.in_dim(), self.out_dim());
-            let at = match self
-                .dnnl_infer
-                .iter()
-                .position(|t| t.rows == rows && t.precision == p)
-            {
-                Some(k) => k,
-                None => {
-                    if self.dnnl_infer.len() >= DNNL_INFER_SHAPES {
-                        self.dnnl_infer.remove(0);
-                    }
-                    self.dnnl_infer.push(LinearPlan::new(rows, i, o, p));
-                    self.dnnl_infer.len() - 1
-                }
-            };
+            let plan = crate::onednn::cached_plan(
+                &mut self.dnnl_infer,
+                |t| t.rows == rows && t.precision == p,
+                || LinearPlan::new(rows, i, o, p, false),
+            );
             out_shape_of(input, o, &mut self.out_shape, &mut self.inferred);
-            self.dnnl_infer[at].forward(
+            plan.forward(
                 &input.data,
                 &self.weight.value,
                 &self.bias.value,
@@ -217,13 +195,13 @@ impl Module for Linear {
         );
         let rows = self.input.rows();
         crate::count_flops(2 * rows * self.weight.len());
-        if self.dnnl_forward {
-            for row in grad_output.data.chunks_exact(o) {
-                for (gb, &g) in self.bias.grad.iter_mut().zip(row) {
-                    *gb += g;
-                }
+        for row in grad_output.data.chunks_exact(o) {
+            for (gb, &g) in self.bias.grad.iter_mut().zip(row) {
+                *gb += g;
             }
-            self.grad_in.resize(&self.input.shape);
+        }
+        self.grad_in.resize(&self.input.shape);
+        if self.dnnl_forward {
             self.dw_scratch.resize(o * i, 0.0);
             let plan = self.dnnl_train.as_mut().expect("the forward made it");
             plan.backward(
@@ -248,12 +226,6 @@ impl Module for Linear {
             false,
             true,
         );
-        for row in grad_output.data.chunks_exact(o) {
-            for (gb, &g) in self.bias.grad.iter_mut().zip(row) {
-                *gb += g;
-            }
-        }
-        self.grad_in.resize(&self.input.shape);
         gemm(
             &mut self.grad_in.data,
             rows,

@@ -59,8 +59,15 @@ struct Backward {
 }
 
 impl LinearPlan {
-    /// `rows x input -> rows x output`.
-    pub fn new(rows: usize, input: usize, output: usize, precision: Precision) -> Self {
+    /// `rows x input -> rows x output`; `train`: keeps the converted input
+    /// for [`LinearPlan::backward`] (an inference plan does not).
+    pub fn new(
+        rows: usize,
+        input: usize,
+        output: usize,
+        precision: Precision,
+        train: bool,
+    ) -> Self {
         let dt = dt_of(precision);
         let p = precision.name();
         let f = ffi::DT_F32;
@@ -73,7 +80,7 @@ impl LinearPlan {
         let y_md = md(&[rows, output], f, ffi::TAG_AB);
         let fwd = matmul(&x_prim, &w_any, Some(&b_md), &y_md, &format!("matmul {p}"));
         LinearPlan {
-            x: Stage::input(&x_user, &x_prim, true),
+            x: Stage::input(&x_user, &x_prim, train),
             w: Stage::input(&w_user, &fwd.md(ffi::QUERY_WEIGHTS_MD), false),
             bias: Mem::user(&b_md),
             y: Stage::output(&fwd.md(ffi::QUERY_DST_MD), &y_md),

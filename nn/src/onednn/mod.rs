@@ -363,6 +363,29 @@ fn check(status: ffi::Status, what: &str) -> Result<(), String> {
     }
 }
 
+/// Inference shapes (batch sizes) whose primitives a layer keeps.
+const INFER_SHAPES: usize = 6;
+
+/// The plan in `cache` that `fits`, or a new one from `make` (the oldest is
+/// dropped past [`INFER_SHAPES`]): a layer's inference primitives by shape.
+pub(crate) fn cached_plan<T>(
+    cache: &mut Vec<T>,
+    fits: impl Fn(&T) -> bool,
+    make: impl FnOnce() -> T,
+) -> &mut T {
+    let at = match cache.iter().position(fits) {
+        Some(i) => i,
+        None => {
+            if cache.len() >= INFER_SHAPES {
+                cache.remove(0);
+            }
+            cache.push(make());
+            cache.len() - 1
+        }
+    };
+    &mut cache[at]
+}
+
 /// The loaded context; only called where [`active`] said oneDNN is in use
 /// (which required it to load).
 fn api() -> &'static Ctx {
