@@ -199,7 +199,7 @@ impl ConvTrain {
             &format!("conv fwd {p}"),
         );
         let [u_src, u_wei, u_bias, u_dst] = shape.user_mds();
-        let [a_src, a_wei, a_bias, a_dst] = shape.any_mds(precision);
+        let [a_src, a_wei, ..] = shape.any_mds(precision);
         let f32_any = shape.any_mds(Precision::F32);
         let (strides, pl, pr) = shape.geometry();
         let fwd = ConvInfer {
@@ -250,7 +250,6 @@ impl ConvTrain {
             (prim, wei, ddst, dsrc)
         });
         let mut desc = ConvDesc([0; 5976]);
-        let _ = (a_dst, a_bias);
         // SAFETY: valid descriptors and geometry arrays.
         ok(
             unsafe {
