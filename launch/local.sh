@@ -5,15 +5,16 @@
 #
 # Usage:
 #   launch/local.sh [--config FILE] [--actors N] [--run-dir DIR]
-#                   [--minutes M | --learner-steps S] [--run-id ID]
+#                   [--minutes M] [--learner-steps S] [--run-id ID]
 #                   [--demo-episodes E] [--no-learner] [--no-eval] [--no-build]
 #
 #   --config FILE      run config (default configs/cpu.toml)
 #   --actors N         training actors (default: run.actors of the config)
 #   --run-dir DIR      logs, stats, checkpoints, summary.json (default runs/<run-id>)
 #   --minutes M        stop after M minutes (may be fractional)
-#   --learner-steps S  stop when the learner has done S updates
-#                      (neither: run until Ctrl-C)
+#   --learner-steps S  stop when the learner has done S updates (counting
+#                      the updates before a resume from RUN_DIR/checkpoint)
+#                      (both: whichever comes first; neither: until Ctrl-C)
 #   --run-id ID        prefixes every shared-memory service (default: local-<pid>)
 #   --demo-episodes E  episodes to record when run.demos is missing (default 20)
 #   --no-learner       acting alone: replay server and actors only (scaling bench)
@@ -59,7 +60,7 @@ max_restarts_per_actor=${LOCAL_MAX_RESTARTS:-20}
 
 die_usage() {
     echo "local.sh: $*" >&2
-    echo "usage: launch/local.sh [--config FILE] [--actors N] [--run-dir DIR] [--minutes M | --learner-steps S] [--run-id ID] [--demo-episodes E] [--no-learner] [--no-eval] [--no-build]" >&2
+    echo "usage: launch/local.sh [--config FILE] [--actors N] [--run-dir DIR] [--minutes M] [--learner-steps S] [--run-id ID] [--demo-episodes E] [--no-learner] [--no-eval] [--no-build]" >&2
     exit 2
 }
 
@@ -80,7 +81,6 @@ while [ $# -gt 0 ]; do
     esac
 done
 
-[ -n "$minutes" ] && [ -n "$learner_steps" ] && die_usage "give --minutes or --learner-steps, not both"
 [ -n "$actors" ] && ! [[ "$actors" =~ ^[0-9]+$ ]] && die_usage "--actors must be a whole number, got \`$actors\`"
 [ -n "$learner_steps" ] && ! [[ "$learner_steps" =~ ^[1-9][0-9]*$ ]] && die_usage "--learner-steps must be a positive whole number, got \`$learner_steps\`"
 [ -n "$minutes" ] && ! [[ "$minutes" =~ ^[0-9]*\.?[0-9]+$ ]] && die_usage "--minutes must be a number, got \`$minutes\`"

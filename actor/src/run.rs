@@ -237,6 +237,9 @@ pub struct EvalEpisode {
     /// the walker; `null` for tasks that do not move).
     pub mean_velocity: Option<f64>,
     pub time_s: f64,
+    /// Wall clock when the episode ended (seconds since the Unix epoch):
+    /// places the episode on a run's wall-time axis, across resumes.
+    pub unix_s: f64,
 }
 
 /// Where an actor's transitions go. The frame of each transition is
@@ -1036,6 +1039,9 @@ fn eval_loop(
             dense_return: out.dense_return,
             mean_velocity: out.mean_velocity,
             time_s: started.elapsed().as_secs_f64(),
+            unix_s: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0.0, |d| d.as_secs_f64()),
         };
         tracing::info!(
             episode,

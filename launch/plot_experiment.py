@@ -1,0 +1,98 @@
+#!/usr/bin/env python3
+"""Plot an experiment's results.json (launch/experiment.sh) in the style of the paper's figures.
+
+Usage: python3 launch/plot_experiment.py RESULTS.json OUT.png
+
+One mean curve per arm over its seeds' evaluation rounds with a band from
+the lowest to the highest seed, against learner steps and against wall
+time; the task's measure on top (mean torso velocity for the walker, the
+dense stage reached for Jaco), the evaluation return below. Each seed's
+curve is interpolated onto a common grid up to the shortest seed's last
+round, so the band never mixes a missing seed in. The legend gives each
+arm's finished seeds and mean final evaluation.
+"""
+
+import json
+import sys
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def band(runs, x_key, y_key):
+    curves = []
+    for r in runs:
+        pts = [(p[x_key], p[y_key]) for p in r.get("curve", []) if p.get(y_key) is not None]
+        if len(pts) >= 2:
+            curves.append(np.array(pts, dtype=float))
+    if not curves:
+        return None
+    hi = min(c[-1, 0] for c in curves)
+    lo = max(c[0, 0] for c in curves)
+    if hi <= lo:
+        c = curves[0]
+        return c[:, 0], c[:, 1], c[:, 1], c[:, 1]
+    grid = np.linspace(lo, hi, 100)
+    ys = np.stack([np.interp(grid, c[:, 0], c[:, 1]) for c in curves])
+    return grid, ys.mean(0), ys.min(0), ys.max(0)
+
+
+def main():
+    if len(sys.argv) != 3:
+        sys.exit("usage: plot_experiment.py RESULTS.json OUT.png")
+    res = json.load(open(sys.argv[1]))
+    arms = res["arms"]
+    walker = any(
+        p.get("mean_velocity") is not None for a in arms for r in a["runs"] for p in r.get("curve", [])
+    )
+    measure, measure_label = ("mean_velocity", "evaluation mean velocity (m/s)") if walker else (
+        "mean_dense_stage",
+        "evaluation dense stage reached",
+    )
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharey="row")
+    for arm in arms:
+        runs = [r for r in arm["runs"] if r.get("status") == "finished"]
+        if not runs:
+            continue
+        final = arm.get("mean_final_mean_velocity") if walker else arm.get("mean_final_mean_dense_stage")
+        label = f"{arm['name']} ({len(runs)} seed{'s' if len(runs) > 1 else ''}"
+        if final is not None:
+            label += f"; final {final:.2f}{' m/s' if walker else ''}"
+        label += ")"
+        color = None
+        for row, y_key in enumerate((measure, "mean_return")):
+            for col, (x_key, scale) in enumerate((("learner_step", 1.0), ("wall_s", 1 / 60))):
+                b = band(runs, x_key, y_key)
+                if b is None:
+                    continue
+                x, mean, lo, hi = b
+                ax = axes[row][col]
+                (line,) = ax.plot(x * scale, mean, label=label if row == 0 and col == 0 else None, color=color)
+                color = line.get_color()
+                if len(runs) > 1:
+                    ax.fill_between(x * scale, lo, hi, alpha=0.2, color=color)
+    axes[0][0].set_ylabel(measure_label)
+    axes[1][0].set_ylabel("evaluation return")
+    for row in range(2):
+        axes[row][0].set_xlabel("learner steps")
+        axes[row][1].set_xlabel("wall time (min)")
+        for col in range(2):
+            axes[row][col].grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    prov = res.get("provenance", {})
+    budget = res.get("budget", {})
+    fig.suptitle(
+        f"{res['experiment']}: {res.get('base', '')}, {budget.get('learner_steps')} learner steps or "
+        f"{budget.get('max_minutes')} min per run; mean over seeds, band min-max\n"
+        f"commit {prov.get('commit')}, {prov.get('cpu_model')} ({prov.get('cores')} cores)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(sys.argv[2], dpi=100)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,178 @@
+//! `launch/experiment.sh` on `experiments/smoke.toml`: every arm and seed
+//! in results.json, a run interrupted in the middle resumed by a second
+//! sitting, finished runs skipped, and a bad override named with its file
+//! and arm.
+
+use serde_json::Value;
+use std::os::unix::process::CommandExt;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+use system_tests::{fixture, quote, read_json, repo_root, signal, text, wait_output, wait_until};
+
+fn runner(args: &[&str]) -> Command {
+    let mut cmd = Command::new("bash");
+    cmd.arg(repo_root().join("launch/experiment.sh"))
+        .args(args)
+        .arg("--no-build")
+        .env("LOCAL_GRACE_S", "10")
+        .process_group(0)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    cmd
+}
+
+fn finished_runs(results: &Value) -> Vec<(String, u64)> {
+    let mut out = Vec::new();
+    for arm in results["arms"].as_array().expect("arms") {
+        for run in arm["runs"].as_array().expect("runs") {
+            if run["status"] == "finished" {
+                out.push((
+                    arm["name"].as_str().unwrap().to_owned(),
+                    run["seed"].as_u64().unwrap(),
+                ));
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
+    let f = fixture();
+    let out = f.dir.join("experiment-smoke");
+    let file = repo_root().join("experiments/smoke.toml");
+    let demos = format!("run.demos={}", quote(&f.demos));
+    let args = [
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--set",
+        &demos,
+    ];
+
+    // First sitting: stopped (SIGTERM, as a user's Ctrl-C or a session's
+    // end) once the second run has started.
+    let child = runner(&args).spawn().expect("start experiment.sh");
+    let pid = child.id();
+    let second = out.join("sparse/seed-0/sittings.json");
+    let started = wait_until(Duration::from_secs(240), || second.exists());
+    if started {
+        std::thread::sleep(Duration::from_secs(3));
+        signal(pid, "TERM");
+    }
+    let first = wait_output(
+        child,
+        Duration::from_secs(240),
+        "experiment.sh (first sitting)",
+    );
+    assert!(started, "the second run never started: {}", text(&first));
+    assert_eq!(first.status.code(), Some(130), "{}", text(&first));
+    let results =
+        read_json(&out.join("results.json")).expect("results.json after the first sitting");
+    let done = finished_runs(&results);
+    assert!(done.contains(&("imitation".into(), 0)), "{results}");
+    assert!(!done.contains(&("sparse".into(), 1)), "{results}");
+    let first_result = std::fs::read_to_string(out.join("imitation/seed-0/result.json")).unwrap();
+
+    // Second sitting: skips what finished, resumes the interrupted run, completes.
+    let second_out = wait_output(
+        runner(&args).spawn().expect("start experiment.sh again"),
+        Duration::from_secs(480),
+        "experiment.sh (second sitting)",
+    );
+    assert!(second_out.status.success(), "{}", text(&second_out));
+    let log = String::from_utf8_lossy(&second_out.stderr);
+    assert!(
+        log.contains("imitation seed 0: finished before, skipped"),
+        "{log}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("imitation/seed-0/result.json")).unwrap(),
+        first_result,
+        "a finished run was run again"
+    );
+
+    let results = read_json(&out.join("results.json")).expect("results.json");
+    assert_eq!(results["experiment"], "smoke");
+    let mut done = finished_runs(&results);
+    done.sort();
+    let expected: Vec<(String, u64)> = ["imitation", "sparse"]
+        .iter()
+        .flat_map(|a| [0, 1].map(|s| (a.to_string(), s)))
+        .collect();
+    assert_eq!(done, expected, "{results}");
+    for arm in results["arms"].as_array().unwrap() {
+        for run in arm["runs"].as_array().unwrap() {
+            assert_eq!(run["final_episodes"], 50, "{run}");
+            assert!(run["learner_steps"].as_u64().unwrap() >= 1500, "{run}");
+            let sr = run["final_success_rate"]
+                .as_f64()
+                .expect("final_success_rate");
+            assert!((0.0..=1.0).contains(&sr), "{run}");
+            assert!(
+                !run["curve"].as_array().unwrap().is_empty(),
+                "no evaluation rounds: {run}"
+            );
+        }
+    }
+    assert!(results["provenance"]["commit"].is_string());
+    assert!(results["provenance"]["cpu_model"].is_string());
+
+    // The interrupted run: two sittings; where the first one got as far as
+    // an update, the second resumed from the checkpoint the first wrote at
+    // its SIGTERM.
+    let sittings = read_json(&out.join("sparse/seed-0/sittings.json")).unwrap();
+    let sittings = sittings.as_array().unwrap();
+    assert_eq!(sittings.len(), 2, "{sittings:?}");
+    let before = sittings[0]["steps_after"].as_u64().unwrap();
+    if before > 0 {
+        assert_eq!(
+            sittings[1]["resumed_at_step"].as_u64(),
+            Some(before),
+            "{sittings:?}"
+        );
+    }
+    let result = read_json(&out.join("sparse/seed-0/result.json")).unwrap();
+    assert_eq!(result["sittings"], 2, "{result}");
+    assert!(out.join("results.png").exists() || !has_matplotlib());
+}
+
+fn has_matplotlib() -> bool {
+    Command::new("python3")
+        .args(["-c", "import matplotlib"])
+        .status()
+        .is_ok_and(|s| s.success())
+}
+
+#[test]
+fn an_unknown_key_in_an_arm_names_the_experiment_file_and_the_arm() {
+    let f = fixture();
+    let file = f.dir.join("bad-experiment.toml");
+    std::fs::write(
+        &file,
+        "[experiment]\nname = \"bad\"\nbase = \"configs/smoke.toml\"\nlearner_steps = 10\n\n\
+         [[arm]]\nname = \"fine\"\noverrides = ['imitation.reward=\"sparse\"']\n\n\
+         [[arm]]\nname = \"typo\"\noverrides = ['imitation.featurez=\"value\"']\n",
+    )
+    .unwrap();
+    let out = f.dir.join("bad-experiment-out");
+    let o = wait_output(
+        runner(&[file.to_str().unwrap(), "--out", out.to_str().unwrap()])
+            .spawn()
+            .unwrap(),
+        Duration::from_secs(60),
+        "experiment.sh",
+    );
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&file.display().to_string()), "{err}");
+    assert!(err.contains("arm `typo`"), "{err}");
+    assert!(err.contains("imitation.featurez"), "{err}");
+    // Nothing ran: the check comes before the first run.
+    assert!(
+        !Path::new(&out.join("fine")).exists(),
+        "a run started before the check"
+    );
+}
