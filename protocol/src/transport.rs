@@ -34,6 +34,11 @@ pub const MAX_ACTORS: usize = 256;
 /// Transitions an actor may have queued towards the replay server before
 /// its sends wait (backpressure).
 pub const TRANSITION_QUEUE: usize = 32;
+/// Transitions of one actor the replay server may hold borrowed at once
+/// (its staging: see `replay_server::server::Staging`). iceoryx2's receive
+/// skips a publisher at this limit, which is what shares the server's
+/// reads fairly among the actors.
+pub const MAX_BORROWED_TRANSITIONS: usize = TRANSITION_QUEUE;
 /// Batches the learner may hold granted-but-unconsumed (its prefetch).
 pub const MAX_BATCH_CREDITS: usize = 2;
 /// Service attribute that carries [`PROTOCOL_VERSION`].
@@ -380,7 +385,7 @@ fn open_transitions<S: Service>(
             .max_subscribers(2)
             .max_nodes(MAX_ACTORS + EXTRA_NODES)
             .subscriber_max_buffer_size(TRANSITION_QUEUE)
-            .subscriber_max_borrowed_samples(2)
+            .subscriber_max_borrowed_samples(MAX_BORROWED_TRANSITIONS)
             .history_size(0)
             .enable_safe_overflow(false)
     ))
@@ -972,15 +977,19 @@ impl<S: Service> ReplayLink<S> {
         })
     }
 
-    /// The next transition, if one is queued.
+    /// The next transition, if one is queued by an actor of which this
+    /// side holds fewer than [`MAX_BORROWED_TRANSITIONS`] samples.
     pub fn recv_transition(&self) -> Result<Option<TransitionSample<S>>, TransportError> {
-        self.transitions
-            .receive()
-            .map(|o| o.map(|sample| TransitionSample { sample }))
-            .map_err(|e| TransportError::Receive {
+        match self.transitions.receive() {
+            Ok(o) => Ok(o.map(|sample| TransitionSample { sample })),
+            // Every actor with data queued is at the borrow limit: nothing
+            // more to take until the held samples are released.
+            Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => Ok(None),
+            Err(e) => Err(TransportError::Receive {
                 service: self.names[0].clone(),
                 message: msg(e),
-            })
+            }),
+        }
     }
 
     /// Connects to newly started actors without taking their data: while

@@ -6,11 +6,11 @@ use crate::table::{InsertOutcome, ReplayTable, StreamCounters, TableConfig, Tabl
 use iceoryx2::prelude::Service;
 use protocol::replay_stats::ReplayStats;
 use protocol::replay_to_learner::BatchViewMut;
-use protocol::transport::{MAX_BATCH_CREDITS, ReplayLink, RunId, TransportError};
+use protocol::transport::{MAX_BATCH_CREDITS, ReplayLink, RunId, TransitionSample, TransportError};
 use protocol::{Config, PROTOCOL_VERSION};
 use rand::SeedableRng;
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -68,6 +68,76 @@ pub struct FinalStats {
     pub bytes_per_stored_transition: f64,
     pub rate_limiter: RateLimiter,
     pub per_actor: BTreeMap<u32, StreamCounters>,
+}
+
+/// Transitions taken off the actors' shared-memory queues, waiting for the
+/// rate limiter: one FIFO per actor id, inserted round-robin.
+///
+/// Why: one iceoryx2 subscriber receives from its publishers in a fixed
+/// order, so while the limiter admitted a few transitions per update,
+/// reading straight from the transport always found actor 0's queue full
+/// again and starved the others (19,129 against 616 stored in 10 minutes
+/// with 2 actors). Now the server refills the staging only once it has run
+/// dry, and keeps each staged transition borrowed (zero-copy: the sample in
+/// shared memory) until it is inserted. iceoryx2 skips a publisher whose
+/// samples this subscriber already holds
+/// [`protocol::transport::MAX_BORROWED_TRANSITIONS`] of, so one refill
+/// takes at most that many from each actor, and the limiter then admits
+/// the actors in turn. Backpressure still works: while the staging holds
+/// transitions nobody reads the queues, so the actors' sends wait.
+pub struct Staging<S: Service> {
+    queues: BTreeMap<u32, VecDeque<TransitionSample<S>>>,
+    /// The actor served last; the next pop starts after it.
+    last: Option<u32>,
+    len: usize,
+}
+
+impl<S: Service> Default for Staging<S> {
+    fn default() -> Self {
+        Self {
+            queues: BTreeMap::new(),
+            last: None,
+            len: 0,
+        }
+    }
+}
+
+impl<S: Service> Staging<S> {
+    /// Transitions waiting.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Queues one transition behind its actor's earlier ones.
+    pub fn push(&mut self, t: TransitionSample<S>) {
+        self.queues
+            .entry(t.header().actor_id)
+            .or_default()
+            .push_back(t);
+        self.len += 1;
+    }
+
+    /// The oldest transition of the next actor (in id order, after the one
+    /// served last) that has one.
+    pub fn pop(&mut self) -> Option<TransitionSample<S>> {
+        if self.len == 0 {
+            return None;
+        }
+        let after = self.last.map_or(0, |a| a.saturating_add(1));
+        let next = self
+            .queues
+            .range(after..)
+            .chain(self.queues.range(..after))
+            .find(|(_, q)| !q.is_empty())
+            .map(|(&id, _)| id)?;
+        self.last = Some(next);
+        self.len -= 1;
+        self.queues.get_mut(&next).and_then(VecDeque::pop_front)
+    }
 }
 
 /// The server state: table, limiter, counters. Driven by [`run`] over a
@@ -254,6 +324,11 @@ fn write_stats(path: &Path, stats: &FinalStats) -> Result<(), ServerError> {
     std::fs::rename(&tmp, path).map_err(err)
 }
 
+/// Transitions read off the transport in one refill of the staging, at
+/// most (the actors' queues hold [`protocol::transport::TRANSITION_QUEUE`]
+/// each).
+const MAX_DRAIN: usize = 4096;
+
 /// Runs the server until SIGINT/SIGTERM (or `max_duration`), then returns
 /// the final counters (also written to `options.stats_path`).
 pub fn run<S: Service>(
@@ -292,6 +367,7 @@ pub fn run<S: Service>(
     let deadline = options.max_duration.map(|d| Instant::now() + d);
     let mut next_stats = Instant::now() + options.stats_interval;
     let mut next_cleanup = Instant::now() + Duration::from_secs(1);
+    let mut staging = Staging::<S>::default();
     loop {
         if link.termination_requested() || deadline.is_some_and(|d| Instant::now() >= d) {
             break;
@@ -304,17 +380,29 @@ pub fn run<S: Service>(
             }
             progress = true;
         }
-        // Transitions, as far as the limiter allows (bounded per round so
-        // batches are served promptly).
+        // Transitions: refill the staging from every actor's queue once it
+        // has run dry, then insert round-robin over the actors as far as the
+        // limiter allows (bounded per round so batches are served promptly).
+        // See [`Staging`].
         let mut taken = 0;
-        while taken < 256 && server.insert_allowed() {
-            let Some(t) = link.recv_transition()? else {
+        if staging.is_empty() {
+            while taken < MAX_DRAIN {
+                let Some(t) = link.recv_transition()? else {
+                    break;
+                };
+                staging.push(t);
+                taken += 1;
+            }
+        }
+        let mut inserted = 0;
+        while inserted < 256 && server.insert_allowed() {
+            let Some(t) = staging.pop() else {
                 break;
             };
             server.insert(t.header(), t.frame());
-            taken += 1;
+            inserted += 1;
         }
-        progress |= taken > 0;
+        progress |= taken > 0 || inserted > 0;
         if taken == 0 && server.insert_blocked_since.is_some() {
             link.update_connections()?;
         }
@@ -378,7 +466,11 @@ pub fn run<S: Service>(
         }
     }
     // Whatever actors already handed over is accounted for: drain the
-    // queues past the rate limiter, so that published = received + lost.
+    // staging and the queues past the rate limiter, so that published =
+    // received + lost.
+    while let Some(t) = staging.pop() {
+        server.insert(t.header(), t.frame());
+    }
     while let Some(t) = link.recv_transition()? {
         server.insert(t.header(), t.frame());
     }

@@ -234,6 +234,82 @@ fn serves_prioritized_batches_and_reconciles_counters() {
     assert_eq!(s["per_actor"]["3"]["received"], 93 + 1);
 }
 
+/// Two actors that always have transitions queued, a learner slower than
+/// they are: the rate limiter admits a few transitions per batch, and each
+/// actor must get its share of them (before the staging, actor 0's queue
+/// was always read first and the other actor starved).
+#[test]
+fn actors_under_backpressure_get_equal_shares() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(dir.path());
+    let id = run_id("fair");
+    let stats_path = dir.path().join("replay_stats.json");
+    let mut server = start(&cfg, &id, &stats_path);
+    let _reader = wait_ready(&id, "test-reader");
+    let stop = Arc::new(AtomicBool::new(false));
+    let actors: Vec<_> = (0..2u32)
+        .map(|actor_id| {
+            let id = id.clone();
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                // Sends wait (backpressure) instead of dropping.
+                let mut actor = ActorLink::<ipc::Service>::open(
+                    &id,
+                    actor_id,
+                    (SIDE, SIDE, 3),
+                    Duration::from_secs(30),
+                )
+                .unwrap();
+                let mut ep = 0;
+                while !stop.load(Ordering::Relaxed) {
+                    publish_episode(&mut actor, ep, 10, false);
+                    ep += 1;
+                }
+                actor.counters().dropped_backpressure
+            })
+        })
+        .collect();
+    let learner = LearnerLink::<ipc::Service>::open(&id, 8, 64).unwrap();
+    learner
+        .request_batches(MAX_BATCH_CREDITS as u32, 0)
+        .unwrap();
+    let mut batches = 0u64;
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while batches < 150 {
+        assert!(Instant::now() < deadline, "only {batches} batches arrived");
+        let Some(batch) = learner.recv_batch(Duration::from_millis(50)).unwrap() else {
+            continue;
+        };
+        let seq = batch.view().unwrap().header.batch_seq;
+        drop(batch);
+        // A learner update takes a while: the actors outrun it.
+        std::thread::sleep(Duration::from_millis(3));
+        learner.send_priorities(seq, &[], 1, batches).unwrap();
+        batches += 1;
+    }
+    stop.store(true, Ordering::Relaxed);
+    // SIGTERM: the server drains what is queued, which unblocks the sends.
+    let pid = server.0.as_ref().unwrap().id() as i32;
+    // SAFETY: sending SIGTERM to the child we spawned.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGTERM) }, 0);
+    let (status, out) = wait_exit(&mut server);
+    assert!(status.success(), "{status}");
+    for a in actors {
+        assert_eq!(a.join().unwrap(), 0, "a send gave up");
+    }
+    let s: serde_json::Value = serde_json::from_str(out.lines().last().unwrap()).unwrap();
+    let received = |a: &str| s["per_actor"][a]["received"].as_u64().unwrap_or(0) as f64;
+    let (r0, r1) = (received("0"), received("1"));
+    let mean = (r0 + r1) / 2.0;
+    assert!(mean > 200.0, "too few transitions to judge: {s}");
+    for r in [r0, r1] {
+        assert!(
+            (r - mean).abs() <= 0.2 * mean,
+            "actor shares {r0} and {r1} are not within 20% of their mean: {s}"
+        );
+    }
+}
+
 #[test]
 fn restarts_on_the_same_run_id_after_kill_9() {
     let dir = tempfile::tempdir().unwrap();
