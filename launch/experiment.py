@@ -174,7 +174,8 @@ def load_experiment(path: Path) -> dict:
 
 
 class Runner:
-    def __init__(self, exp: dict, out: Path, bin_dir: Path):
+    def __init__(self, exp: dict, out: Path, bin_dir: Path, publish_to: Path | None = None):
+        self.publish_to = publish_to
         self.exp = exp
         self.out = out
         self.bin = bin_dir
@@ -243,6 +244,8 @@ class Runner:
             log(f"[{i + 1}/{len(todo)}] {arm['name']} seed {seed}: {d}")
             status = self.run_one(arm, seed, d)
             self.write_results()
+            if self.publish_to is not None:
+                self.publish(self.publish_to)
             if status != 0:
                 return status
         self.write_results()
@@ -612,7 +615,7 @@ def main() -> int:
     p.add_argument("--no-build", action="store_true", help="use the binaries in target/release as they are")
     p.add_argument("--dry-run", action="store_true", help="validate every arm's config and list the runs, run nothing")
     p.add_argument("--publish", type=Path, metavar="DEST",
-                   help="after the runs, copy results.json/png and each finished run's small files and policy to DEST")
+                   help="after each run, copy results.json/png and each finished run's small files and policy to DEST")
     a = p.parse_args()
     try:
         exp = load_experiment(a.file)
@@ -638,7 +641,7 @@ def main() -> int:
             if subprocess.run(["cargo", "build", "--release", "-q", "-p", "actor", "-p", "learner", "-p", "replay-server"], cwd=REPO).returncode != 0:
                 raise ExperimentError("build failed")
         bin_dir = freeze(out, target)
-        runner = Runner(exp, out, bin_dir)
+        runner = Runner(exp, out, bin_dir, a.publish.resolve() if a.publish else None)
         runner.validate()
         if a.dry_run:
             for arm in exp["arms"]:
@@ -652,10 +655,7 @@ def main() -> int:
         signal.signal(signal.SIGINT, runner.interrupt)
         signal.signal(signal.SIGTERM, runner.interrupt)
         try:
-            status = runner.run_all(only)
-            if a.publish is not None:
-                runner.publish(a.publish.resolve())
-            return status
+            return runner.run_all(only)
         finally:
             lock.unlink(missing_ok=True)
     except ExperimentError as e:

@@ -28,7 +28,7 @@
 #               part of each run's config, so give it again when resuming)
 #   --no-build  use target/release/* as they are
 #   --dry-run   check every arm's config and list the runs with their state
-#   --publish DEST  then copy what is worth committing into DEST:
+#   --publish DEST  after each run, copy what is worth committing into DEST:
 #               results.json, results.png and, per finished run, result.json,
 #               final_eval.json, sittings.json, eval.jsonl, config.toml,
 #               summary.json and policy/ (the policy-only checkpoint that
