@@ -6,7 +6,8 @@
 # Usage:
 #   launch/local.sh [--config FILE] [--actors N] [--run-dir DIR]
 #                   [--minutes M] [--learner-steps S] [--run-id ID]
-#                   [--demo-episodes E] [--no-learner] [--no-eval] [--no-build]
+#                   [--demo-episodes E] [--no-learner] [--no-eval] [--no-build] [--status-every S]
+#                   [--final-eval N]
 #
 #   --config FILE      run config (default configs/cpu.toml)
 #   --actors N         training actors (default: run.actors of the config)
@@ -21,6 +22,19 @@
 #   --no-eval          no evaluation actor
 #   --no-build         use target/release/* as they are (tests use this; cargo
 #                      holds its build lock while `cargo test` runs)
+#   --status-every S   one status line every S seconds (default 30, or
+#                      $LOCAL_STATUS_S; 0: none): learner steps and steps/s,
+#                      env steps/s per actor, replay size and whether inserts
+#                      are blocked, the last evaluation round, D's accuracy
+#                      (`learner status`); at the end the run's headline
+#                      figures (`learner status --final`)
+#   --final-eval N     after a run that ended as asked (not on Ctrl-C or a
+#                      signal), `actor eval` of its last checkpoint over N
+#                      evaluation episodes into RUN_DIR/final_eval.json; the
+#                      summary's eval_success_rate and eval_mean_dense_stage
+#                      are then the final policy's (default 0: none; the
+#                      evaluation actor's run averages are kept as
+#                      eval_*_run_average either way)
 #
 # Supervision: an actor that dies is restarted with the same id (counted as
 # actor_restarts); a learner or replay server that dies stops the run with a
@@ -56,11 +70,15 @@ with_learner=1
 with_eval=1
 build=1
 grace_s=${LOCAL_GRACE_S:-15}
+status_every_s=${LOCAL_STATUS_S:-30}
+final_eval=0
+final_eval_seed=20261216
+interrupted=0
 max_restarts_per_actor=${LOCAL_MAX_RESTARTS:-20}
 
 die_usage() {
     echo "local.sh: $*" >&2
-    echo "usage: launch/local.sh [--config FILE] [--actors N] [--run-dir DIR] [--minutes M] [--learner-steps S] [--run-id ID] [--demo-episodes E] [--no-learner] [--no-eval] [--no-build]" >&2
+    echo "usage: launch/local.sh [--config FILE] [--actors N] [--run-dir DIR] [--minutes M] [--learner-steps S] [--run-id ID] [--demo-episodes E] [--no-learner] [--no-eval] [--no-build] [--status-every S] [--final-eval N]" >&2
     exit 2
 }
 
@@ -76,11 +94,15 @@ while [ $# -gt 0 ]; do
     --no-learner) with_learner=0; shift ;;
     --no-eval) with_eval=0; shift ;;
     --no-build) build=0; shift ;;
-    -h | --help) sed -n '2,39p' "${BASH_SOURCE[0]}"; exit 0 ;;
+    --status-every) status_every_s=${2:?--status-every needs a number of seconds}; shift 2 ;;
+    --final-eval) final_eval=${2:?--final-eval needs a number of episodes}; shift 2 ;;
+    -h | --help) awk 'NR > 1 && /^set -uo/ { exit } NR > 1 { print }' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) die_usage "unknown argument \`$1\`" ;;
     esac
 done
 
+[[ "$final_eval" =~ ^[0-9]+$ ]] || die_usage "--final-eval must be a whole number of episodes, got \`$final_eval\`"
+[[ "$status_every_s" =~ ^[0-9]+$ ]] || die_usage "--status-every must be a whole number of seconds, got \`$status_every_s\`"
 [ -n "$actors" ] && ! [[ "$actors" =~ ^[0-9]+$ ]] && die_usage "--actors must be a whole number, got \`$actors\`"
 [ -n "$learner_steps" ] && ! [[ "$learner_steps" =~ ^[1-9][0-9]*$ ]] && die_usage "--learner-steps must be a positive whole number, got \`$learner_steps\`"
 [ -n "$minutes" ] && ! [[ "$minutes" =~ ^[0-9]*\.?[0-9]+$ ]] && die_usage "--minutes must be a number, got \`$minutes\`"
@@ -227,6 +249,18 @@ shutdown() {
     log "stopping: replay-server"
     stop_group replay
     "$bin/learner" cleanup --run-id "$run_id" >/dev/null || true
+    if [ "$final_eval" -gt 0 ] && [ "$interrupted" = 0 ] && [ -d "$run_dir/checkpoint" ]; then
+        log "final evaluation: actor eval of the last checkpoint, $final_eval episodes"
+        if ! "$bin/actor" eval --config "$config" --checkpoint "$run_dir/checkpoint" \
+            --episodes "$final_eval" --seed "$final_eval_seed" --json \
+            >"$run_dir/final_eval.json.tmp" 2>"$run_dir/final_eval.log"; then
+            log "the final evaluation failed; see $run_dir/final_eval.log"
+            rm -f "$run_dir/final_eval.json.tmp"
+        else
+            tail -n 1 "$run_dir/final_eval.json.tmp" >"$run_dir/final_eval.json"
+            rm -f "$run_dir/final_eval.json.tmp"
+        fi
+    fi
     local elapsed
     elapsed=$(awk -v a="$start_ns" -v b="$(date +%s%N)" 'BEGIN { printf "%.3f", (b - a) / 1e9 }')
     restart_total=0
@@ -236,6 +270,7 @@ shutdown() {
     if "$bin/learner" summarize --run-dir "$run_dir" --actor-restarts "$restart_total" \
         --duration-s "$elapsed" --actors "$actors" >"$run_dir/summarize.log" 2>&1; then
         log "summary: $run_dir/summary.json"
+        "$bin/learner" status --run-dir "$run_dir" --final 2>/dev/null | while read -r line; do log "$line"; done
     else
         log "could not write the summary; see $run_dir/summarize.log"
         exit_status=1
@@ -244,6 +279,7 @@ shutdown() {
 
 on_signal() {
     log "interrupted"
+    interrupted=1
     shutdown
     exit 130
 }
@@ -260,6 +296,7 @@ fi
 for ((k = 0; k < actors; k++)); do start_actor "$k"; done
 [ "$with_eval" = 1 ] && start_eval
 
+next_status=$(( $(date +%s) + status_every_s ))
 deadline=""
 if [ -n "$minutes" ]; then
     deadline=$(awk -v now="$(date +%s%N)" -v m="$minutes" 'BEGIN { printf "%.0f", now + m * 60e9 }')
@@ -317,6 +354,10 @@ while [ -z "$reason" ]; do
     fi
     if [ -n "$deadline" ] && [ "$(date +%s%N)" -ge "$deadline" ]; then
         reason="time limit of $minutes minutes reached"
+    fi
+    if [ "$status_every_s" -gt 0 ] && [ "$(date +%s)" -ge "$next_status" ]; then
+        next_status=$(( $(date +%s) + status_every_s ))
+        log "$("$bin/learner" status --run-dir "$run_dir" 2>/dev/null)"
     fi
 done
 

@@ -438,6 +438,8 @@ pub struct Actor<K: Sink> {
     noise: Normal<f32>,
     action_dim: usize,
     early_termination: bool,
+    /// Whether each step's `D(s')` is computed (and sent with it).
+    score_d: bool,
     /// `Some(state buffer)` when the observation is the state vector.
     state: Option<Vec<f32>>,
     /// The policy's and D's input: the last `env.frame_stack` frames of the
@@ -496,6 +498,12 @@ impl<K: Sink> Actor<K> {
         let early_termination = !eval
             && config.imitation.early_termination
             && agent::reward::uses_discriminator(config.imitation.reward);
+        // D(s') is scored for early termination, and for the learner's
+        // reward when `imitation.reward_from_actor_scores` asks for it.
+        let score_d = early_termination
+            || (!eval
+                && config.imitation.reward_from_actor_scores
+                && agent::reward::uses_discriminator(config.imitation.reward));
         Ok(Self {
             noise: Normal::new(0.0, sigma).expect("a finite sigma"),
             rng: ChaCha8Rng::seed_from_u64(stream),
@@ -505,6 +513,7 @@ impl<K: Sink> Actor<K> {
             eval,
             action_dim,
             early_termination,
+            score_d,
             state: (config.env.observation == Observation::State)
                 .then(|| vec![0.0; protocol::config::state_dim(config.env.task)]),
             stacker: agent::FrameStacker::new(&config),
@@ -649,6 +658,10 @@ impl<K: Sink> Actor<K> {
     /// Resets the environment for a new episode (nothing is sent yet).
     pub fn begin_episode(&mut self, seed: u64) -> Episode {
         self.env.reset(seed);
+        // A recurrent policy (behaviour cloning) starts from a zero state.
+        if let Some(p) = &mut self.policy {
+            p.begin_episode();
+        }
         let id = self.stats.episodes;
         self.stats.episodes += 1;
         Episode {
@@ -668,8 +681,12 @@ impl<K: Sink> Actor<K> {
         let beta = self.config.imitation.early_termination_beta;
         let t = ep.t;
         let mut next_action = [0.0f32; ACTION_CAPACITY];
-        let (eval, early_termination, action_dim) =
-            (self.eval, self.early_termination, self.action_dim);
+        let (eval, early_termination, score_d, action_dim) = (
+            self.eval,
+            self.early_termination,
+            self.score_d,
+            self.action_dim,
+        );
         let (width, height, channels) = self.config.observation_geometry();
         let Self {
             env,
@@ -697,7 +714,7 @@ impl<K: Sink> Actor<K> {
         } else {
             stacker.push(frame)?
         };
-        let d_score = match (policy.as_mut(), early_termination) {
+        let d_score = match (policy.as_mut(), score_d) {
             (Some(p), true) if t > 0 => p.discriminator_score(obs)?,
             _ => f32::NAN,
         };
@@ -706,7 +723,7 @@ impl<K: Sink> Actor<K> {
             step_flags |= flags::EVALUATION;
         }
         let mut discount = 1.0;
-        if t > 0 && d_score < beta {
+        if early_termination && t > 0 && d_score < beta {
             step_flags |= flags::LAST | flags::EARLY_TERMINATION;
             discount = 0.0;
             ep.done = true;

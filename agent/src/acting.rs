@@ -78,12 +78,32 @@ pub struct ActingNetworks {
     frame: Tensor,
     action: Vec<f32>,
     param_version: u64,
+    /// A behaviour-cloning policy ([`crate::bc`]) instead of the D4PG
+    /// networks above (which are then empty).
+    bc: Option<Box<crate::bc::BcNetwork>>,
 }
 
 impl ActingNetworks {
-    /// Builds the acting networks of `config` and loads them from `blob`.
+    /// Builds the acting networks of `config` and loads them from `blob`:
+    /// the D4PG policy (and D), or a behaviour-cloning network when the
+    /// blob holds one ([`crate::bc::is_bc_blob`]).
     /// CPC features need [`ActingNetworks::with_feature_extractor`].
     pub fn from_blob(blob: &[u8], config: &Config) -> Result<Self, AgentError> {
+        if crate::bc::is_bc_blob(blob) {
+            let mut net = crate::bc::BcNetwork::new(config, 0)?;
+            let param_version = net.load(blob)?;
+            return Ok(Self {
+                encoder: Sequential::new(Vec::new()),
+                policy: Sequential::new(Vec::new()),
+                disc: Sequential::new(Vec::new()),
+                disc_net: None,
+                obs: ObsSpec::from_config(config),
+                frame: Tensor::default(),
+                action: vec![0.0; net.action_dim()],
+                param_version,
+                bc: Some(Box::new(net)),
+            });
+        }
         let disc_net: Option<Box<dyn Module>> = match config.imitation.features {
             FeatureKind::Value => None,
             FeatureKind::Pixels | FeatureKind::Random => {
@@ -153,6 +173,7 @@ impl ActingNetworks {
             frame: Tensor::zeros(obs.shape(1)),
             action: vec![0.0; a],
             param_version: 0,
+            bc: None,
         };
         me.load(blob)?;
         Ok(me)
@@ -160,6 +181,10 @@ impl ActingNetworks {
 
     /// Replaces the parameters with those of a newer blob.
     pub fn load(&mut self, blob: &[u8]) -> Result<(), AgentError> {
+        if let Some(bc) = &mut self.bc {
+            self.param_version = bc.load(blob)?;
+            return Ok(());
+        }
         let parsed = ParamBlob::parse(blob)?;
         let mut modules: Vec<&mut dyn Module> =
             vec![&mut self.encoder, &mut self.policy, &mut self.disc];
@@ -169,6 +194,19 @@ impl ActingNetworks {
         load_blob(&parsed, &mut modules)?;
         self.param_version = parsed.param_version;
         Ok(())
+    }
+
+    /// Starts an episode: resets a recurrent policy's state (behaviour
+    /// cloning's LSTM); nothing for the feed-forward D4PG policy.
+    pub fn begin_episode(&mut self) {
+        if let Some(bc) = &mut self.bc {
+            bc.reset();
+        }
+    }
+
+    /// Whether this is a behaviour-cloning policy.
+    pub fn is_behaviour_cloning(&self) -> bool {
+        self.bc.is_some()
     }
 
     /// The learner step of the loaded parameters.
@@ -201,6 +239,11 @@ impl ActingNetworks {
     /// [`ObsSpec`]).
     pub fn act(&mut self, frame: &[u8]) -> Result<&[f32], AgentError> {
         self.check_frame(frame)?;
+        if let Some(bc) = &mut self.bc {
+            let a = bc.act(frame)?;
+            self.action.copy_from_slice(a);
+            return Ok(&self.action);
+        }
         self.obs.to_tensor(frame, 1, &mut self.frame);
         let feats = self.encoder.infer(&self.frame);
         let action = self.policy.infer(feats);
@@ -212,6 +255,10 @@ impl ActingNetworks {
     /// (the actor compares `D(s')` with `imitation.early_termination_beta`).
     pub fn discriminator_score(&mut self, frame: &[u8]) -> Result<f32, AgentError> {
         self.check_frame(frame)?;
+        if self.bc.is_some() {
+            // Behaviour cloning has no discriminator: never below beta.
+            return Ok(f32::NAN);
+        }
         self.obs.to_tensor(frame, 1, &mut self.frame);
         let feats = match &mut self.disc_net {
             None => self.encoder.infer(&self.frame),

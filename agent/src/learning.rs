@@ -1136,10 +1136,13 @@ impl Learner {
     fn apply_gradients(&mut self) {
         let cfg = &self.config;
         let use_goal = uses_goal_discriminator(cfg.imitation.reward);
-        clip_grad_global_norm_many(
-            &mut [&mut self.encoder, &mut self.critic],
-            cfg.d4pg.critic_clip_norm,
-        );
+        // A clip norm of 0 is "off", for the critic as for D.
+        if cfg.d4pg.critic_clip_norm > 0.0 {
+            clip_grad_global_norm_many(
+                &mut [&mut self.encoder, &mut self.critic],
+                cfg.d4pg.critic_clip_norm,
+            );
+        }
         let d_clip = cfg.imitation.discriminator_clip_norm;
         if d_clip > 0.0 {
             match &mut self.disc_features {

@@ -42,6 +42,7 @@
 
 pub mod acting;
 pub mod augment;
+pub mod bc;
 pub mod blob;
 pub mod checkpoint;
 pub mod distributional;

@@ -5,10 +5,13 @@
 //! - [`train`]: `learner train`, the learner process of a distributed run
 //!   (batches from the replay server, updates, priorities, parameter
 //!   broadcast, checkpoints, metrics), plus the small tools the launch
-//!   scripts call (`config-get`, `config-set`, `cleanup`, `summarize`).
+//!   scripts call (`config-get`, `config-set`, `cleanup`, `summarize`, `status`).
 //! - [`lockstep`]: `learner train --lockstep`: actor, replay and learner in
 //!   one process, in a fixed order, reproducible from a seed.
+//! - [`bc`]: `learner bc`, behaviour cloning on the demonstrations' frames
+//!   and actions (the baseline), written as a policy-only checkpoint.
 
+pub mod bc;
 pub mod bench;
 pub mod lockstep;
 pub mod train;

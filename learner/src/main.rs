@@ -40,6 +40,10 @@ enum Command {
     Cleanup(learner::train::tools::CleanupArgs),
     /// Merge a run directory's stats files into summary.json.
     Summarize(learner::train::summary::SummarizeArgs),
+    /// One line on a run in progress (or, with --final, its headline figures).
+    Status(learner::train::status::StatusArgs),
+    /// Behaviour cloning on the demonstrations' frames and actions (the baseline).
+    Bc(learner::bc::BcArgs),
 }
 
 fn main() {
@@ -102,6 +106,20 @@ fn run() -> anyhow::Result<()> {
         Command::Summarize(args) => {
             let summary = learner::train::summary::summarize(&args)?;
             println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Bc(args) => {
+            let summary = learner::bc::run(&args)?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Status(args) => {
+            if args.final_figures {
+                let line = learner::train::status::final_line(&args.run_dir).ok_or_else(|| {
+                    anyhow::anyhow!("no readable summary.json in {}", args.run_dir.display())
+                })?;
+                println!("{line}");
+            } else {
+                println!("{}", learner::train::status::status_line(&args.run_dir));
+            }
         }
     }
     Ok(())

@@ -29,6 +29,7 @@
 //! (see [`crate::lockstep`]).
 
 pub mod batch;
+pub mod status;
 pub mod summary;
 pub mod tools;
 
@@ -109,6 +110,15 @@ pub enum TrainError {
     },
     #[error("demonstrations {path} hold no episode of the train split")]
     NoDemos { path: PathBuf },
+    #[error(
+        "imitation.max_demo_episodes = {wanted}, but demonstrations {path} hold only {have} \
+         episodes of the train split"
+    )]
+    TooFewDemos {
+        path: PathBuf,
+        wanted: usize,
+        have: usize,
+    },
     #[error("batch from the replay server has {field} = {got}, the config says {expected}")]
     BatchShape {
         field: &'static str,
@@ -165,8 +175,14 @@ pub struct LearnerStats {
     pub final_record: bool,
 }
 
-/// Loads the frames of the `train` split of a demonstrations file.
-pub fn load_expert_frames(path: &Path, image_size: u32) -> Result<ExpertFrames, TrainError> {
+/// Loads the frames of the `train` split of a demonstrations file: its
+/// first `max_episodes` episodes in file order (0 = all; more than the file
+/// holds is an error).
+pub fn load_expert_frames(
+    path: &Path,
+    image_size: u32,
+    max_episodes: usize,
+) -> Result<ExpertFrames, TrainError> {
     let reader = demos::DemoReader::open(path)?;
     let info = reader.info();
     if info.width != image_size || info.height != image_size {
@@ -177,16 +193,32 @@ pub fn load_expert_frames(path: &Path, image_size: u32) -> Result<ExpertFrames, 
             got_h: info.height,
         });
     }
-    let mut episodes = Vec::new();
-    for e in reader.episodes() {
-        if e.split == demos::Split::Train && e.length > 0 {
-            episodes.push(reader.load_frames(e.index)?.data);
-        }
-    }
-    if episodes.is_empty() {
+    let train: Vec<u32> = reader
+        .episodes()
+        .iter()
+        .filter(|e| e.split == demos::Split::Train && e.length > 0)
+        .map(|e| e.index)
+        .collect();
+    if train.is_empty() {
         return Err(TrainError::NoDemos {
             path: path.to_owned(),
         });
+    }
+    if max_episodes > train.len() {
+        return Err(TrainError::TooFewDemos {
+            path: path.to_owned(),
+            wanted: max_episodes,
+            have: train.len(),
+        });
+    }
+    let keep = if max_episodes == 0 {
+        train.len()
+    } else {
+        max_episodes
+    };
+    let mut episodes = Vec::with_capacity(keep);
+    for &index in &train[..keep] {
+        episodes.push(reader.load_frames(index)?.data);
     }
     Ok(ExpertFrames::new(image_size, episodes)?)
 }
@@ -198,7 +230,11 @@ pub fn load_expert_frames(path: &Path, image_size: u32) -> Result<ExpertFrames, 
 /// server stacks the agent's.
 pub fn expert_frames_for(config: &Config) -> Result<Option<ExpertFrames>, TrainError> {
     if agent::reward::uses_discriminator(config.imitation.reward) {
-        let frames = load_expert_frames(&config.run.demos, config.env.image_size)?;
+        let frames = load_expert_frames(
+            &config.run.demos,
+            config.env.image_size,
+            config.imitation.max_demo_episodes,
+        )?;
         Ok(Some(frames.with_frame_stack(config.frame_stack())?))
     } else {
         Ok(None)

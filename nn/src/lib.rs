@@ -4,7 +4,7 @@
 //! Everything the learner needs lives here: [`Tensor`] (row-major, images in
 //! NCHW), [`Param`] (a named value with its gradient), the [`Module`] trait,
 //! the layers ([`Conv2d`], [`InstanceNorm2d`], [`Elu`], [`Linear`],
-//! [`LayerNorm`], [`Tanh`], [`Sigmoid`], [`Residual`], [`Sequential`],
+//! [`LayerNorm`], [`Lstm`] (backpropagation through time), [`Tanh`], [`Sigmoid`], [`Residual`], [`Sequential`],
 //! [`Flatten`]), the losses ([`softmax_cross_entropy`],
 //! [`sigmoid_bce_with_logits`]), [`Adam`], gradient clipping, safetensors I/O
 //! and a finite-difference [`grad_check`].
@@ -93,7 +93,8 @@ pub use io::{
     Metadata, NamedTensors, load_safetensors, read_tensors, save_safetensors, write_tensors,
 };
 pub use layers::{
-    Conv2d, Elu, Flatten, InstanceNorm2d, LayerNorm, Linear, Residual, Sequential, Sigmoid, Tanh,
+    Conv2d, Elu, Flatten, InstanceNorm2d, LayerNorm, Linear, Lstm, Residual, Sequential, Sigmoid,
+    Tanh,
 };
 pub use loss::{sigmoid_bce_with_logits, softmax_cross_entropy};
 pub use module::{Module, Param};

@@ -247,7 +247,8 @@ pub struct D4pgConfig {
     pub batch_size: usize,
     /// Learner steps between target network updates.
     pub target_update_period: u64,
-    /// Global-norm clip of the critic gradient (the paper's 40).
+    /// Global-norm clip of the critic gradient (the paper's 40; 0 = off, as
+    /// for `imitation.discriminator_clip_norm`).
     pub critic_clip_norm: f32,
     /// Std of the Gaussian exploration noise added to actions by actors.
     pub exploration_sigma: f32,
@@ -333,18 +334,22 @@ pub struct ImitationConfig {
     pub early_termination_beta: f32,
     pub early_termination: bool,
     /// DEVIATION from the paper, off by default: the imitation reward of a
-    /// replayed step is the `D(s')` its actor computed for early
-    /// termination, with the parameters it held then (at most
+    /// replayed step is the `D(s')` its actor computed when it acted,
+    /// with the parameters it held then (at most
     /// `actor.param_pull_interval` steps older than its acting, plus the
     /// step's age in replay), instead of `D(s')` recomputed with the
     /// learner's current D. Saves the learner's N-step D(s') pass, about
-    /// half of an update at N = 5. Needs `early_termination = true` (the
-    /// actors score only then); a batch with a step no actor scored (NaN)
+    /// half of an update at N = 5. The actors then score every step (with
+    /// or without `early_termination`); a batch with a step no actor scored (NaN)
     /// is recomputed as without the option; `goal-imitation` always
     /// recomputes (D_goal is not scored by actors).
     pub reward_from_actor_scores: bool,
     /// D_goal positives come from the last 1/M of each demonstration.
     pub goal_fraction_m: u32,
+    /// Use only the first K episodes of the train split of `run.demos`
+    /// (0 = all): the demonstration budget of the paper's Figure 6 from one
+    /// recording.
+    pub max_demo_episodes: usize,
 }
 
 impl Default for ImitationConfig {
@@ -362,6 +367,7 @@ impl Default for ImitationConfig {
             early_termination: true,
             reward_from_actor_scores: false,
             goal_fraction_m: 3,
+            max_demo_episodes: 0,
         }
     }
 }
@@ -383,7 +389,18 @@ pub struct ReplayConfig {
     /// Allowed deviation from `samples_per_insert`, in sampled transitions.
     pub samples_per_insert_tolerance: f32,
     /// Frame compression in the store: "lz4" or "none".
-    pub frame_codec: String,
+    pub frame_codec: FrameCodec,
+}
+
+/// How the replay server keeps frames in memory (`replay.frame_codec`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FrameCodec {
+    /// LZ4 block compression (fast; rendered frames compress several-fold).
+    #[default]
+    Lz4,
+    /// Raw bytes.
+    None,
 }
 
 impl Default for ReplayConfig {
@@ -395,7 +412,7 @@ impl Default for ReplayConfig {
             min_size: 1_000,
             samples_per_insert: 8.0,
             samples_per_insert_tolerance: 2_000.0,
-            frame_codec: "lz4".into(),
+            frame_codec: FrameCodec::Lz4,
         }
     }
 }
@@ -498,7 +515,7 @@ impl Default for EvalConfig {
         Self {
             episode_steps: 500,
             episodes: 5,
-            round_every_learner_steps: 1_200,
+            round_every_learner_steps: 1_500,
         }
     }
 }
@@ -556,8 +573,30 @@ impl Config {
                 "must be in [0, 1]",
             ));
         }
+        if d.n_step > 255 {
+            return Err(invalid(
+                "d4pg.n_step",
+                d.n_step.to_string(),
+                "must be at most 255 (the replay's N-step items)",
+            ));
+        }
         if d.batch_size == 0 {
             return Err(invalid("d4pg.batch_size", "0".into(), "must be at least 1"));
+        }
+        for (field, v) in [
+            ("d4pg.critic_clip_norm", d.critic_clip_norm),
+            (
+                "imitation.discriminator_clip_norm",
+                self.imitation.discriminator_clip_norm,
+            ),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(invalid(
+                    field,
+                    v.to_string(),
+                    "must be 0 (off) or a positive norm",
+                ));
+            }
         }
         let n = &self.network;
         if n.encoder_channels.is_empty() {
@@ -572,6 +611,20 @@ impl Config {
                 "network.convs_per_block",
                 "0".into(),
                 "must be at least 1",
+            ));
+        }
+        if n.feature_dim == 0 {
+            return Err(invalid(
+                "network.feature_dim",
+                "0".into(),
+                "must be at least 1",
+            ));
+        }
+        if self.env.observation == Observation::Pixels && n.convs_per_block.is_multiple_of(2) {
+            return Err(invalid(
+                "network.convs_per_block",
+                n.convs_per_block.to_string(),
+                "must be odd: one strided convolution plus residual pairs",
             ));
         }
         let downsample = 1u32 << n.encoder_channels.len();
@@ -653,11 +706,23 @@ impl Config {
         if r.capacity == 0 {
             return Err(invalid("replay.capacity", "0".into(), "must be at least 1"));
         }
-        if r.frame_codec != "lz4" && r.frame_codec != "none" {
+        let spi = f64::from(r.samples_per_insert);
+        if !(spi.is_finite() && spi > 0.0) {
             return Err(invalid(
-                "replay.frame_codec",
-                r.frame_codec.clone(),
-                "must be \"lz4\" or \"none\"",
+                "replay.samples_per_insert",
+                r.samples_per_insert.to_string(),
+                "must be positive",
+            ));
+        }
+        // The rate limiter's condition that inserting and sampling never
+        // block each other (replay-server/src/rate_limiter.rs).
+        let needed = (d.batch_size as f64 + spi) / 2.0;
+        if f64::from(r.samples_per_insert_tolerance) < needed {
+            return Err(invalid(
+                "replay.samples_per_insert_tolerance",
+                r.samples_per_insert_tolerance.to_string(),
+                "must be at least (d4pg.batch_size + replay.samples_per_insert) / 2, \
+                 or inserting and sampling can block each other",
             ));
         }
         if self.actor.param_pull_interval == 0 {
@@ -674,6 +739,55 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn checks_that_used_to_fail_inside_a_process_are_refused_at_load_with_file_and_key() {
+        for (toml, key) in [
+            ("[d4pg]\nn_step = 300\n", "d4pg.n_step"),
+            ("[d4pg]\ncritic_clip_norm = -1.0\n", "d4pg.critic_clip_norm"),
+            (
+                "[imitation]\ndiscriminator_clip_norm = nan\n",
+                "imitation.discriminator_clip_norm",
+            ),
+            ("[network]\nfeature_dim = 0\n", "network.feature_dim"),
+            (
+                "[network]\nconvs_per_block = 4\n",
+                "network.convs_per_block",
+            ),
+            (
+                "[replay]\nsamples_per_insert = 0.0\n",
+                "replay.samples_per_insert",
+            ),
+            (
+                "[d4pg]\nbatch_size = 256\n[replay]\nsamples_per_insert_tolerance = 100.0\n",
+                "replay.samples_per_insert_tolerance",
+            ),
+        ] {
+            let err = Config::from_toml_str(toml, Path::new("late.toml"))
+                .expect_err(toml)
+                .to_string();
+            assert!(
+                err.contains("late.toml") && err.contains(key),
+                "{toml}: {err}"
+            );
+        }
+        let err = Config::from_toml_str(
+            "[replay]\nframe_codec = \"zstd\"\n",
+            Path::new("codec.toml"),
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            err.contains("codec.toml") && err.contains("zstd") && err.contains("lz4"),
+            "{err}"
+        );
+        // The edges that are allowed: a clip norm of 0 is "off" for both.
+        let c = Config::from_toml_str(
+            "[d4pg]\ncritic_clip_norm = 0.0\nn_step = 255\n[imitation]\ndiscriminator_clip_norm = 0.0\n",
+            Path::new("ok.toml"),
+        );
+        assert!(c.is_ok(), "{c:?}");
+    }
 
     #[test]
     fn unknown_key_is_named_with_the_file() {

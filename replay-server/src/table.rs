@@ -53,25 +53,8 @@ const NONE: u64 = u64::MAX;
 /// Added to a learner priority before the exponent, so no item starves.
 pub const PRIORITY_EPSILON: f64 = 1e-6;
 
-/// How frames are kept in memory.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-pub enum FrameCodec {
-    /// LZ4 block compression (fast; rendered frames compress several-fold).
-    Lz4,
-    /// Raw bytes.
-    None,
-}
-
-impl FrameCodec {
-    /// From `replay.frame_codec` (already validated by the config).
-    pub fn from_name(name: &str) -> Option<Self> {
-        match name {
-            "lz4" => Some(Self::Lz4),
-            "none" => Some(Self::None),
-            _ => None,
-        }
-    }
-}
+/// How frames are kept in memory (`replay.frame_codec`).
+pub use protocol::config::FrameCodec;
 
 /// Errors of the table.
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -113,11 +96,7 @@ impl TableConfig {
     pub fn from_config(config: &protocol::Config) -> Result<Self, TableError> {
         let r = &config.replay;
         let (frame_width, frame_height, frame_channels) = config.observation_geometry();
-        let codec = FrameCodec::from_name(&r.frame_codec).ok_or(TableError::Invalid {
-            field: "replay.frame_codec",
-            value: r.frame_codec.clone(),
-            reason: "must be \"lz4\" or \"none\"",
-        })?;
+        let codec = r.frame_codec;
         if config.d4pg.n_step > 255 {
             return Err(TableError::Invalid {
                 field: "d4pg.n_step",

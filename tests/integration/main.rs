@@ -4,6 +4,7 @@
 //! shared memory. Every wait is bounded; no test asserts a duration.
 
 mod bad_input;
+mod bc;
 mod experiment;
 mod faults;
 mod lockstep;

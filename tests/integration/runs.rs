@@ -44,12 +44,29 @@ fn a_full_run_trains_and_ends_with_reconciled_counters() {
             dir.to_str().unwrap(),
             "--learner-steps",
             "20",
+            "--final-eval",
+            "2",
+            "--status-every",
+            "1",
         ],
         Duration::from_secs(240),
     );
     assert!(out.status.success(), "{}", text(&out));
     let s = checked_summary(&dir, &id);
     assert!(field(&s, "learner_steps") >= 20, "{s}");
+    // The final policy's evaluation, apart from the run's average.
+    assert_eq!(s["final_eval"]["episodes"], 2, "{s}");
+    let sr = s["eval_success_rate"]
+        .as_f64()
+        .expect("the final policy's success rate");
+    assert!((0.0..=1.0).contains(&sr), "{s}");
+    // Status lines while it ran, and the headline figures at the end.
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(log.contains("] learner "), "no status line: {log}");
+    assert!(
+        log.contains("final policy over 2 episodes"),
+        "no headline figures: {log}"
+    );
     assert!(field(&s, "actor_steps") > 0);
     assert!(
         field(&s, "transitions_stored") >= 32,

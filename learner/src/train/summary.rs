@@ -153,11 +153,22 @@ pub struct Summary {
     /// Per process kind: exits with status 0 while the run went on (a
     /// learner that finished its steps, an actor stopped with SIGTERM).
     pub clean_exits: Option<BTreeMap<String, u64>>,
-    /// Fraction of evaluation episodes that ended in success (null: none ran).
+    /// The final policy's success rate: `actor eval` of the run's last
+    /// checkpoint on evaluation seeds (`launch/local.sh --final-eval N`,
+    /// `RUN_DIR/final_eval.json`); null without one.
     pub eval_success_rate: Option<f64>,
-    pub eval_episodes: u64,
-    /// Mean highest dense stage reached per evaluation episode.
+    /// The final policy's mean highest dense stage (as above).
     pub eval_mean_dense_stage: Option<f64>,
+    /// `RUN_DIR/final_eval.json` as `actor eval --json` printed it (null
+    /// without one).
+    pub final_eval: Option<Value>,
+    /// Evaluation episodes the evaluation actor ran during the run.
+    pub eval_episodes: u64,
+    /// Fraction of those that ended in success: an average over the whole
+    /// run, with every parameter version it saw (null: none ran).
+    pub eval_success_rate_run_average: Option<f64>,
+    /// Their mean highest dense stage (run average, as above).
+    pub eval_mean_dense_stage_run_average: Option<f64>,
     /// Total environment steps per second of the training actors (each
     /// actor's steps over its time alive, summed over actors).
     pub env_steps_per_s: f64,
@@ -335,9 +346,14 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
         }
         s.eval_episodes = n;
         if n > 0 {
-            s.eval_success_rate = Some(ok as f64 / n as f64);
-            s.eval_mean_dense_stage = Some(stage / n as f64);
+            s.eval_success_rate_run_average = Some(ok as f64 / n as f64);
+            s.eval_mean_dense_stage_run_average = Some(stage / n as f64);
         }
+    }
+    if let Some(v) = read_json(&dir.join("final_eval.json")) {
+        s.eval_success_rate = v.get("success_rate").and_then(Value::as_f64);
+        s.eval_mean_dense_stage = v.get("mean_dense_stage").and_then(Value::as_f64);
+        s.final_eval = Some(v);
     }
     if let Ok(text) = std::fs::read_to_string(dir.join("exits.jsonl")) {
         count_exits(&mut s, &text);
@@ -465,7 +481,19 @@ mod tests {
         assert_eq!(s.transitions_dropped.evaluation, 10);
         assert!(s.reconciled, "{s:?}");
         assert_eq!(s.param_version_applied_per_actor["1"], 30);
-        assert_eq!(s.eval_success_rate, Some(0.5));
+        assert_eq!(s.eval_success_rate_run_average, Some(0.5));
+        // No final evaluation: the final policy's figures are unknown.
+        assert_eq!(s.eval_success_rate, None);
+        std::fs::write(
+            d.join("final_eval.json"),
+            "{\"episodes\":50,\"success_rate\":0.25,\"mean_dense_stage\":0.75}",
+        )
+        .unwrap();
+        let s = summarize(&args(d)).unwrap();
+        assert_eq!(s.eval_success_rate, Some(0.25));
+        assert_eq!(s.eval_mean_dense_stage, Some(0.75));
+        assert_eq!(s.eval_success_rate_run_average, Some(0.5));
+        assert_eq!(s.final_eval.as_ref().unwrap()["episodes"], 50);
         assert_eq!(s.learner_steps, 7);
         assert!(d.join("summary.json").is_file());
     }

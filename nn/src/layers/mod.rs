@@ -4,6 +4,7 @@ mod activation;
 mod container;
 mod conv;
 mod linear;
+mod lstm;
 mod norm;
 
 pub(crate) use activation::sigmoid;
@@ -11,4 +12,5 @@ pub use activation::{Elu, Sigmoid, Tanh};
 pub use container::{Flatten, Residual, Sequential};
 pub use conv::Conv2d;
 pub use linear::Linear;
+pub use lstm::Lstm;
 pub use norm::{InstanceNorm2d, LayerNorm};

@@ -1,0 +1,340 @@
+//! `learner bc --config F --out DIR`: behaviour cloning on the
+//! demonstrations' frames and actions (the paper's section 7.2 baseline;
+//! the network is [`agent::bc::BcNetwork`]).
+//!
+//! Training windows of `--seq-len` consecutive steps are drawn uniformly
+//! from the train split of `run.demos` (its first
+//! `imitation.max_demo_episodes`, as for the discriminators), `--batch` of
+//! them per step, each from a zero LSTM state. The validation loss is the
+//! mean over fixed windows of the validation episodes: the validation split
+//! of `--validation FILE` (the other demonstrator, `actor record-demos
+//! --split validation`), else of `run.demos`, else the last tenth of the
+//! train episodes held out (the JSON line says which). `DIR` receives a
+//! policy-only checkpoint (`policy.blob`, `policy.json`, as `actor
+//! export-policy` writes) that `actor eval` runs with the LSTM state carried
+//! through each episode, and the config.
+
+use agent::bc::BcNetwork;
+use indicatif::{ProgressBar, ProgressStyle};
+use protocol::Config;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Arguments of `learner bc`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct BcArgs {
+    /// Run config (TOML): the task, the encoder, `run.demos`, `d4pg.actor_lr`.
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Output directory (created): policy.blob, policy.json, config.toml.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Training steps (Adam updates).
+    #[arg(long, default_value_t = 2_000)]
+    pub steps: u64,
+    /// Windows per step.
+    #[arg(long, default_value_t = 16)]
+    pub batch: usize,
+    /// Steps per window (backpropagation through time over them).
+    #[arg(long, default_value_t = 20)]
+    pub seq_len: usize,
+    /// Validation demonstrations (their validation split).
+    #[arg(long)]
+    pub validation: Option<PathBuf>,
+    /// Steps between validation losses (and progress messages).
+    #[arg(long, default_value_t = 200)]
+    pub eval_every: u64,
+    /// Seed of the initialisation and the window sampling (default run.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+}
+
+/// The final JSON line.
+#[derive(Debug, Clone, Serialize)]
+pub struct BcSummary {
+    pub steps: u64,
+    pub train_loss: f32,
+    pub validation_loss: f32,
+    /// Where the validation episodes came from.
+    pub validation: String,
+    pub train_episodes: usize,
+    pub validation_episodes: usize,
+    pub seconds: f64,
+    pub out: PathBuf,
+}
+
+/// Errors of `learner bc`.
+#[derive(Debug, thiserror::Error)]
+pub enum BcError {
+    #[error(transparent)]
+    Config(#[from] protocol::ConfigError),
+    #[error(transparent)]
+    Demos(#[from] demos::DemoError),
+    #[error(transparent)]
+    Agent(#[from] agent::AgentError),
+    #[error("demonstrations {path}: {reason}")]
+    Demonstrations { path: PathBuf, reason: String },
+    #[error("{what} must be at least 1")]
+    Zero { what: &'static str },
+    #[error("cannot write {path}: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// One episode's frames and actions.
+struct Episode {
+    frames: Vec<u8>,
+    actions: Vec<f32>,
+    len: usize,
+}
+
+fn load_split(
+    path: &Path,
+    config: &Config,
+    split: demos::Split,
+    max_episodes: usize,
+    min_len: usize,
+) -> Result<Vec<Episode>, BcError> {
+    let reader = demos::DemoReader::open(path)?;
+    let info = reader.info();
+    let size = config.env.image_size;
+    if info.width != size || info.height != size {
+        return Err(BcError::Demonstrations {
+            path: path.to_owned(),
+            reason: format!(
+                "frames are {}x{}, env.image_size is {size}",
+                info.width, info.height
+            ),
+        });
+    }
+    let a = agent::networks::action_dim(config.env.task);
+    if info.action_dim as usize != a {
+        return Err(BcError::Demonstrations {
+            path: path.to_owned(),
+            reason: format!(
+                "actions have {} values, the task's have {a}",
+                info.action_dim
+            ),
+        });
+    }
+    let mut out = Vec::new();
+    for e in reader.episodes() {
+        if e.split != split || (e.length as usize) < min_len {
+            continue;
+        }
+        if max_episodes > 0 && out.len() == max_episodes {
+            break;
+        }
+        let frames = reader.load_frames(e.index)?.data;
+        let steps = reader.load_steps(e.index)?;
+        out.push(Episode {
+            frames,
+            actions: steps.actions,
+            len: e.length as usize,
+        });
+    }
+    Ok(out)
+}
+
+/// `batch` windows of `t` steps, time-major, into `frames` and `actions`.
+#[allow(clippy::too_many_arguments)]
+fn sample_windows<R: Rng>(
+    episodes: &[Episode],
+    t: usize,
+    batch: usize,
+    frame_bytes: usize,
+    a: usize,
+    rng: &mut R,
+    frames: &mut Vec<u8>,
+    actions: &mut Vec<f32>,
+) {
+    frames.resize(t * batch * frame_bytes, 0);
+    actions.resize(t * batch * a, 0.0);
+    for j in 0..batch {
+        let e = &episodes[rng.random_range(0..episodes.len())];
+        let start = rng.random_range(0..=e.len - t);
+        for s in 0..t {
+            let (src, dst) = (start + s, s * batch + j);
+            frames[dst * frame_bytes..(dst + 1) * frame_bytes]
+                .copy_from_slice(&e.frames[src * frame_bytes..(src + 1) * frame_bytes]);
+            actions[dst * a..(dst + 1) * a].copy_from_slice(&e.actions[src * a..(src + 1) * a]);
+        }
+    }
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), BcError> {
+    std::fs::write(path, bytes).map_err(|source| BcError::Write {
+        path: path.to_owned(),
+        source,
+    })
+}
+
+/// Trains and writes the checkpoint; prints progress to stderr and returns
+/// the summary (the caller prints it as the final JSON line).
+pub fn run(args: &BcArgs) -> Result<BcSummary, BcError> {
+    let config = Config::from_file(&args.config)?;
+    for (what, v) in [
+        ("--steps", args.steps as usize),
+        ("--batch", args.batch),
+        ("--seq-len", args.seq_len),
+        ("--eval-every", args.eval_every as usize),
+    ] {
+        if v == 0 {
+            return Err(BcError::Zero { what });
+        }
+    }
+    let started = Instant::now();
+    let t = args.seq_len;
+    let demos_path = &config.run.demos;
+    let mut train = load_split(
+        demos_path,
+        &config,
+        demos::Split::Train,
+        config.imitation.max_demo_episodes,
+        t,
+    )?;
+    if train.is_empty() {
+        return Err(BcError::Demonstrations {
+            path: demos_path.clone(),
+            reason: format!("no train episode of at least --seq-len = {t} steps"),
+        });
+    }
+    let (validation, source) = match &args.validation {
+        Some(p) => (
+            load_split(p, &config, demos::Split::Validation, 0, t)?,
+            format!("{} (validation split)", p.display()),
+        ),
+        None => {
+            let v = load_split(demos_path, &config, demos::Split::Validation, 0, t)?;
+            if v.is_empty() {
+                let keep = (train.len() * 9 / 10).max(1);
+                let held = train.split_off(keep.min(train.len()));
+                (
+                    held,
+                    format!(
+                        "the last tenth of the train episodes of {}",
+                        demos_path.display()
+                    ),
+                )
+            } else {
+                (v, format!("{} (validation split)", demos_path.display()))
+            }
+        }
+    };
+    if validation.is_empty() || train.is_empty() {
+        return Err(BcError::Demonstrations {
+            path: demos_path.clone(),
+            reason: "too few episodes to train and validate (give --validation FILE)".into(),
+        });
+    }
+    let seed = args.seed.unwrap_or(config.run.seed);
+    let mut net = BcNetwork::new(&config, seed)?;
+    let a = net.action_dim();
+    let size = config.env.image_size as usize;
+    let frame_bytes = size * size * 3;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xbc);
+    let (mut frames, mut actions) = (Vec::new(), Vec::new());
+
+    // Fixed validation windows, the same at every evaluation.
+    let mut vrng = rand_chacha::ChaCha8Rng::seed_from_u64(0x7a11d);
+    let val_batches: Vec<(Vec<u8>, Vec<f32>)> = (0..8)
+        .map(|_| {
+            let (mut f, mut x) = (Vec::new(), Vec::new());
+            sample_windows(
+                &validation,
+                t,
+                args.batch,
+                frame_bytes,
+                a,
+                &mut vrng,
+                &mut f,
+                &mut x,
+            );
+            (f, x)
+        })
+        .collect();
+    let validate = |net: &mut BcNetwork| -> Result<f32, BcError> {
+        let mut sum = 0.0;
+        for (f, x) in &val_batches {
+            sum += net.fit(f, x, t, args.batch, false)?;
+        }
+        Ok(sum / val_batches.len() as f32)
+    };
+
+    let progress = ProgressBar::new(args.steps).with_style(
+        ProgressStyle::with_template(
+            "bc [{bar:30}] {pos}/{len} steps, {msg} ({elapsed}, eta {eta})",
+        )
+        .expect("valid progress template")
+        .progress_chars("=> "),
+    );
+    let mut train_loss = f32::NAN;
+    let mut recent = 0.0f32;
+    let mut val_loss = validate(&mut net)?;
+    progress.set_message(format!("validation loss {val_loss:.4}"));
+    for step in 1..=args.steps {
+        sample_windows(
+            &train,
+            t,
+            args.batch,
+            frame_bytes,
+            a,
+            &mut rng,
+            &mut frames,
+            &mut actions,
+        );
+        let loss = net.fit(&frames, &actions, t, args.batch, true)?;
+        recent += loss;
+        if step % args.eval_every == 0 || step == args.steps {
+            let n = if step % args.eval_every == 0 {
+                args.eval_every
+            } else {
+                step % args.eval_every
+            };
+            train_loss = recent / n as f32;
+            recent = 0.0;
+            val_loss = validate(&mut net)?;
+            progress.set_message(format!(
+                "train loss {train_loss:.4}, validation loss {val_loss:.4}"
+            ));
+            tracing::info!(step, train_loss, validation_loss = val_loss, "bc");
+        }
+        progress.inc(1);
+    }
+    progress.finish();
+
+    std::fs::create_dir_all(&args.out).map_err(|source| BcError::Write {
+        path: args.out.clone(),
+        source,
+    })?;
+    let blob = net.to_blob(args.steps)?;
+    write_file(&args.out.join(actor::policy::POLICY_BLOB), &blob)?;
+    let manifest = actor::policy::PolicyManifest {
+        format: actor::policy::POLICY_FORMAT,
+        learner_step: args.steps,
+        blob_layout_version: agent::PARAM_BLOB_VERSION,
+        exported_from: args.config.clone(),
+        config: config.clone(),
+    };
+    write_file(
+        &args.out.join(actor::policy::POLICY_MANIFEST),
+        &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"),
+    )?;
+    let copy = args.out.join("config.toml");
+    std::fs::copy(&args.config, &copy).map_err(|source| BcError::Write { path: copy, source })?;
+    Ok(BcSummary {
+        steps: args.steps,
+        train_loss,
+        validation_loss: val_loss,
+        validation: source,
+        train_episodes: train.len(),
+        validation_episodes: validation.len(),
+        seconds: started.elapsed().as_secs_f64(),
+        out: args.out.clone(),
+    })
+}
