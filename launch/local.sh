@@ -37,8 +37,13 @@
 #                      eval_*_run_average either way)
 #
 # Supervision: an actor that dies is restarted with the same id (counted as
-# actor_restarts); a learner or replay server that dies stops the run with a
-# message naming its log. Every exit the launcher reaps is one line of
+# actor_restarts); a learner killed by a signal (SIGKILL, a crash) is
+# restarted and resumes from its last checkpoint (learner_restarts, at most
+# $LOCAL_MAX_LEARNER_RESTARTS = 5; the steps it lost are learner_steps_lost,
+# its counters kept in learner.rN.stats.json); actors keep acting with their
+# last parameters meanwhile, and the replay server keeps its table. A
+# learner that exits with an error, or a replay server that dies, stops the
+# run with a message naming its log. Every exit the launcher reaps is one line of
 # RUN_DIR/exits.jsonl (process, kind, wait status, signal, phase run or
 # shutdown); summary.json counts them per kind as spontaneous_exits (a
 # non-zero status or a crash), killed_exits (SIGKILL, SIGTERM, SIGINT or
@@ -75,6 +80,7 @@ final_eval=0
 final_eval_seed=20261216
 interrupted=0
 max_restarts_per_actor=${LOCAL_MAX_RESTARTS:-20}
+max_restarts_per_learner=${LOCAL_MAX_LEARNER_RESTARTS:-5}
 
 die_usage() {
     echo "local.sh: $*" >&2
@@ -265,9 +271,10 @@ shutdown() {
     elapsed=$(awk -v a="$start_ns" -v b="$(date +%s%N)" 'BEGIN { printf "%.3f", (b - a) / 1e9 }')
     restart_total=0
     for name in "${!restarts[@]}"; do
-        [ "$name" = eval ] || restart_total=$((restart_total + restarts[$name]))
+        case "$name" in eval | learner) ;; *) restart_total=$((restart_total + restarts[$name])) ;; esac
     done
     if "$bin/learner" summarize --run-dir "$run_dir" --actor-restarts "$restart_total" \
+        --learner-restarts "${restarts[learner]:-0}" \
         --duration-s "$elapsed" --actors "$actors" >"$run_dir/summarize.log" 2>&1; then
         log "summary: $run_dir/summary.json"
         "$bin/learner" status --run-dir "$run_dir" --final 2>/dev/null | while read -r line; do log "$line"; done
@@ -289,10 +296,11 @@ trap 'shutdown' EXIT
 start replay "$bin/replay-server" --config "$config" --run-id "$run_id" --stats "$run_dir/replay.stats.json"
 learner_args=()
 [ -n "$learner_steps" ] && learner_args+=(--max-steps "$learner_steps")
-if [ "$with_learner" = 1 ]; then
+start_learner() {
     start learner "$bin/learner" train --config "$config" --run-id "$run_id" --run-dir "$run_dir" \
         --stats "$run_dir/learner.stats.json" "${learner_args[@]}"
-fi
+}
+[ "$with_learner" = 1 ] && start_learner
 for ((k = 0; k < actors; k++)); do start_actor "$k"; done
 [ "$with_eval" = 1 ] && start_eval
 
@@ -322,11 +330,20 @@ while [ -z "$reason" ]; do
         unset "pid_of[learner]"
         if [ "$rc" = 0 ]; then
             reason="learner finished (${learner_steps:-learner.max_steps} steps)"
+            break
+        elif [ "$rc" -gt 128 ] && [ "${restarts[learner]:-0}" -lt "$max_restarts_per_learner" ]; then
+            # Killed (SIGKILL, a crash): start it again; it resumes from its
+            # last checkpoint. Its predecessor's counters are kept apart.
+            r=${restarts[learner]:-0}
+            cp "$run_dir/learner.stats.json" "$run_dir/learner.r$r.stats.json" 2>/dev/null
+            restarts[learner]=$((r + 1))
+            log "learner ended by signal $((rc - 128)); restarting it from its last checkpoint (restart $((r + 1)))"
+            start_learner
         else
             reason="learner exited with status $rc; see $run_dir/learner.log"
             exit_status=1
+            break
         fi
-        break
     fi
     for ((k = 0; k < actors; k++)); do
         name="actor-$k"

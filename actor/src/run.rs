@@ -178,6 +178,9 @@ pub struct ActorStats {
     pub params_received: u64,
     /// Parameter blobs refused (other layout version, or not loadable).
     pub params_rejected: u64,
+    /// The learner process whose parameters were applied last (its
+    /// incarnation; 0: none yet, or the lockstep mode's own learner).
+    pub learner_incarnation_applied: u64,
     /// Parameter version (learner step) of the acting policy; 0 = none yet.
     pub param_version_applied: u64,
     pub early_terminations: u64,
@@ -579,7 +582,7 @@ impl<K: Sink> Actor<K> {
                 stats,
                 config,
                 header.layout_version,
-                header.param_version,
+                (header.learner_incarnation, header.param_version),
                 blob,
             );
         })?;
@@ -593,7 +596,7 @@ impl<K: Sink> Actor<K> {
             &mut self.stats,
             &self.config,
             agent::PARAM_BLOB_VERSION,
-            param_version,
+            (0, param_version),
             blob,
         )
     }
@@ -852,7 +855,7 @@ fn apply_blob(
     stats: &mut ActorStats,
     config: &Config,
     layout_version: u32,
-    param_version: u64,
+    (learner_incarnation, param_version): (u64, u64),
     blob: &[u8],
 ) -> Result<bool, RunError> {
     if layout_version != agent::PARAM_BLOB_VERSION {
@@ -864,7 +867,12 @@ fn apply_blob(
         );
         return Ok(false);
     }
-    if policy.is_some() && param_version <= stats.param_version_applied {
+    // Newer parameters of the same learner, or any of a new learner process
+    // (restarted from its last checkpoint: its versions may be lower).
+    if policy.is_some()
+        && learner_incarnation == stats.learner_incarnation_applied
+        && param_version <= stats.param_version_applied
+    {
         return Ok(false);
     }
     let loaded = match policy {
@@ -876,6 +884,7 @@ fn apply_blob(
     match loaded {
         Ok(()) => {
             stats.param_version_applied = param_version;
+            stats.learner_incarnation_applied = learner_incarnation;
             tracing::debug!(version = param_version, "parameters applied");
             Ok(true)
         }

@@ -163,6 +163,8 @@ pub struct LearnerStats {
     /// Updates done by this process.
     pub updates_this_run: u64,
     pub resumed_from_step: u64,
+    /// The incarnation stamped on this process's parameter blobs.
+    pub incarnation: u64,
     pub batches_received: u64,
     pub param_versions_published: u64,
     pub last_param_version: u64,
@@ -437,6 +439,7 @@ pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
 
     let blob_len = trainer.learner.blob_len();
     let link = LearnerLink::<ipc::Service>::open(&run_id, config.d4pg.batch_size, blob_len)?;
+    stats.incarnation = link.incarnation();
     tracing::info!(run_id = %run_id, blob_bytes = blob_len, "learner connected");
 
     let result = train_loop(

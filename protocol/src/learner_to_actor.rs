@@ -23,6 +23,11 @@ pub struct ParamsHeader {
     pub learner_step: u64,
     /// Used bytes of the payload.
     pub blob_len: u64,
+    /// Identifies the learner process that published (set by the link): a
+    /// learner restarted from an older checkpoint publishes versions lower
+    /// than its dead predecessor's, and actors take them because this
+    /// changed.
+    pub learner_incarnation: u64,
 }
 
 impl Default for ParamsHeader {
@@ -33,6 +38,7 @@ impl Default for ParamsHeader {
             param_version: 0,
             learner_step: 0,
             blob_len: 0,
+            learner_incarnation: 0,
         }
     }
 }

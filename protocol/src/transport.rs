@@ -1123,11 +1123,17 @@ pub struct LearnerLink<S: Service> {
     wake: Listener<S>,
     names: [String; 4],
     termination: Termination,
+    incarnation: u64,
     _factories: LearnerFactories<S>,
     node: Node<S>,
 }
 
 impl<S: Service> LearnerLink<S> {
+    /// This learner process's incarnation (stamped on every parameter blob).
+    pub fn incarnation(&self) -> u64 {
+        self.incarnation
+    }
+
     /// Opens the learner's side: priority updates of up to
     /// `max_batch_size` entries, parameter blobs of about `param_bytes`
     /// (larger ones grow the segment).
@@ -1201,6 +1207,14 @@ impl<S: Service> LearnerLink<S> {
             wake,
             names: [b.name, p.name, a.name, s.name],
             termination: Termination::default(),
+            incarnation: {
+                let nanos = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_nanos() as u64)
+                    .unwrap_or(0);
+                // Never 0: 0 is "no learner seen yet" on the actor's side.
+                ((u64::from(std::process::id()) << 32) ^ nanos) | 1
+            },
             _factories: (
                 b.factory, p.factory, a.factory, s.factory, rw.factory, lw.factory,
             ),
@@ -1298,6 +1312,7 @@ impl<S: Service> LearnerLink<S> {
         h.param_version = param_version;
         h.layout_version = layout_version;
         h.learner_step = learner_step;
+        h.learner_incarnation = self.incarnation;
         // SAFETY: every byte of the payload is initialised (see `shm_bytes`).
         let sample = unsafe { loan.sample.assume_init() };
         sample.send().map_err(|e| TransportError::Send {

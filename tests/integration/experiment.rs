@@ -76,9 +76,15 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     assert!(!done.contains(&("sparse".into(), 1)), "{results}");
     let first_result = std::fs::read_to_string(out.join("imitation/seed-0/result.json")).unwrap();
 
-    // Second sitting: skips what finished, resumes the interrupted run, completes.
+    // Second sitting: skips what finished, resumes the interrupted run,
+    // completes, and publishes what is worth committing.
+    let published = f.dir.join("experiment-smoke-published");
+    let mut second_args = args.to_vec();
+    second_args.extend(["--publish", published.to_str().unwrap()]);
     let second_out = wait_output(
-        runner(&args).spawn().expect("start experiment.sh again"),
+        runner(&second_args)
+            .spawn()
+            .expect("start experiment.sh again"),
         Duration::from_secs(480),
         "experiment.sh (second sitting)",
     );
@@ -137,6 +143,26 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let result = read_json(&out.join("sparse/seed-0/result.json")).unwrap();
     assert_eq!(result["sittings"], 2, "{result}");
     assert!(out.join("results.png").exists() || !has_matplotlib());
+    // Published: the results and, per run, its small files and policy.
+    assert_eq!(
+        read_json(&published.join("results.json")).unwrap()["experiment"],
+        "smoke"
+    );
+    for (arm, seed) in &expected {
+        let d = published.join(arm).join(format!("seed-{seed}"));
+        for name in [
+            "result.json",
+            "final_eval.json",
+            "eval.jsonl",
+            "policy/policy.blob",
+        ] {
+            assert!(d.join(name).is_file(), "{} missing", d.join(name).display());
+        }
+        assert!(
+            !d.join("checkpoint").exists(),
+            "the learner checkpoint is not published"
+        );
+    }
 }
 
 fn has_matplotlib() -> bool {

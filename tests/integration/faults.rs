@@ -1,4 +1,5 @@
-//! Crashes: a killed actor, a killed run's leftovers, a dead learner.
+//! Crashes: a killed actor, a killed learner (restarted), a killed run's
+//! leftovers, a learner that fails (the run stops).
 
 use crate::runs::checked_summary;
 use std::process::{Command, Stdio};
@@ -60,6 +61,78 @@ fn a_killed_actor_is_restarted_and_the_others_go_on() {
         field(&s["replay"], "actor_incarnations"),
         3,
         "2 actors and 1 restart (the evaluator publishes nothing): {s}"
+    );
+}
+
+#[test]
+fn a_learner_killed_with_sigkill_is_restarted_from_its_checkpoint() {
+    let f = fixture();
+    let id = run_id("killlearner");
+    let dir = f.dir.join(&id);
+    let config = f.config.to_string_lossy().into_owned();
+    let launcher = spawn_local(&[
+        "--config",
+        &config,
+        "--actors",
+        "1",
+        "--run-id",
+        &id,
+        "--run-dir",
+        dir.to_str().unwrap(),
+        "--learner-steps",
+        "2500",
+        "--minutes",
+        "4",
+    ]);
+    let learner = dir.join("learner.stats.json");
+    // Past its first checkpoints (every 20 steps in the smoke config).
+    let started = wait_until(Duration::from_secs(120), || {
+        read_json(&learner).is_some_and(|v| field(&v, "learner_steps") >= 45)
+    });
+    if !started {
+        signal(launcher.id(), "TERM");
+        let out = wait_output(launcher, Duration::from_secs(60), "launch/local.sh");
+        panic!("the learner did not get going: {}", text(&out));
+    }
+    let before = read_json(&learner).unwrap();
+    let victim = field(&before, "pid") as u32;
+    signal(victim, "KILL");
+    let out = wait_output(launcher, Duration::from_secs(300), "launch/local.sh");
+    assert!(out.status.success(), "{}", text(&out));
+    assert!(!pid_alive(victim));
+    let log = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        log.contains("restarting it from its last checkpoint"),
+        "{log}"
+    );
+
+    let killed =
+        read_json(&dir.join("learner.r0.stats.json")).expect("the killed learner's counters");
+    let last = read_json(&learner).unwrap();
+    let resumed = field(&last, "resumed_from_step");
+    assert!(resumed >= 20, "resumed at a checkpoint: {last}");
+    assert!(
+        resumed <= field(&killed, "learner_steps") + 20,
+        "{last} after {killed}"
+    );
+    assert!(field(&last, "learner_steps") >= 2500, "{last}");
+    assert_ne!(field(&last, "incarnation"), field(&killed, "incarnation"));
+    let s = checked_summary(&dir, &id);
+    assert_eq!(field(&s, "learner_restarts"), 1, "{s}");
+    assert_eq!(field(&s, "actor_restarts"), 0, "{s}");
+    assert_eq!(
+        field(&s, "learner_steps_lost"),
+        field(&killed, "learner_steps").saturating_sub(resumed),
+        "{s}"
+    );
+    assert_eq!(s["killed_exits"]["learner"], 1, "{s}");
+    // The actor took the restarted learner's parameters, although their
+    // versions started again below what it had applied.
+    let actor = read_json(&dir.join("actor-0.r0.stats.json")).unwrap();
+    assert_eq!(
+        field(&actor, "learner_incarnation_applied"),
+        field(&last, "incarnation"),
+        "{actor}"
     );
 }
 

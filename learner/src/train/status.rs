@@ -268,8 +268,10 @@ pub fn final_line(dir: &Path) -> Option<String> {
         .map_or(0, |m| m.values().filter_map(Value::as_u64).sum());
     let _ = write!(
         line,
-        "; {} actor restarts, {spontaneous} spontaneous exits; counters {}",
+        "; {} actor restarts, {} learner restarts ({} steps lost), {spontaneous} spontaneous exits; counters {}",
         u("actor_restarts"),
+        u("learner_restarts"),
+        u("learner_steps_lost"),
         if s["reconciled"].as_bool() == Some(true) {
             "reconcile".to_string()
         } else {
@@ -391,7 +393,7 @@ mod tests {
             "10.0 min: 2000 learner steps (3.3/s), 18000 env steps (30/s), 4000 evaluation env steps; \
              final policy over 50 episodes: success 0.50, dense stage 0.90; \
              evaluation over the run: 10 episodes, success 0.10, dense stage 0.40; 1 actor restarts, \
-             1 spontaneous exits; counters do NOT reconcile (3 unaccounted)"
+             0 learner restarts (0 steps lost), 1 spontaneous exits; counters do NOT reconcile (3 unaccounted)"
         );
     }
 }

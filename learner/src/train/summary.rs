@@ -36,6 +36,9 @@ pub struct SummarizeArgs {
     /// Training actors the run had.
     #[arg(long, default_value_t = 0)]
     pub actors: u64,
+    /// Learner restarts the launcher performed.
+    #[arg(long, default_value_t = 0)]
+    pub learner_restarts: u64,
 }
 
 /// Drops, each with its reason.
@@ -139,6 +142,12 @@ pub struct Summary {
     /// Newest parameter version each actor (latest incarnation) acted with.
     pub param_version_applied_per_actor: BTreeMap<String, u64>,
     pub actor_restarts: u64,
+    /// Learners the launcher restarted after a signal ended them.
+    pub learner_restarts: u64,
+    /// Learner steps done by a killed learner after its last checkpoint
+    /// (each incarnation's last recorded step minus the step its successor
+    /// resumed from): the work a restart redid.
+    pub learner_steps_lost: u64,
     /// Incarnations whose stats file was not final (killed).
     pub actor_incarnations_killed: u64,
     /// Per process kind ([`PROCESS_KINDS`]): exits by the process itself
@@ -350,6 +359,19 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
             s.eval_mean_dense_stage_run_average = Some(stage / n as f64);
         }
     }
+    s.learner_restarts = args.learner_restarts;
+    // learner.r0.stats.json .. learner.r(N-1): the killed incarnations, in
+    // order; learner.stats.json: the last one.
+    let mut incarnations: Vec<Value> = (0..args.learner_restarts)
+        .filter_map(|r| read_json(&dir.join(format!("learner.r{r}.stats.json"))))
+        .collect();
+    if let Some(last) = read_json(&dir.join("learner.stats.json")) {
+        incarnations.push(last);
+    }
+    s.learner_steps_lost = incarnations
+        .windows(2)
+        .map(|w| num(&w[0], "learner_steps").saturating_sub(num(&w[1], "resumed_from_step")))
+        .sum();
     if let Some(v) = read_json(&dir.join("final_eval.json")) {
         s.eval_success_rate = v.get("success_rate").and_then(Value::as_f64);
         s.eval_mean_dense_stage = v.get("mean_dense_stage").and_then(Value::as_f64);
@@ -422,6 +444,7 @@ mod tests {
             actor_restarts: 0,
             duration_s: 10.0,
             actors: 2,
+            learner_restarts: 0,
         }
     }
 
