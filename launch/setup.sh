@@ -21,6 +21,7 @@ python_packages=(
     protobuf
     safetensors           # checkpoints and parameter files read back from Python
     numpy
+    matplotlib            # the PNGs of launch/experiment.sh and launch/learning-curves.sh
 )
 
 missing=()
@@ -34,7 +35,7 @@ if [ ${#missing[@]} -gt 0 ]; then
     apt-get install -y -qq "${missing[@]}" >/dev/null
 fi
 
-if ! python3 -c "import mcap, mcap_protobuf, google.protobuf, safetensors, numpy" 2>/dev/null; then
+if ! python3 -c "import mcap, mcap_protobuf, google.protobuf, safetensors, numpy, matplotlib" 2>/dev/null; then
     echo "setup: installing Python packages: ${python_packages[*]}" >&2
     # A Debian-managed python3 refuses plain installs (PEP 668); retry there
     # with the flag that allows them.

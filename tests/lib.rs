@@ -181,6 +181,23 @@ pub fn wait_until(limit: Duration, mut cond: impl FnMut() -> bool) -> bool {
     cond()
 }
 
+/// Waits up to `limit` for `cond` while the launcher `launcher` runs; if it
+/// never holds, stops the launcher like Ctrl-C and fails, saying `what`
+/// did not happen and what the launcher printed. Gives the launcher back.
+pub fn wait_or_stop(
+    launcher: Child,
+    limit: Duration,
+    what: &str,
+    cond: impl FnMut() -> bool,
+) -> Child {
+    if wait_until(limit, cond) {
+        return launcher;
+    }
+    signal(launcher.id(), "TERM");
+    let out = wait_output(launcher, Duration::from_secs(60), "launch/local.sh");
+    panic!("{what} within {limit:?}: {}", text(&out));
+}
+
 /// `learner train --lockstep --steps STEPS --seed SEED --config CONFIG`,
 /// bounded by two minutes; its one-line JSON report.
 pub fn lockstep(config: &Path, steps: u32, seed: u64) -> Value {

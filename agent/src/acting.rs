@@ -204,11 +204,6 @@ impl ActingNetworks {
         }
     }
 
-    /// Whether this is a behaviour-cloning policy.
-    pub fn is_behaviour_cloning(&self) -> bool {
-        self.bc.is_some()
-    }
-
     /// The learner step of the loaded parameters.
     pub fn param_version(&self) -> u64 {
         self.param_version

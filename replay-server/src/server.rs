@@ -103,11 +103,7 @@ impl<S: Service> Default for Staging<S> {
 }
 
 impl<S: Service> Staging<S> {
-    /// Transitions waiting.
-    pub fn len(&self) -> usize {
-        self.len
-    }
-
+    /// Whether no transition is waiting.
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

@@ -142,7 +142,8 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     }
     let result = read_json(&out.join("sparse/seed-0/result.json")).unwrap();
     assert_eq!(result["sittings"], 2, "{result}");
-    assert!(out.join("results.png").exists() || !has_matplotlib());
+    // launch/setup.sh installs matplotlib: the PNG is always there.
+    assert!(out.join("results.png").is_file(), "no results.png");
     // Published: the results and, per run, its small files and policy.
     assert_eq!(
         read_json(&published.join("results.json")).unwrap()["experiment"],
@@ -163,13 +164,6 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
             "the learner checkpoint is not published"
         );
     }
-}
-
-fn has_matplotlib() -> bool {
-    Command::new("python3")
-        .args(["-c", "import matplotlib"])
-        .status()
-        .is_ok_and(|s| s.success())
 }
 
 #[test]

@@ -27,15 +27,15 @@ fn a_killed_actor_is_restarted_and_the_others_go_on() {
     let first = dir.join("actor-0.r0.stats.json");
     let other = dir.join("actor-1.r0.stats.json");
     let learner = dir.join("learner.stats.json");
-    let started = wait_until(Duration::from_secs(120), || {
-        read_json(&first).is_some_and(|v| field(&v, "published") >= 30)
-            && read_json(&learner).is_some_and(|v| field(&v, "learner_steps") >= 1)
-    });
-    if !started {
-        signal(launcher.id(), "TERM");
-        let out = wait_output(launcher, Duration::from_secs(60), "launch/local.sh");
-        panic!("the run did not get going: {}", text(&out));
-    }
+    let launcher = wait_or_stop(
+        launcher,
+        Duration::from_secs(120),
+        "the run did not get going",
+        || {
+            read_json(&first).is_some_and(|v| field(&v, "published") >= 30)
+                && read_json(&learner).is_some_and(|v| field(&v, "learner_steps") >= 1)
+        },
+    );
     let victim = field(&read_json(&first).unwrap(), "pid") as u32;
     let others_before = field(&read_json(&other).unwrap(), "published");
     let learner_before = field(&read_json(&learner).unwrap(), "learner_steps");
@@ -86,14 +86,12 @@ fn a_learner_killed_with_sigkill_is_restarted_from_its_checkpoint() {
     ]);
     let learner = dir.join("learner.stats.json");
     // Past its first checkpoints (every 20 steps in the smoke config).
-    let started = wait_until(Duration::from_secs(120), || {
-        read_json(&learner).is_some_and(|v| field(&v, "learner_steps") >= 45)
-    });
-    if !started {
-        signal(launcher.id(), "TERM");
-        let out = wait_output(launcher, Duration::from_secs(60), "launch/local.sh");
-        panic!("the learner did not get going: {}", text(&out));
-    }
+    let launcher = wait_or_stop(
+        launcher,
+        Duration::from_secs(120),
+        "the learner did not get going",
+        || read_json(&learner).is_some_and(|v| field(&v, "learner_steps") >= 45),
+    );
     let before = read_json(&learner).unwrap();
     let victim = field(&before, "pid") as u32;
     signal(victim, "KILL");

@@ -12,6 +12,7 @@
 //! agent and expert frames (the newest metrics line). A missing file shows
 //! as `-`: a status call never fails on a run that is starting.
 
+use super::summary::read_json;
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -26,11 +27,6 @@ pub struct StatusArgs {
     /// The headline figures of a finished run, from its summary.json.
     #[arg(long = "final")]
     pub final_figures: bool,
-}
-
-fn read_json(path: &Path) -> Option<Value> {
-    let text = std::fs::read_to_string(path).ok()?;
-    serde_json::from_str(text.trim()).ok()
 }
 
 fn now_s() -> f64 {

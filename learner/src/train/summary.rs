@@ -191,7 +191,8 @@ pub struct Summary {
     pub replay: Value,
 }
 
-fn read_json(path: &Path) -> Option<Value> {
+/// A JSON file's value (None while it is missing, being replaced or cut).
+pub(super) fn read_json(path: &Path) -> Option<Value> {
     let text = std::fs::read_to_string(path).ok()?;
     serde_json::from_str(text.trim()).ok()
 }

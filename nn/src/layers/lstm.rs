@@ -1,9 +1,6 @@
+use super::sigmoid;
 use crate::{Module, Param, Tensor, gemm, init};
 use rand::Rng;
-
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
-}
 
 /// A single-layer LSTM over time-major sequences (PyTorch's `nn.LSTM`, gate
 /// order input, forget, cell, output): input `[T, B, I]`, output `[T, B, H]`,
@@ -95,28 +92,21 @@ impl Lstm {
     /// One step for `batch` sequences: `x` is `[B, I]`, `h` and `c` the
     /// state `[B, H]` (zeros at the start of a sequence), updated in place;
     /// `h` is then the output. `pre` is scratch. Gives what `forward` gives
-    /// at that step of the same sequence, bit for bit.
+    /// at that step of the same sequence, bit for bit (the same code).
     pub fn step(&self, x: &[f32], batch: usize, h: &mut [f32], c: &mut [f32], pre: &mut Vec<f32>) {
         let (i_dim, hd) = (self.in_dim(), self.hidden());
         assert_eq!(x.len(), batch * i_dim, "{}: step input", self.w_ih.name);
         assert_eq!(h.len(), batch * hd, "{}: step h", self.w_ih.name);
         assert_eq!(c.len(), batch * hd, "{}: step c", self.w_ih.name);
         pre.resize(batch * 4 * hd, 0.0);
-        self.pre_activations(x, batch, h, pre);
-        for b in 0..batch {
-            let a = &mut pre[b * 4 * hd..(b + 1) * 4 * hd];
-            activate(a, hd);
-            let (hb, cb) = (&mut h[b * hd..(b + 1) * hd], &mut c[b * hd..(b + 1) * hd]);
-            for j in 0..hd {
-                let (ig, fg, gg, og) = (a[j], a[hd + j], a[2 * hd + j], a[3 * hd + j]);
-                cb[j] = fg * cb[j] + ig * gg;
-                hb[j] = og * cb[j].tanh();
-            }
-        }
+        self.step_gates(x, batch, h, pre);
+        cell(pre, hd, c, h);
     }
 
-    /// `pre = x W_ih^T + b_ih + h W_hh^T + b_hh` for one step of `batch` rows.
-    fn pre_activations(&self, x: &[f32], batch: usize, h: &[f32], pre: &mut [f32]) {
+    /// The gate activations of one step for `batch` rows into `pre`
+    /// (`[B, 4H]`): `x W_ih^T + b_ih + h W_hh^T + b_hh`, then sigma on the
+    /// i, f, o quarters and tanh on g.
+    fn step_gates(&self, x: &[f32], batch: usize, h: &[f32], pre: &mut [f32]) {
         let (i_dim, hd) = (self.in_dim(), self.hidden());
         let g = 4 * hd;
         crate::count_flops(batch * g * (i_dim + hd));
@@ -136,6 +126,7 @@ impl Lstm {
             for ((p, &bi), &bh) in row.iter_mut().zip(&self.b_ih.value).zip(&self.b_hh.value) {
                 *p += bi + bh;
             }
+            activate(row, hd);
         }
     }
 
@@ -148,6 +139,22 @@ impl Lstm {
             self.in_dim()
         );
         (input.shape[0], input.shape[1])
+    }
+}
+
+/// The cell update of one step, per row of `gates` (`[B, 4H]`, activated):
+/// `c = f c + i g` in place (`c` holds `c_{t-1}` on entry), `h = o tanh(c)`.
+fn cell(gates: &[f32], hd: usize, c: &mut [f32], h: &mut [f32]) {
+    for ((a, cb), hb) in gates
+        .chunks_exact(4 * hd)
+        .zip(c.chunks_exact_mut(hd))
+        .zip(h.chunks_exact_mut(hd))
+    {
+        for j in 0..hd {
+            let (ig, fg, gg, og) = (a[j], a[hd + j], a[2 * hd + j], a[3 * hd + j]);
+            cb[j] = fg * cb[j] + ig * gg;
+            hb[j] = og * cb[j].tanh();
+        }
     }
 }
 
@@ -181,39 +188,18 @@ impl Module for Lstm {
         self.hiddens.clear();
         self.hiddens.resize((t_len + 1) * step_h, 0.0);
         let i_dim = self.in_dim();
+        let mut gates = std::mem::take(&mut self.gates);
         for t in 0..t_len {
             let x = &input.data[t * batch * i_dim..(t + 1) * batch * i_dim];
-            let (h_prev, h_rest) = self.hiddens.split_at_mut((t + 1) * step_h);
-            let h_prev = &h_prev[t * step_h..];
-            let pre = &mut self.gates[t * batch * g..(t + 1) * batch * g];
-            // (pre_activations borrows self immutably; the buffers are
-            // split off above.)
-            {
-                let (w_ih, w_hh, b_ih, b_hh) = (&self.w_ih, &self.w_hh, &self.b_ih, &self.b_hh);
-                crate::count_flops(batch * g * (i_dim + hd));
-                gemm(pre, batch, g, i_dim, x, false, &w_ih.value, true, false);
-                gemm(pre, batch, g, hd, h_prev, false, &w_hh.value, true, true);
-                for row in pre.chunks_exact_mut(g) {
-                    for ((p, &bi), &bh) in row.iter_mut().zip(&b_ih.value).zip(&b_hh.value) {
-                        *p += bi + bh;
-                    }
-                }
-            }
-            let (c_prev, c_rest) = self.cells.split_at_mut((t + 1) * step_h);
-            let c_prev = &c_prev[t * step_h..];
-            let c_next = &mut c_rest[..step_h];
-            let h_next = &mut h_rest[..step_h];
-            for b in 0..batch {
-                let a = &mut pre[b * g..(b + 1) * g];
-                activate(a, hd);
-                for j in 0..hd {
-                    let (ig, fg, gg, og) = (a[j], a[hd + j], a[2 * hd + j], a[3 * hd + j]);
-                    let c = fg * c_prev[b * hd + j] + ig * gg;
-                    c_next[b * hd + j] = c;
-                    h_next[b * hd + j] = og * c.tanh();
-                }
-            }
+            let a = &mut gates[t * batch * g..(t + 1) * batch * g];
+            self.step_gates(x, batch, &self.hiddens[t * step_h..(t + 1) * step_h], a);
+            // c_t starts as c_{t-1}; the cell updates it in place.
+            let (c_prev, c_next) = self.cells.split_at_mut((t + 1) * step_h);
+            c_next[..step_h].copy_from_slice(&c_prev[t * step_h..]);
+            let h_next = &mut self.hiddens[(t + 1) * step_h..(t + 2) * step_h];
+            cell(a, hd, &mut c_next[..step_h], h_next);
         }
+        self.gates = gates;
         self.out.resize(&[t_len, batch, hd]);
         self.out.data.copy_from_slice(&self.hiddens[step_h..]);
         &self.out
