@@ -38,6 +38,9 @@ fn finished_runs(results: &Value) -> Vec<(String, u64)> {
     out
 }
 
+/// `learner_steps` of experiments/smoke.toml.
+const BUDGET: u64 = 4000;
+
 #[test]
 fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let f = fixture();
@@ -53,13 +56,18 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     ];
 
     // First sitting: stopped (SIGTERM, as a user's Ctrl-C or a session's
-    // end) once the second run has started.
+    // end) in the middle of the second run: once its learner has recorded
+    // some steps, well short of the budget (a fixed delay raced the
+    // learner: on a fast machine the run had finished by then).
     let child = runner(&args).spawn().expect("start experiment.sh");
     let pid = child.id();
-    let second = out.join("sparse/seed-0/sittings.json");
-    let started = wait_until(Duration::from_secs(240), || second.exists());
+    let second = out.join("sparse/seed-0/learner.stats.json");
+    let started = wait_until(Duration::from_secs(240), || {
+        read_json(&second)
+            .and_then(|v| v["learner_steps"].as_u64())
+            .is_some_and(|n| n > 0 && n < BUDGET / 2)
+    });
     if started {
-        std::thread::sleep(Duration::from_secs(3));
         signal(pid, "TERM");
     }
     let first = wait_output(
@@ -67,7 +75,11 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
         Duration::from_secs(240),
         "experiment.sh (first sitting)",
     );
-    assert!(started, "the second run never started: {}", text(&first));
+    assert!(
+        started,
+        "the second run's learner never reported its first half: {}",
+        text(&first)
+    );
     assert_eq!(first.status.code(), Some(130), "{}", text(&first));
     let results =
         read_json(&out.join("results.json")).expect("results.json after the first sitting");
@@ -112,7 +124,7 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     for arm in results["arms"].as_array().unwrap() {
         for run in arm["runs"].as_array().unwrap() {
             assert_eq!(run["final_episodes"], 50, "{run}");
-            assert!(run["learner_steps"].as_u64().unwrap() >= 1500, "{run}");
+            assert!(run["learner_steps"].as_u64().unwrap() >= BUDGET, "{run}");
             let sr = run["final_success_rate"]
                 .as_f64()
                 .expect("final_success_rate");
@@ -126,20 +138,18 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     assert!(results["provenance"]["commit"].is_string());
     assert!(results["provenance"]["cpu_model"].is_string());
 
-    // The interrupted run: two sittings; where the first one got as far as
-    // an update, the second resumed from the checkpoint the first wrote at
-    // its SIGTERM.
+    // The interrupted run: two sittings; the second resumed from the
+    // checkpoint the first wrote at its SIGTERM, mid-budget.
     let sittings = read_json(&out.join("sparse/seed-0/sittings.json")).unwrap();
     let sittings = sittings.as_array().unwrap();
     assert_eq!(sittings.len(), 2, "{sittings:?}");
     let before = sittings[0]["steps_after"].as_u64().unwrap();
-    if before > 0 {
-        assert_eq!(
-            sittings[1]["resumed_at_step"].as_u64(),
-            Some(before),
-            "{sittings:?}"
-        );
-    }
+    assert!(before > 0 && before < BUDGET, "{sittings:?}");
+    assert_eq!(
+        sittings[1]["resumed_at_step"].as_u64(),
+        Some(before),
+        "{sittings:?}"
+    );
     let result = read_json(&out.join("sparse/seed-0/result.json")).unwrap();
     assert_eq!(result["sittings"], 2, "{result}");
     // launch/setup.sh installs matplotlib: the PNG is always there.
