@@ -117,19 +117,23 @@ pub fn set_threads(n: usize) {
     THREADS.store(n.max(1), Ordering::Relaxed);
 }
 
-static FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+thread_local! {
+    static FLOPS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
 
 /// Floating-point operations (2 per multiply-add) of every convolution and
-/// linear layer's products run so far in this process, forward, infer and
-/// backward, counted from the layer shapes (elementwise work, norms and
-/// losses are not counted). A benchmark reads it before and after a
-/// piece of work.
+/// linear layer's products run so far by the calling thread, forward,
+/// infer and backward, counted from the layer shapes (elementwise work,
+/// norms and losses are not counted). Layers count on the thread that
+/// calls them, whatever threads their products are split across, so a
+/// benchmark (or a test, beside other tests) reads it before and after a
+/// piece of work and sees that work only.
 pub fn flops() -> u64 {
-    FLOPS.load(Ordering::Relaxed)
+    FLOPS.with(|f| f.get())
 }
 
 pub(crate) fn count_flops(multiply_adds: usize) {
-    FLOPS.fetch_add(2 * multiply_adds as u64, Ordering::Relaxed);
+    FLOPS.with(|f| f.set(f.get() + 2 * multiply_adds as u64));
 }
 
 /// The thread count set by [`set_threads`].

@@ -1,7 +1,7 @@
 //! `nn::flops` counts 2 per multiply-add of every convolution and linear
-//! product, forward, infer and backward, from the layer shapes. Its own
-//! test binary: the counter is process-wide, and other tests running
-//! beside this one would add to it.
+//! product, forward, infer and backward, from the layer shapes, on the
+//! thread that runs the layer: tests running beside each other each see
+//! their own work only.
 
 use nn::*;
 use rand::SeedableRng;
@@ -31,4 +31,20 @@ fn the_flop_count_of_a_small_network_equals_a_hand_count() {
     // Each layer's backward: weight gradient and input gradient, each a
     // product the size of the forward's.
     assert_eq!(flops() - f0, 2 * (2 * conv + 2 * fc) as u64, "backward");
+}
+
+/// Work on another thread (another test, say) does not reach this
+/// thread's count; the same work here does.
+#[test]
+fn the_flop_count_belongs_to_the_calling_thread() {
+    let run = || {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let mut fc = Linear::new("fc", 16, 8, &mut rng);
+        fc.forward(&Tensor::from_vec([4, 16], vec![0.25; 64]));
+    };
+    let f0 = flops();
+    std::thread::spawn(run).join().unwrap();
+    assert_eq!(flops(), f0, "another thread's work");
+    run();
+    assert_eq!(flops() - f0, 2 * 4 * 16 * 8, "this thread's work");
 }
