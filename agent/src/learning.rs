@@ -237,6 +237,9 @@ enum DiscFeatures {
 /// Preallocated work buffers; sized once at construction.
 struct Buffers {
     frames: Tensor,
+    /// The next states' frames of step 1 (apart from `frames`, whose
+    /// batch-sized shape would otherwise grow and shrink every update).
+    next_frames: Tensor,
     gather: Vec<u8>,
     obs: Tensor,
     features: Tensor,
@@ -334,8 +337,11 @@ fn concat_rows(a: &[f32], fa: usize, b: &[f32], fb: usize, out: &mut Tensor) {
     }
 }
 
-/// Most frames of next states scored in one pass of step 1.
-const NEXT_STATE_FRAMES: usize = 256;
+/// Most frames of next states scored in one pass of step 1: every step of
+/// the paper's batch (256 x 5) in one (the layers between the frames and
+/// the features hold a few samples at a time, so only the frames
+/// themselves grow with the pass).
+const NEXT_STATE_FRAMES: usize = 1280;
 
 /// Steps of the N next states scored per pass: as many as fit in
 /// [`NEXT_STATE_FRAMES`] frames (at least one), spread evenly over the
@@ -491,6 +497,7 @@ impl Learner {
         let frame = frame_len(config);
         let buf = Buffers {
             frames: Tensor::zeros(obs.shape(b)),
+            next_frames: Tensor::zeros(obs.shape(next_state_steps_per_pass(b, n) * b)),
             gather: vec![0; next_state_steps_per_pass(b, n) * b * frame],
             obs: Tensor::zeros(obs.shape(b)),
             features: Tensor::zeros([b, f]),
@@ -768,10 +775,10 @@ impl Learner {
                             .copy_from_slice(&batch.next_obs[src..src + frame]);
                     }
                 }
-                obs.to_tensor(&buf.gather[..frames * frame], frames, &mut buf.frames);
+                obs.to_tensor(&buf.gather[..frames * frame], frames, &mut buf.next_frames);
                 let feats = match &mut self.disc_features {
-                    DiscFeatures::Value => self.encoder.infer(&buf.frames),
-                    DiscFeatures::Own { net, .. } => net.infer(&buf.frames),
+                    DiscFeatures::Value => self.encoder.infer(&buf.next_frames),
+                    DiscFeatures::Own { net, .. } => net.infer(&buf.next_frames),
                 };
                 let logits = self.disc.infer(feats);
                 for (j, k) in steps.clone().enumerate() {
@@ -1261,11 +1268,12 @@ mod tests {
 
     #[test]
     fn steps_per_pass_cover_every_step_evenly() {
-        assert_eq!(next_state_steps_per_pass(64, 5), 3);
-        assert_eq!(next_state_steps_per_pass(256, 5), 1);
+        assert_eq!(next_state_steps_per_pass(64, 5), 5);
+        assert_eq!(next_state_steps_per_pass(256, 5), 5);
+        assert_eq!(next_state_steps_per_pass(300, 5), 3);
         assert_eq!(next_state_steps_per_pass(1000, 5), 1);
         assert_eq!(next_state_steps_per_pass(4, 5), 5);
-        assert_eq!(next_state_steps_per_pass(100, 5), 2);
+        assert_eq!(next_state_steps_per_pass(500, 5), 2);
         assert_eq!(next_state_steps_per_pass(8, 1), 1);
     }
 

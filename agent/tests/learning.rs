@@ -557,40 +557,56 @@ mod counting {
 #[global_allocator]
 static ALLOCATOR: counting::Counting = counting::Counting;
 
+/// After the first, an update allocates nothing on this process's heap,
+/// on faer and (where the library is) on oneDNN, whose inference runs the
+/// next states' batch a few samples at a time, the last chunk short.
 #[test]
 fn steady_state_update_allocates_nothing() {
     use std::sync::atomic::Ordering;
-    for (features, reward) in [
-        (FeatureKind::Value, RewardKind::SparseImitation),
-        (FeatureKind::Pixels, RewardKind::GoalImitation),
-    ] {
-        let mut c = tiny_config();
-        c.imitation.features = features;
-        c.imitation.reward = reward;
-        c.d4pg.target_update_period = 1; // the target copy runs every step too
-        nn::set_threads(1);
-        let mut learner = Learner::new(&c).unwrap();
-        let batch = random_batch(&c, 90);
-        let expert = random_frames(&c, 91);
-        let goal = random_frames(&c, 92);
-        learner.update(&batch.as_batch(), &expert, &goal).unwrap();
-        counting::COUNTING.with(|f| f.set(true));
-        let probe = counting::ALLOCATIONS.load(Ordering::Relaxed);
-        drop(std::hint::black_box(Vec::<u8>::with_capacity(8)));
-        assert!(
-            counting::ALLOCATIONS.load(Ordering::Relaxed) > probe,
-            "the counter counts"
-        );
-        let before = counting::ALLOCATIONS.load(Ordering::Relaxed);
-        for _ in 0..3 {
-            learner.update(&batch.as_batch(), &expert, &goal).unwrap();
+    let mut backends = vec![(nn::Backend::Faer, nn::Precision::F32)];
+    match nn::onednn_available() {
+        Ok(_) => backends.push((nn::Backend::OneDnn, nn::Precision::Bf16)),
+        Err(e) => eprintln!("oneDNN part skipped: {e}"),
+    }
+    for (backend, precision) in backends {
+        for (features, reward) in [
+            (FeatureKind::Value, RewardKind::SparseImitation),
+            (FeatureKind::Pixels, RewardKind::GoalImitation),
+        ] {
+            let mut c = tiny_config();
+            c.imitation.features = features;
+            c.imitation.reward = reward;
+            c.d4pg.target_update_period = 1; // the target copy runs every step too
+            nn::set_threads(1);
+            nn::with_backend(backend, precision, || {
+                let mut learner = Learner::new(&c).unwrap();
+                let batch = random_batch(&c, 90);
+                let expert = random_frames(&c, 91);
+                let goal = random_frames(&c, 92);
+                learner.update(&batch.as_batch(), &expert, &goal).unwrap();
+                counting::COUNTING.with(|f| f.set(true));
+                let probe = counting::ALLOCATIONS.load(Ordering::Relaxed);
+                drop(std::hint::black_box(Vec::<u8>::with_capacity(8)));
+                assert!(
+                    counting::ALLOCATIONS.load(Ordering::Relaxed) > probe,
+                    "the counter counts"
+                );
+                let before = counting::ALLOCATIONS.load(Ordering::Relaxed);
+                for _ in 0..3 {
+                    learner.update(&batch.as_batch(), &expert, &goal).unwrap();
+                }
+                let allocations = counting::ALLOCATIONS.load(Ordering::Relaxed) - before;
+                counting::COUNTING.with(|f| f.set(false));
+                assert_eq!(
+                    allocations,
+                    0,
+                    "{} {}, {features:?}: {allocations} allocations in 3 steady-state updates",
+                    backend.name(),
+                    precision.name()
+                );
+            })
+            .unwrap();
         }
-        let allocations = counting::ALLOCATIONS.load(Ordering::Relaxed) - before;
-        counting::COUNTING.with(|f| f.set(false));
-        assert_eq!(
-            allocations, 0,
-            "{features:?}: {allocations} allocations in 3 steady-state updates"
-        );
     }
 }
 

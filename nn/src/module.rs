@@ -88,6 +88,35 @@ pub trait Module: Send {
         false
     }
 
+    /// Whether `infer` computes each sample's output from that sample
+    /// alone, by image-sized work (convolutions, instance norms, activations,
+    /// residual units and chains of them, flatten). On oneDNN, where such
+    /// layers run batch-wide, [`crate::Sequential::infer`] runs a stretch of
+    /// them a few samples at a time, so that the activations between layers
+    /// stay in the cache. False by default.
+    fn infer_per_sample(&self) -> bool {
+        false
+    }
+
+    /// Whether [`Module::infer_elu`] exists: `infer` and an ELU after it in
+    /// one pass (the instance norm). False by default.
+    fn fuses_elu(&self) -> bool {
+        false
+    }
+
+    /// `infer` followed by an ELU of `alpha`, in one pass; only called
+    /// where [`Module::fuses_elu`] is true (the default panics).
+    fn infer_elu(&mut self, input: &Tensor, alpha: f32) -> &Tensor {
+        let _ = (input, alpha);
+        panic!("infer_elu: this module fuses no ELU (see Module::fuses_elu)")
+    }
+
+    /// The ELU's alpha when this module is an ELU (for [`Module::infer_elu`]
+    /// on the module before it), else None.
+    fn elu_alpha(&self) -> Option<f32> {
+        None
+    }
+
     /// Visits every parameter, in a fixed order.
     fn visit_params(&self, f: &mut dyn FnMut(&Param));
 

@@ -138,6 +138,14 @@ impl Module for Elu {
         true
     }
 
+    fn infer_per_sample(&self) -> bool {
+        true
+    }
+
+    fn elu_alpha(&self) -> Option<f32> {
+        Some(self.alpha)
+    }
+
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
         let a = self.alpha;
         self.body.backward(
@@ -176,6 +184,10 @@ impl Module for Tanh {
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
         steps.push(Step::Tanh);
+        true
+    }
+
+    fn infer_per_sample(&self) -> bool {
         true
     }
 
@@ -218,6 +230,10 @@ impl Module for Sigmoid {
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
         steps.push(Step::Sigmoid);
+        true
+    }
+
+    fn infer_per_sample(&self) -> bool {
         true
     }
 

@@ -6,8 +6,11 @@ pub struct Sequential {
     modules: Vec<Box<dyn Module>>,
     identity: Tensor,
     runner: Runner,
-    /// The outputs of `infer`'s compiled runs (at most one per module).
+    /// The outputs of `infer`'s compiled and chunked runs (at most one per
+    /// module).
     inferred: Vec<Tensor>,
+    /// The samples of the current chunk of a chunked run.
+    chunk: Tensor,
 }
 
 impl Sequential {
@@ -18,6 +21,7 @@ impl Sequential {
             identity: Tensor::default(),
             runner: Runner::default(),
             inferred: Vec::new(),
+            chunk: Tensor::default(),
         }
     }
 
@@ -74,15 +78,20 @@ impl Module for Sequential {
 
     /// Runs each maximal stretch of modules with per-sample programs that
     /// does spatial work (convolutions, instance norms) depth-first, sample
-    /// by sample (see the crate's `infer` module); every other module by its
-    /// own `infer`.
+    /// by sample (see the crate's `infer` module). On oneDNN, where the
+    /// layers have no such programs, a stretch of two or more modules that
+    /// compute per sample ([`Module::infer_per_sample`]) runs a few samples
+    /// at a time ([`infer_chunk`] of them), each module batch-wide on the
+    /// chunk, so the activations between layers stay in the cache. Every
+    /// other module runs by its own `infer`, an instance norm and the ELU
+    /// after it in one pass.
     fn infer(&mut self, input: &Tensor) -> &Tensor {
         let Sequential {
             modules,
             identity,
             runner,
             inferred,
-            ..
+            chunk,
         } = self;
         if modules.is_empty() {
             identity.copy_from(input);
@@ -95,6 +104,7 @@ impl Module for Sequential {
         // The last output (None: the input, whose lifetime is not self's).
         let mut last: Option<&Tensor> = None;
         let mut rest: &mut [Box<dyn Module>] = modules;
+        let on_onednn = crate::onednn::active().is_some();
         while !rest.is_empty() {
             let x = last.unwrap_or(input);
             let run = rest
@@ -116,13 +126,37 @@ impl Module for Sequential {
                 }
                 runner.recycle(steps);
             }
+            if on_onednn {
+                let run = rest.iter().take_while(|m| m.infer_per_sample()).count();
+                let k = infer_chunk();
+                if run >= 2 && k > 0 && x.shape.first().is_some_and(|&n| n > k) {
+                    let out = outs.next().expect("one output per run");
+                    infer_chunked(&mut rest[..run], x, k, chunk, out);
+                    last = Some(out);
+                    rest = &mut std::mem::take(&mut rest)[run..];
+                    continue;
+                }
+            }
+            let alpha = rest.get(1).and_then(|m| m.elu_alpha());
             let (first, tail) = std::mem::take(&mut rest)
                 .split_first_mut()
                 .expect("not empty");
-            last = Some(first.infer(x));
-            rest = tail;
+            match alpha {
+                Some(alpha) if first.fuses_elu() => {
+                    last = Some(first.infer_elu(x, alpha));
+                    rest = &mut tail[1..];
+                }
+                _ => {
+                    last = Some(first.infer(x));
+                    rest = tail;
+                }
+            }
         }
         last.expect("at least one module")
+    }
+
+    fn infer_per_sample(&self) -> bool {
+        self.modules.iter().all(|m| m.infer_per_sample())
     }
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
@@ -147,6 +181,74 @@ impl Module for Sequential {
             m.visit_params_mut(f);
         }
     }
+}
+
+/// Samples per chunk of a chunked inference run on oneDNN (see
+/// [`Sequential::infer`]): `NN_INFER_CHUNK` when set (0 runs every module
+/// batch-wide), else 64 (measured on `configs/bench-cpu.toml`: smaller chunks lose more to each oneDNN call's start-up than they gain in cache).
+pub fn infer_chunk() -> usize {
+    static CHUNK: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
+    *CHUNK.get_or_init(|| {
+        std::env::var("NN_INFER_CHUNK")
+            .ok()
+            .and_then(|v| v.trim().parse().ok())
+            .unwrap_or(DEFAULT_INFER_CHUNK)
+    })
+}
+
+/// See [`infer_chunk`].
+const DEFAULT_INFER_CHUNK: usize = 64;
+
+/// Runs `modules` on `input` (`[N, ...]`) `k` samples at a time into `out`,
+/// with `chunk` holding each chunk's input.
+fn infer_chunked(
+    modules: &mut [Box<dyn Module>],
+    input: &Tensor,
+    k: usize,
+    chunk: &mut Tensor,
+    out: &mut Tensor,
+) {
+    let n = input.shape[0];
+    let per_in = input.len() / n;
+    for first in (0..n).step_by(k) {
+        let m = k.min(n - first);
+        chunk.shape.clear();
+        chunk.shape.extend_from_slice(&input.shape);
+        chunk.shape[0] = m;
+        chunk.layout = input.layout;
+        chunk.data.clear();
+        chunk
+            .data
+            .extend_from_slice(&input.data[first * per_in..(first + m) * per_in]);
+        let y = infer_each(&mut *modules, chunk);
+        if first == 0 {
+            out.shape.clear();
+            out.shape.extend_from_slice(&y.shape);
+            out.shape[0] = n;
+            out.layout = y.layout;
+            // Filled chunk by chunk (no zeroing of what is overwritten).
+            out.data.clear();
+        }
+        out.data.extend_from_slice(&y.data);
+    }
+}
+
+/// `modules`' `infer` in order on `x`, an instance norm and the ELU after
+/// it in one pass.
+fn infer_each<'a>(mut rest: &'a mut [Box<dyn Module>], mut x: &'a Tensor) -> &'a Tensor {
+    while let Some((first, tail)) = std::mem::take(&mut rest).split_first_mut() {
+        match tail.first().and_then(|m| m.elu_alpha()) {
+            Some(alpha) if first.fuses_elu() => {
+                x = first.infer_elu(x, alpha);
+                rest = &mut tail[1..];
+            }
+            _ => {
+                x = first.infer(x);
+                rest = tail;
+            }
+        }
+    }
+    x
 }
 
 /// A residual connection `x + f(x)`; `f` must keep the shape.
@@ -248,6 +350,10 @@ impl Module for Residual {
         &self.inferred
     }
 
+    fn infer_per_sample(&self) -> bool {
+        self.inner.infer_per_sample()
+    }
+
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
         Self::steps_of(self.inner.as_ref(), steps)
     }
@@ -341,6 +447,10 @@ impl Module for Flatten {
         self.inferred.layout = Layout::Nchw;
         flatten_into(input, &mut self.inferred.data);
         &self.inferred
+    }
+
+    fn infer_per_sample(&self) -> bool {
+        true
     }
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {

@@ -478,6 +478,10 @@ impl Module for Conv2d {
         &self.inferred
     }
 
+    fn infer_per_sample(&self) -> bool {
+        true
+    }
+
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {
         // On oneDNN a convolution runs batch-wide, layer by layer.
         if crate::onednn::active().is_some() {

@@ -40,9 +40,6 @@ pub struct InstanceNorm2d {
     inferred: Tensor,
     /// The layout of the last forward's input.
     layout: Layout,
-    /// Scratch for `infer` on the batch path.
-    infer_xhat: Vec<f32>,
-    infer_rstd: Vec<f32>,
 }
 
 impl InstanceNorm2d {
@@ -60,8 +57,6 @@ impl InstanceNorm2d {
             runner: Runner::default(),
             inferred: Tensor::default(),
             layout: Layout::Nchw,
-            infer_xhat: Vec::new(),
-            infer_rstd: Vec::new(),
         }
     }
 
@@ -114,6 +109,48 @@ impl InstanceNorm2d {
                 .zip(out.par_chunks_mut(planes * p))
                 .zip(rstd.par_chunks_mut(planes))
                 .for_each(|(((x, xh), o), r)| run(x, xh, o, r));
+        }
+    }
+
+    /// `infer` over a whole batch into `out` (NCHW or NHWC, as `input`),
+    /// then an ELU of `elu = Some(alpha)` in the same pass: the arithmetic
+    /// of `forward` (and of `Elu::forward` after it) without writing the
+    /// normalised copy a backward pass would need.
+    fn infer_batch(&self, input: &Tensor, elu: Option<f32>, out: &mut Tensor) {
+        let &[n, c, h, w] = input.shape.as_slice() else {
+            panic!(
+                "{}: InstanceNorm2d expects NCHW input, got {:?}",
+                self.weight.name, input.shape
+            );
+        };
+        assert_eq!(c, self.weight.len(), "{}: channel count", self.weight.name);
+        let p = h * w;
+        out.resize(&input.shape);
+        out.layout = input.layout;
+        let nhwc = input.layout == Layout::Nhwc;
+        let (gammas, betas) = (&self.weight.value[..], &self.bias.value[..]);
+        let run = |x: &[f32], out: &mut [f32]| {
+            kernels::dispatch(
+                #[inline(always)]
+                || {
+                    if nhwc {
+                        instance_infer_nhwc(x, out, p, gammas, betas, elu)
+                    } else {
+                        instance_infer(x, out, p, gammas, betas, elu)
+                    }
+                },
+            )
+        };
+        let threads = kernels::threads_for(input.len()).min(n.max(1));
+        if threads <= 1 {
+            run(&input.data, &mut out.data);
+        } else {
+            let len = n.div_ceil(threads) * c * p;
+            input
+                .data
+                .par_chunks(len)
+                .zip(out.data.par_chunks_mut(len))
+                .for_each(|(x, o)| run(x, o));
         }
     }
 
@@ -185,26 +222,20 @@ fn instance_forward_nhwc(
     betas: &[f32],
 ) {
     let c = gammas.len();
-    let mut mean = vec![0.0f32; c];
-    let mut var = vec![0.0f32; c];
+    let mut stack = [0.0f32; 2 * STACK_CHANNELS];
+    let mut heap = Vec::new();
+    let (mean, var) = channel_scratch(&mut stack, &mut heap, 2, c).split_at_mut(c);
     let len = p * c;
     for (s, r) in rstd.chunks_exact_mut(c).enumerate() {
         let xs = &x[s * len..][..len];
-        mean.fill(0.0);
-        for px in xs.chunks_exact(c) {
-            for (m, &v) in mean.iter_mut().zip(px) {
-                *m += v;
-            }
-        }
+        channel_sums(xs, c, mean, |_, x| x);
         mean.iter_mut().for_each(|m| *m /= p as f32);
-        var.fill(0.0);
-        for px in xs.chunks_exact(c) {
-            for ((v, &m), &x) in var.iter_mut().zip(&mean).zip(px) {
-                let d = x - m;
-                *v += d * d;
-            }
-        }
-        for (r, &v) in r.iter_mut().zip(&var) {
+        let m = &*mean;
+        channel_sums(xs, c, var, |ch, x| {
+            let d = x - m[ch];
+            d * d
+        });
+        for (r, &v) in r.iter_mut().zip(var.iter()) {
             *r = 1.0 / (v / p as f32 + EPS).sqrt();
         }
         let (xh, o) = (&mut xhat[s * len..][..len], &mut out[s * len..][..len]);
@@ -217,13 +248,176 @@ fn instance_forward_nhwc(
                 .iter_mut()
                 .zip(hpx.iter_mut())
                 .zip(px)
-                .zip(&mean)
+                .zip(mean.iter())
                 .zip(r.iter())
                 .zip(gammas.iter().zip(betas))
             {
                 let h = (x - m) * r;
                 *hv = h;
                 *o = g * h + b;
+            }
+        }
+    }
+}
+
+/// Channels a register block of [`channel_sums`] holds.
+const BLOCK: usize = 16;
+
+/// `sums[ch] = Σ_pixels f(ch, xs[pixel * c + ch])` over the pixels of one
+/// NHWC sample, each channel summed over the pixels in order. Sixteen
+/// channels at a time are summed in registers: a per-pixel loop over a
+/// slice of sums would wait on its own stores.
+#[inline(always)]
+fn channel_sums(xs: &[f32], c: usize, sums: &mut [f32], f: impl Fn(usize, f32) -> f32) {
+    let blocks = c / BLOCK;
+    for blk in 0..blocks {
+        let base = blk * BLOCK;
+        let mut acc = [0.0f32; BLOCK];
+        for px in xs.chunks_exact(c) {
+            let v = &px[base..base + BLOCK];
+            for i in 0..BLOCK {
+                acc[i] += f(base + i, v[i]);
+            }
+        }
+        sums[base..base + BLOCK].copy_from_slice(&acc);
+    }
+    for ch in blocks * BLOCK..c {
+        let mut a = 0.0f32;
+        for px in xs.chunks_exact(c) {
+            a += f(ch, px[ch]);
+        }
+        sums[ch] = a;
+    }
+}
+
+/// [`channel_sums`] of `g` and of `g * x` at once, over two NHWC samples
+/// of the same shape (a gradient and the normalised input).
+#[inline(always)]
+fn channel_sums_g_gx(gs: &[f32], xs: &[f32], c: usize, gsum: &mut [f32], gxsum: &mut [f32]) {
+    let blocks = c / BLOCK;
+    for blk in 0..blocks {
+        let base = blk * BLOCK;
+        let (mut a, mut ax) = ([0.0f32; BLOCK], [0.0f32; BLOCK]);
+        for (gp, xp) in gs.chunks_exact(c).zip(xs.chunks_exact(c)) {
+            let (g, x) = (&gp[base..base + BLOCK], &xp[base..base + BLOCK]);
+            for i in 0..BLOCK {
+                a[i] += g[i];
+                ax[i] += g[i] * x[i];
+            }
+        }
+        gsum[base..base + BLOCK].copy_from_slice(&a);
+        gxsum[base..base + BLOCK].copy_from_slice(&ax);
+    }
+    for ch in blocks * BLOCK..c {
+        let (mut a, mut ax) = (0.0f32, 0.0f32);
+        for (gp, xp) in gs.chunks_exact(c).zip(xs.chunks_exact(c)) {
+            a += gp[ch];
+            ax += gp[ch] * xp[ch];
+        }
+        gsum[ch] = a;
+        gxsum[ch] = ax;
+    }
+}
+
+/// Channels whose per-channel statistics the NHWC kernels keep on the
+/// stack (wider layers use the heap).
+const STACK_CHANNELS: usize = 64;
+
+/// `k * c` zeros of per-channel scratch: from `stack` when it is large
+/// enough, else from `heap` (so the kernels allocate nothing at the widths
+/// the networks use).
+fn channel_scratch<'a>(
+    stack: &'a mut [f32],
+    heap: &'a mut Vec<f32>,
+    k: usize,
+    c: usize,
+) -> &'a mut [f32] {
+    if k * c <= stack.len() {
+        &mut stack[..k * c]
+    } else {
+        heap.resize(k * c, 0.0);
+        heap
+    }
+}
+
+/// `y = gamma * xhat + beta` (then an ELU) over whole NCHW samples, as
+/// [`instance_forward`] computes it, without keeping `xhat`.
+#[inline(always)]
+fn instance_infer(
+    x: &[f32],
+    out: &mut [f32],
+    p: usize,
+    gammas: &[f32],
+    betas: &[f32],
+    elu: Option<f32>,
+) {
+    let c = gammas.len();
+    for (plane, (x, out)) in x.chunks_exact(p).zip(out.chunks_exact_mut(p)).enumerate() {
+        let n = p as f32;
+        let mean = kernels::sum(x) / n;
+        let var = kernels::sum_sq_dev(x, mean) / n;
+        let rstd = 1.0 / (var + EPS).sqrt();
+        let (gamma, beta) = (gammas[plane % c], betas[plane % c]);
+        match elu {
+            Some(alpha) => {
+                for (o, &v) in out.iter_mut().zip(x) {
+                    *o = kernels::elu(gamma * ((v - mean) * rstd) + beta, alpha);
+                }
+            }
+            None => {
+                for (o, &v) in out.iter_mut().zip(x) {
+                    *o = gamma * ((v - mean) * rstd) + beta;
+                }
+            }
+        }
+    }
+}
+
+/// [`instance_infer`] on NHWC samples, with the statistics of
+/// [`instance_forward_nhwc`].
+#[inline(always)]
+fn instance_infer_nhwc(
+    x: &[f32],
+    out: &mut [f32],
+    p: usize,
+    gammas: &[f32],
+    betas: &[f32],
+    elu: Option<f32>,
+) {
+    let c = gammas.len();
+    let mut stack = [0.0f32; 3 * STACK_CHANNELS];
+    let mut heap = Vec::new();
+    let (mean, rest) = channel_scratch(&mut stack, &mut heap, 3, c).split_at_mut(c);
+    let (var, rstd) = rest.split_at_mut(c);
+    let len = p * c;
+    for (xs, os) in x.chunks_exact(len).zip(out.chunks_exact_mut(len)) {
+        channel_sums(xs, c, mean, |_, x| x);
+        mean.iter_mut().for_each(|m| *m /= p as f32);
+        let m = &*mean;
+        channel_sums(xs, c, var, |ch, x| {
+            let d = x - m[ch];
+            d * d
+        });
+        for (r, &v) in rstd.iter_mut().zip(var.iter()) {
+            *r = 1.0 / (v / p as f32 + EPS).sqrt();
+        }
+        for (opx, px) in os.chunks_exact_mut(c).zip(xs.chunks_exact(c)) {
+            let channels = opx
+                .iter_mut()
+                .zip(px)
+                .zip(mean.iter().zip(rstd.iter()))
+                .zip(gammas.iter().zip(betas));
+            match elu {
+                Some(alpha) => {
+                    for (((o, &x), (&m, &r)), (&g, &b)) in channels {
+                        *o = kernels::elu(g * ((x - m) * r) + b, alpha);
+                    }
+                }
+                None => {
+                    for (((o, &x), (&m, &r)), (&g, &b)) in channels {
+                        *o = g * ((x - m) * r) + b;
+                    }
+                }
             }
         }
     }
@@ -242,20 +436,14 @@ fn instance_backward_nhwc(
 ) {
     let c = gammas.len();
     let (wgrad, bgrad) = partial.split_at_mut(c);
-    let mut gsum = vec![0.0f32; c];
-    let mut gxsum = vec![0.0f32; c];
-    let mut scale = vec![0.0f32; c];
+    let mut stack = [0.0f32; 3 * STACK_CHANNELS];
+    let mut heap = Vec::new();
+    let (gsum, rest) = channel_scratch(&mut stack, &mut heap, 3, c).split_at_mut(c);
+    let (gxsum, scale) = rest.split_at_mut(c);
     let len = p * c;
     for (s, r) in rstd.chunks_exact(c).enumerate() {
         let (gs, xs) = (&g[s * len..][..len], &xhat[s * len..][..len]);
-        gsum.fill(0.0);
-        gxsum.fill(0.0);
-        for (gpx, xpx) in gs.chunks_exact(c).zip(xs.chunks_exact(c)) {
-            for (((s, sx), &g), &x) in gsum.iter_mut().zip(gxsum.iter_mut()).zip(gpx).zip(xpx) {
-                *s += g;
-                *sx += g * x;
-            }
-        }
+        channel_sums_g_gx(gs, xs, c, gsum, gxsum);
         for ((((w, b), s), sx), (sc, (&g, &r))) in wgrad
             .iter_mut()
             .zip(bgrad.iter_mut())
@@ -280,9 +468,9 @@ fn instance_backward_nhwc(
                 .iter_mut()
                 .zip(gpx)
                 .zip(xpx)
-                .zip(&gsum)
-                .zip(&gxsum)
-                .zip(&scale)
+                .zip(gsum.iter())
+                .zip(gxsum.iter())
+                .zip(scale.iter())
             {
                 *d = sc * (g - s - x * sx);
             }
@@ -392,13 +580,9 @@ impl Module for InstanceNorm2d {
 
     fn infer(&mut self, input: &Tensor) -> &Tensor {
         if input.layout == Layout::Nhwc || crate::onednn::active().is_some() {
-            let (mut xhat, mut rstd, mut out) = (
-                std::mem::take(&mut self.infer_xhat),
-                std::mem::take(&mut self.infer_rstd),
-                std::mem::take(&mut self.inferred),
-            );
-            self.batch_forward(input, &mut xhat, &mut rstd, &mut out);
-            (self.infer_xhat, self.infer_rstd, self.inferred) = (xhat, rstd, out);
+            let mut out = std::mem::take(&mut self.inferred);
+            self.infer_batch(input, None, &mut out);
+            self.inferred = out;
             return &self.inferred;
         }
         // Runner and output leave `self` while its program borrows it.
@@ -406,6 +590,21 @@ impl Module for InstanceNorm2d {
         let mut out = std::mem::take(&mut self.inferred);
         runner.run_module(self, input, &mut out);
         (self.runner, self.inferred) = (runner, out);
+        &self.inferred
+    }
+
+    fn infer_per_sample(&self) -> bool {
+        true
+    }
+
+    fn fuses_elu(&self) -> bool {
+        true
+    }
+
+    fn infer_elu(&mut self, input: &Tensor, alpha: f32) -> &Tensor {
+        let mut out = std::mem::take(&mut self.inferred);
+        self.infer_batch(input, Some(alpha), &mut out);
+        self.inferred = out;
         &self.inferred
     }
 

@@ -151,6 +151,7 @@ api! {
     dnnl_stream_wait: fn(Stream) -> Status;
     dnnl_memory_desc_init_by_tag: fn(*mut MemoryDesc, c_int, *const i64, c_int, c_int) -> Status;
     dnnl_memory_desc_equal: fn(*const MemoryDesc, *const MemoryDesc) -> c_int;
+    dnnl_memory_desc_get_size: fn(*const MemoryDesc) -> usize;
     dnnl_memory_create: fn(*mut Memory, *const MemoryDesc, Engine, *mut c_void) -> Status;
     dnnl_memory_set_data_handle: fn(Memory, *mut c_void) -> Status;
     dnnl_memory_get_data_handle: fn(Memory, *mut *mut c_void) -> Status;

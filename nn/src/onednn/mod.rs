@@ -412,10 +412,52 @@ thread_local! {
 
 /// Sets OpenMP's thread count to the crate's.
 fn set_omp_threads() {
+    set_omp_threads_to(crate::threads());
+}
+
+fn set_omp_threads_to(n: usize) {
     if let Some(f) = api().api.omp_set_num_threads {
         // SAFETY: plain OpenMP call.
-        unsafe { f(crate::threads() as c_int) };
+        unsafe { f(n as c_int) };
     }
+}
+
+/// Bytes of the largest tensor below which a primitive runs on one thread:
+/// waking OpenMP's sleeping threads (`OMP_WAIT_POLICY=passive`) costs
+/// about 100 us a call here, more than a product or conversion of this
+/// size gains from a second thread (measured with `DNNL_VERBOSE=1` on
+/// `configs/walker-pixels.toml`: a 256x256 weight conversion took 124 us).
+const ONE_THREAD_BYTES: usize = 1 << 20;
+
+/// The size in bytes of a memory descriptor.
+fn md_bytes(m: &MemoryDesc) -> usize {
+    // SAFETY: an initialised descriptor.
+    unsafe { (api().api.dnnl_memory_desc_get_size)(m) }
+}
+
+/// The largest tensor a primitive descriptor reads or writes, in bytes.
+fn pd_bytes(pd: ffi::PrimitiveDesc) -> usize {
+    [
+        ffi::QUERY_SRC_MD,
+        ffi::QUERY_DIFF_SRC_MD,
+        ffi::QUERY_WEIGHTS_MD,
+        ffi::QUERY_DIFF_WEIGHTS_MD,
+        ffi::QUERY_DST_MD,
+        ffi::QUERY_DIFF_DST_MD,
+    ]
+    .into_iter()
+    .map(|q| {
+        // SAFETY: a live descriptor; a query it does not answer is null.
+        let p = unsafe { (api().api.dnnl_primitive_desc_query_md)(pd, q, 0) };
+        if p.is_null() {
+            0
+        } else {
+            // SAFETY: non-null, points to a descriptor the pd owns.
+            md_bytes(unsafe { &*p })
+        }
+    })
+    .max()
+    .unwrap_or(0)
 }
 
 /// A memory descriptor of `dims` in f32 or bf16 with a format tag.
@@ -507,6 +549,9 @@ impl Drop for Mem {
 struct Prim {
     pd: ffi::PrimitiveDesc,
     raw: ffi::Primitive,
+    /// OpenMP threads it was made for and runs on: the crate's, or one for
+    /// a small problem ([`ONE_THREAD_BYTES`]).
+    threads: usize,
 }
 
 // SAFETY: primitives may execute from any thread (one at a time here: each
@@ -520,23 +565,33 @@ impl Prim {
     /// implementation for it.
     fn from_desc(desc: *const c_void, hint: Option<&Prim>, label: &str) -> Option<Prim> {
         let c = api();
-        set_omp_threads();
-        let mut pd = std::ptr::null_mut();
-        // SAFETY: an initialised operation descriptor; a null attribute is
-        // the default; the hint is a live forward descriptor.
-        let status = unsafe {
-            (c.api.dnnl_primitive_desc_create)(
-                &mut pd,
-                desc,
-                std::ptr::null_mut(),
-                c.engine,
-                hint.map_or(std::ptr::null_mut(), |h| h.pd),
-            )
+        let create = |threads: usize| {
+            // oneDNN sizes its work split by the thread count at creation.
+            set_omp_threads_to(threads);
+            let mut pd = std::ptr::null_mut();
+            // SAFETY: an initialised operation descriptor; a null attribute
+            // is the default; the hint is a live forward descriptor.
+            let status = unsafe {
+                (c.api.dnnl_primitive_desc_create)(
+                    &mut pd,
+                    desc,
+                    std::ptr::null_mut(),
+                    c.engine,
+                    hint.map_or(std::ptr::null_mut(), |h| h.pd),
+                )
+            };
+            (status == ffi::SUCCESS).then_some(pd)
         };
-        if status != ffi::SUCCESS {
-            return None;
+        let mut threads = crate::threads();
+        let mut pd = create(threads)?;
+        if threads > 1 && pd_bytes(pd) < ONE_THREAD_BYTES {
+            // SAFETY: created above, not used since.
+            unsafe { (c.api.dnnl_primitive_desc_destroy)(pd) };
+            threads = 1;
+            pd = create(threads)?;
         }
-        let prim = Prim::from_pd(pd);
+        set_omp_threads();
+        let prim = Prim::from_pd(pd, threads);
         if !label.is_empty()
             && let Ok(mut k) = KERNELS.lock()
         {
@@ -557,18 +612,27 @@ impl Prim {
         }
     }
 
-    fn from_pd(pd: ffi::PrimitiveDesc) -> Prim {
+    /// The primitive of a descriptor made at `threads` OpenMP threads.
+    fn from_pd(pd: ffi::PrimitiveDesc, threads: usize) -> Prim {
         let mut raw = std::ptr::null_mut();
+        set_omp_threads_to(threads);
         // SAFETY: a live primitive descriptor.
         ok(
             unsafe { (api().api.dnnl_primitive_create)(&mut raw, pd) },
             "dnnl_primitive_create",
         );
-        Prim { pd, raw }
+        set_omp_threads();
+        Prim { pd, raw, threads }
     }
 
     fn reorder(from: &MemoryDesc, to: &MemoryDesc) -> Prim {
         let c = api();
+        let threads = if md_bytes(from).max(md_bytes(to)) < ONE_THREAD_BYTES {
+            1
+        } else {
+            crate::threads()
+        };
+        set_omp_threads_to(threads);
         let mut pd = std::ptr::null_mut();
         // SAFETY: two initialised descriptors on the CPU engine.
         ok(
@@ -584,7 +648,7 @@ impl Prim {
             },
             "dnnl_reorder_primitive_desc_create",
         );
-        Prim::from_pd(pd)
+        Prim::from_pd(pd, threads)
     }
 
     fn md(&self, what: c_int) -> MemoryDesc {
@@ -615,7 +679,7 @@ impl Prim {
     }
 
     fn run(&self, args: &[ExecArg]) {
-        set_omp_threads();
+        set_omp_threads_to(self.threads);
         STREAM.with(|&s| {
             // SAFETY: the arguments are live memory objects over buffers of
             // the sizes this primitive was made for; execution is complete
