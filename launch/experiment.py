@@ -299,8 +299,14 @@ class Runner:
             f"  {'resuming at learner step ' + str(steps) if resumed else 'starting'}: "
             f"until {self.exp['learner_steps']} steps or {left_s / 60:.1f} more minutes; load {loadavg()}"
         )
-        if resumed:
-            log("  the replay table starts empty (no replay snapshot yet): the resumed run refills it first")
+        # local.sh restores the replay table from the snapshot its replay
+        # server wrote at the end of the last sitting (a snapshot it cannot
+        # restore stops the sitting with the replay server's error).
+        replay_restored = resumed and (d / "replay.snapshot").exists()
+        if resumed and not replay_restored:
+            log("  no replay snapshot: the replay table starts empty and the resumed run refills it first")
+        elif resumed:
+            log("  the replay table is restored from replay.snapshot")
         s = {
             "commit": self.commit,
             "start_unix": time.time(),
@@ -309,7 +315,7 @@ class Runner:
             "wall_before_s": sum(x["wall_s"] for x in sittings),
             "steps_before": steps,
             "resumed_at_step": None,
-            "replay_restored": False,
+            "replay_restored": replay_restored,
             "load_start": loadavg(),
             "load1_samples": [],
         }
@@ -427,6 +433,8 @@ class Runner:
             "load": [s.get("load_start") for s in sittings] + [sittings[-1].get("load_end")] if sittings else [],
         }
         write_json(d / "result.json", result)
+        # The replay snapshot serves a resume only (and may be hundreds of MB).
+        (d / "replay.snapshot").unlink(missing_ok=True)
         log(
             "  final: "
             + ", ".join(f"{k.removeprefix('final_')} {v:.3f}" for k, v in result.items() if k.startswith("final_m") and v is not None)

@@ -49,6 +49,11 @@
 # non-zero status or a crash), killed_exits (SIGKILL, SIGTERM, SIGINT or
 # SIGHUP from a test or the user) and clean_exits.
 #
+# Resuming: a run started again in the same RUN_DIR resumes the learner from
+# RUN_DIR/checkpoint and the replay table from RUN_DIR/replay.snapshot, which
+# the replay server writes when it stops (frames, items, priorities, the rate
+# limiter's counters; $LOCAL_REPLAY_GRACE_S, default 120 s, to write it).
+#
 # On exit, Ctrl-C or the time limit every process gets SIGTERM (actors
 # first, then the learner, then the replay server, which drains its queue),
 # SIGKILL after a grace period, and is reaped; then the run's leftover
@@ -75,6 +80,8 @@ with_learner=1
 with_eval=1
 build=1
 grace_s=${LOCAL_GRACE_S:-15}
+# The replay server writes its snapshot at exit (about 1 s per 100 MB).
+replay_grace_s=${LOCAL_REPLAY_GRACE_S:-120}
 status_every_s=${LOCAL_STATUS_S:-30}
 final_eval=0
 final_eval_seed=20261216
@@ -252,8 +259,8 @@ shutdown() {
         log "stopping: learner"
         stop_group learner
     fi
-    log "stopping: replay-server"
-    stop_group replay
+    log "stopping: replay-server (it saves its table to replay.snapshot)"
+    grace_s=$replay_grace_s stop_group replay
     "$bin/learner" cleanup --run-id "$run_id" >/dev/null || true
     if [ "$final_eval" -gt 0 ] && [ "$interrupted" = 0 ] && [ -d "$run_dir/checkpoint" ]; then
         log "final evaluation: actor eval of the last checkpoint, $final_eval episodes"
@@ -293,7 +300,18 @@ on_signal() {
 trap on_signal INT TERM
 trap 'shutdown' EXIT
 
-start replay "$bin/replay-server" --config "$config" --run-id "$run_id" --stats "$run_dir/replay.stats.json"
+# The replay table is saved at exit and restored when the learner resumes
+# from a checkpoint (a run continued in a later sitting keeps its experience).
+replay_args=(--snapshot "$run_dir/replay.snapshot")
+if [ -d "$run_dir/checkpoint" ]; then
+    replay_args+=(--restore)
+    if [ -f "$run_dir/replay.snapshot" ]; then
+        log "resuming: the replay server restores $run_dir/replay.snapshot"
+    else
+        log "resuming without a replay snapshot: the table starts empty"
+    fi
+fi
+start replay "$bin/replay-server" --config "$config" --run-id "$run_id" --stats "$run_dir/replay.stats.json" "${replay_args[@]}"
 learner_args=()
 [ -n "$learner_steps" ] && learner_args+=(--max-steps "$learner_steps")
 start_learner() {

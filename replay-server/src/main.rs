@@ -42,6 +42,14 @@ struct ServeArgs {
     /// Threads decompressing the frames of a batch (1: on the server thread).
     #[arg(long, default_value_t = 1)]
     decode_threads: usize,
+    /// Save the table here at exit (frames, items, priorities, the rate
+    /// limiter's counters).
+    #[arg(long)]
+    snapshot: Option<PathBuf>,
+    /// Restore the table from --snapshot at start when the file is there
+    /// (a resumed run).
+    #[arg(long, requires = "snapshot")]
+    restore: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -115,6 +123,8 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         stats_interval: Duration::from_secs_f64(args.stats_interval.max(0.01)),
         max_duration: args.max_seconds.map(Duration::from_secs_f64),
         decode_threads: args.decode_threads,
+        snapshot_path: args.snapshot,
+        restore: args.restore,
     };
     let stats = replay_server::run::<ipc::Service>(&config, &run_id, &options)?;
     println!("{}", serde_json::to_string(&stats)?);

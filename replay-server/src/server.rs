@@ -2,7 +2,9 @@
 //! stats.
 
 use crate::rate_limiter::{RateLimiter, RateLimiterError};
-use crate::table::{InsertOutcome, ReplayTable, StreamCounters, TableConfig, TableError};
+use crate::table::{
+    InsertOutcome, ReplayTable, SnapshotError, StreamCounters, TableConfig, TableError,
+};
 use iceoryx2::prelude::Service;
 use protocol::replay_stats::ReplayStats;
 use protocol::replay_to_learner::BatchViewMut;
@@ -29,6 +31,18 @@ pub enum ServerError {
         #[source]
         source: std::io::Error,
     },
+    #[error("cannot write the replay snapshot {path}: {source}")]
+    SnapshotWrite {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot restore the replay snapshot {path}: {source}")]
+    SnapshotRead {
+        path: PathBuf,
+        #[source]
+        source: SnapshotError,
+    },
 }
 
 /// Process-level options (not part of the run config).
@@ -42,6 +56,12 @@ pub struct ServerOptions {
     pub max_duration: Option<Duration>,
     /// Threads decompressing a batch's frames (1: none spawned).
     pub decode_threads: usize,
+    /// Where the table is saved at exit (None: not saved).
+    pub snapshot_path: Option<PathBuf>,
+    /// Restore the table from `snapshot_path` at start, when the file is
+    /// there (a resumed run; without the file the table starts empty, and
+    /// the log says so).
+    pub restore: bool,
 }
 
 impl Default for ServerOptions {
@@ -51,6 +71,8 @@ impl Default for ServerOptions {
             stats_interval: Duration::from_secs(1),
             max_duration: None,
             decode_threads: 1,
+            snapshot_path: None,
+            restore: false,
         }
     }
 }
@@ -309,6 +331,58 @@ impl ReplayServer {
     }
 }
 
+impl ReplayServer {
+    /// Saves the table and the rate limiter's counters to `path`, through
+    /// `path.tmp` renamed when complete (a crash mid-write leaves the last
+    /// good snapshot).
+    pub fn write_snapshot(&self, path: &Path) -> Result<(), ServerError> {
+        let err = |source| ServerError::SnapshotWrite {
+            path: path.to_owned(),
+            source,
+        };
+        let tmp = path.with_extension("tmp");
+        let file = std::fs::File::create(&tmp).map_err(err)?;
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
+        self.table.write_snapshot(&mut w).map_err(err)?;
+        use std::io::Write;
+        w.write_all(&self.limiter.inserts.to_le_bytes())
+            .and_then(|()| w.write_all(&self.limiter.samples.to_le_bytes()))
+            .and_then(|()| w.flush())
+            .map_err(err)?;
+        w.into_inner()
+            .map_err(|e| err(e.into_error()))?
+            .sync_all()
+            .map_err(err)?;
+        std::fs::rename(&tmp, path).map_err(err)
+    }
+
+    /// Replaces the table and the rate limiter's counters with the
+    /// snapshot at `path`; the table's own counters restart at zero (this
+    /// process's stats count what it receives).
+    pub fn restore_snapshot(&mut self, path: &Path) -> Result<(), ServerError> {
+        let err = |source| ServerError::SnapshotRead {
+            path: path.to_owned(),
+            source,
+        };
+        let file = std::fs::File::open(path).map_err(|e| err(e.into()))?;
+        let mut r = std::io::BufReader::with_capacity(1 << 20, file);
+        let mut table =
+            ReplayTable::read_snapshot(self.table.config().clone(), &mut r).map_err(err)?;
+        let mut word = [0u8; 8];
+        use std::io::Read;
+        r.read_exact(&mut word).map_err(|e| err(e.into()))?;
+        let inserts = u64::from_le_bytes(word);
+        r.read_exact(&mut word).map_err(|e| err(e.into()))?;
+        let samples = u64::from_le_bytes(word);
+        table.set_decode_threads(self.table.decode_threads());
+        table.reset_counters();
+        self.table = table;
+        self.limiter.inserts = inserts;
+        self.limiter.samples = samples;
+        Ok(())
+    }
+}
+
 fn write_stats(path: &Path, stats: &FinalStats) -> Result<(), ServerError> {
     let err = |source| ServerError::StatsFile {
         path: path.to_owned(),
@@ -341,6 +415,24 @@ pub fn run<S: Service>(
     }
     let mut server = ReplayServer::new(config)?;
     server.table.set_decode_threads(options.decode_threads);
+    match (&options.snapshot_path, options.restore) {
+        (Some(path), true) if path.exists() => {
+            let started = Instant::now();
+            server.restore_snapshot(path)?;
+            tracing::info!(
+                path = %path.display(),
+                frames = server.table.frames(),
+                items = server.table.items(),
+                seconds = started.elapsed().as_secs_f64(),
+                "replay snapshot restored"
+            );
+        }
+        (Some(path), true) => tracing::warn!(
+            path = %path.display(),
+            "no replay snapshot: the table starts empty"
+        ),
+        _ => {}
+    }
     let frame_bytes = server.table.config().stacked_frame_bytes();
     let max_batch = protocol::replay_to_learner::BatchLayout::new(
         server.batch_size,
@@ -474,6 +566,16 @@ pub fn run<S: Service>(
     let _ = link.publish_stats(&final_stats.stats);
     if let Some(path) = &options.stats_path {
         write_stats(path, &final_stats)?;
+    }
+    if let Some(path) = &options.snapshot_path {
+        let started = Instant::now();
+        server.write_snapshot(path)?;
+        tracing::info!(
+            path = %path.display(),
+            frames = server.table.frames(),
+            seconds = started.elapsed().as_secs_f64(),
+            "replay snapshot written"
+        );
     }
     Ok(final_stats)
 }

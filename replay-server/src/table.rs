@@ -327,6 +327,23 @@ impl ReplayTable {
     pub fn set_decode_threads(&mut self, threads: usize) {
         self.decode_threads = threads.max(1);
     }
+    /// See [`ReplayTable::set_decode_threads`].
+    pub fn decode_threads(&self) -> usize {
+        self.decode_threads
+    }
+    /// Zeroes what the table counts as it goes (the table's counters and
+    /// each actor stream's, but not the streams' state): a restored table
+    /// counts what this process receives, as a run's summary reconciles it
+    /// against what this run's actors published.
+    pub fn reset_counters(&mut self) {
+        self.counters = TableCounters::default();
+        for s in self.streams.values_mut() {
+            s.counters = StreamCounters {
+                last_sequence: s.counters.last_sequence,
+                ..StreamCounters::default()
+            };
+        }
+    }
     pub fn counters(&self) -> TableCounters {
         self.counters
     }
@@ -889,3 +906,7 @@ impl Sequencer {
 #[cfg(test)]
 #[path = "table_tests.rs"]
 mod tests;
+
+#[path = "snapshot.rs"]
+mod snapshot;
+pub use snapshot::SnapshotError;

@@ -35,6 +35,7 @@ fn frame(actor: u32, ep: u64, t: u32) -> Vec<u8> {
     f
 }
 
+#[derive(Clone)]
 struct Actor {
     id: u32,
     seq: Sequencer,
@@ -696,4 +697,66 @@ fn items_whose_stack_reaches_an_evicted_frame_are_evicted() {
     a.episode(&mut t, 1, 12, flags::TRUNCATED, 1.0);
     let (h, buf) = sample(&mut t, 16, 1);
     check_stacks(&BatchView::new(&h, buf.as_bytes()).unwrap(), k);
+}
+
+/// A table written to a snapshot and read back is the same table: equal
+/// counters and frames, the same batch for the same seed, and an item
+/// still waiting for its N-th step when the snapshot was taken completes
+/// in both alike when that step arrives. Other settings and a cut-short
+/// file are refused.
+#[test]
+fn a_snapshot_round_trip_restores_the_same_table() {
+    for (codec, stack) in [(FrameCodec::Lz4, 1), (FrameCodec::None, 3)] {
+        let mut c = cfg(40, 3, codec);
+        c.frame_stack = stack;
+        let mut t = ReplayTable::new(c.clone()).unwrap();
+        let (mut a0, mut a1) = (Actor::new(0), Actor::new(1));
+        // Wraps the ring (evictions), and leaves actor 1 mid-episode.
+        for ep in 0..4 {
+            a0.episode(&mut t, ep, 9, 0, 0.0);
+        }
+        for step in 0..5 {
+            let h = a1.header(7, step, 0, 1.0);
+            t.insert(&h, &frame(1, 7, step));
+        }
+        assert!(t.update_priority(t.next_generation - 20, 3.5));
+        let mut bytes = Vec::new();
+        t.write_snapshot(&mut bytes).unwrap();
+        let mut r = ReplayTable::read_snapshot(c.clone(), bytes.as_slice()).unwrap();
+        assert_eq!(r.counters(), t.counters());
+        assert_eq!((r.items(), r.frames()), (t.items(), t.frames()));
+        assert_eq!(r.frame_bytes_stored(), t.frame_bytes_stored());
+        assert_eq!(r.tree.total(), t.tree.total());
+        let mut a1_restored = a1.clone();
+        for (table, actor) in [(&mut t, &mut a1), (&mut r, &mut a1_restored)] {
+            let h = actor.header(7, 5, 0, 1.0);
+            assert_eq!(
+                table.insert(&h, &frame(1, 7, 5)),
+                InsertOutcome::Stored { items: 1 },
+                "the pending item of step 2 completes"
+            );
+        }
+        // (The new frame also evicted the oldest slot's item, in both.)
+        assert_eq!(r.items(), t.items());
+        assert_eq!(r.counters(), t.counters());
+        for seed in 0..3 {
+            let (ht, bt) = sample(&mut t, 16, seed);
+            let (hr, br) = sample(&mut r, 16, seed);
+            assert_eq!(ht, hr);
+            assert_eq!(bt.as_bytes(), br.as_bytes(), "batch of seed {seed}");
+        }
+
+        let mut other = c.clone();
+        other.capacity = 41;
+        match ReplayTable::read_snapshot(other, bytes.as_slice()) {
+            Err(SnapshotError::Mismatch { field, .. }) => assert_eq!(field, "replay.capacity"),
+            other => panic!("expected a capacity mismatch, got {:?}", other.err()),
+        }
+        let cut = &bytes[..bytes.len() - 10];
+        assert!(ReplayTable::read_snapshot(c.clone(), cut).is_err());
+        assert!(matches!(
+            ReplayTable::read_snapshot(c, &b"not a snapshot at all"[..]),
+            Err(SnapshotError::Magic(_))
+        ));
+    }
 }

@@ -150,8 +150,19 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
         Some(before),
         "{sittings:?}"
     );
+    // ... with the replay table its replay server saved at that SIGTERM.
+    assert_eq!(sittings[1]["replay_restored"], true, "{sittings:?}");
+    let replay_log = std::fs::read_to_string(out.join("sparse/seed-0/replay.log")).unwrap();
+    assert!(
+        replay_log.contains("replay snapshot restored"),
+        "{replay_log}"
+    );
     let result = read_json(&out.join("sparse/seed-0/result.json")).unwrap();
     assert_eq!(result["sittings"], 2, "{result}");
+    assert!(
+        !out.join("sparse/seed-0/replay.snapshot").exists(),
+        "a finished run keeps its replay snapshot"
+    );
     // launch/setup.sh installs matplotlib: the PNG is always there.
     assert!(out.join("results.png").is_file(), "no results.png");
     // Published: the results and, per run, its small files and policy.

@@ -150,7 +150,9 @@ fn a_second_run_in_the_same_directory_resumes_from_the_checkpoint() {
     let id = run_id("resume");
     let dir = f.dir.join(&id);
     let config = f.config.to_string_lossy().into_owned();
-    for steps in ["10", "16"] {
+    // The second run also restores the replay table the first saved, so it
+    // samples at once: enough updates that the actor pulls parameters.
+    for steps in ["10", "60"] {
         let out = run_local(
             &[
                 "--config",
@@ -169,10 +171,15 @@ fn a_second_run_in_the_same_directory_resumes_from_the_checkpoint() {
         );
         assert!(out.status.success(), "{}", text(&out));
     }
+    let replay_log = std::fs::read_to_string(dir.join("replay.log")).unwrap();
+    assert!(
+        replay_log.contains("replay snapshot restored"),
+        "{replay_log}"
+    );
     let learner = read_json(&dir.join("learner.stats.json")).unwrap();
     assert_eq!(field(&learner, "resumed_from_step"), 10, "{learner}");
-    assert_eq!(field(&learner, "learner_steps"), 16, "{learner}");
-    assert_eq!(field(&learner, "updates_this_run"), 6, "{learner}");
+    assert_eq!(field(&learner, "learner_steps"), 60, "{learner}");
+    assert_eq!(field(&learner, "updates_this_run"), 50, "{learner}");
     // The resumed learner published at once, so the actor acted with the
     // restored policy.
     let s = checked_summary(&dir, &id);
