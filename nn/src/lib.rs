@@ -94,7 +94,7 @@ pub use io::{
 };
 pub use layers::{
     Conv2d, Elu, Flatten, InstanceNorm2d, LayerNorm, Linear, Lstm, Residual, Sequential, Sigmoid,
-    Tanh,
+    Tanh, infer_chunk,
 };
 pub use loss::{sigmoid_bce_with_logits, softmax_cross_entropy};
 pub use module::{Module, Param};

@@ -250,6 +250,16 @@ fn an_encoder_agrees_with_faer() {
     // A batch that is no power of two.
     let x = random(&[37, 3, 32, 32], 7);
     compare("encoder, batch 37", &|| encoder(12), &x, 2);
+    // A batch whose inference runs in chunks (`nn::infer_chunk`, 64 unless
+    // NN_INFER_CHUNK says otherwise), the last one short.
+    let n = infer_chunk() + 6;
+    let x = random(&[n, 3, 32, 32], 8);
+    compare(
+        &format!("encoder, batch {n} (chunked)"),
+        &|| encoder(13),
+        &x,
+        2,
+    );
 }
 
 #[test]

@@ -185,7 +185,10 @@ impl Module for Sequential {
 
 /// Samples per chunk of a chunked inference run on oneDNN (see
 /// [`Sequential::infer`]): `NN_INFER_CHUNK` when set (0 runs every module
-/// batch-wide), else 64 (measured on `configs/bench-cpu.toml`: smaller chunks lose more to each oneDNN call's start-up than they gain in cache).
+/// batch-wide), else 64. Measured on `configs/bench-cpu.toml` (2 threads):
+/// chunks of 8 or 16 lose more to each oneDNN call's start-up than they
+/// gain in cache; 64 keeps the paper's 1,280 next-state frames from
+/// needing every layer's activations at once.
 pub fn infer_chunk() -> usize {
     static CHUNK: std::sync::OnceLock<usize> = std::sync::OnceLock::new();
     *CHUNK.get_or_init(|| {

@@ -9,7 +9,7 @@ mod norm;
 
 pub(crate) use activation::sigmoid;
 pub use activation::{Elu, Sigmoid, Tanh};
-pub use container::{Flatten, Residual, Sequential};
+pub use container::{Flatten, Residual, Sequential, infer_chunk};
 pub use conv::Conv2d;
 pub use linear::Linear;
 pub use lstm::Lstm;
