@@ -70,14 +70,7 @@ impl InstanceNorm2d {
         rstd: &mut Vec<f32>,
         out: &mut Tensor,
     ) {
-        let &[n, c, h, w] = input.shape.as_slice() else {
-            panic!(
-                "{}: InstanceNorm2d expects NCHW input, got {:?}",
-                self.weight.name, input.shape
-            );
-        };
-        assert_eq!(c, self.weight.len(), "{}: channel count", self.weight.name);
-        let p = h * w;
+        let (n, c, p) = self.check_input(input);
         xhat.resize(input.len(), 0.0);
         rstd.resize(n * c, 0.0);
         out.resize(&input.shape);
@@ -112,11 +105,9 @@ impl InstanceNorm2d {
         }
     }
 
-    /// `infer` over a whole batch into `out` (NCHW or NHWC, as `input`),
-    /// then an ELU of `elu = Some(alpha)` in the same pass: the arithmetic
-    /// of `forward` (and of `Elu::forward` after it) without writing the
-    /// normalised copy a backward pass would need.
-    fn infer_batch(&self, input: &Tensor, elu: Option<f32>, out: &mut Tensor) {
+    /// `(samples, channels, pixels per plane)` of an `[N, C, H, W]` input
+    /// with this layer's channel count; panics naming the layer otherwise.
+    fn check_input(&self, input: &Tensor) -> (usize, usize, usize) {
         let &[n, c, h, w] = input.shape.as_slice() else {
             panic!(
                 "{}: InstanceNorm2d expects NCHW input, got {:?}",
@@ -124,7 +115,15 @@ impl InstanceNorm2d {
             );
         };
         assert_eq!(c, self.weight.len(), "{}: channel count", self.weight.name);
-        let p = h * w;
+        (n, c, h * w)
+    }
+
+    /// `infer` over a whole batch into `out` (NCHW or NHWC, as `input`),
+    /// then an ELU of `elu = Some(alpha)` in the same pass: the arithmetic
+    /// of `forward` (and of `Elu::forward` after it) without writing the
+    /// normalised copy a backward pass would need.
+    fn infer_batch(&self, input: &Tensor, elu: Option<f32>, out: &mut Tensor) {
+        let (n, c, p) = self.check_input(input);
         out.resize(&input.shape);
         out.layout = input.layout;
         let nhwc = input.layout == Layout::Nhwc;
