@@ -326,9 +326,7 @@ pub fn frames_to_tensor(frames: &[u8], n: usize, size: usize, channels: usize, o
     // oneDNN's convolutions read NHWC as it is: the frames' own order.
     if nn::current_backend().0 == nn::Backend::OneDnn {
         out.layout = nn::Layout::Nhwc;
-        for (d, &v) in out.data.iter_mut().zip(frames) {
-            *d = f32::from(v) * SCALE;
-        }
+        nn::bytes_to_unit(frames, &mut out.data);
         return;
     }
     out.layout = nn::Layout::Nchw;

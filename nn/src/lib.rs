@@ -92,6 +92,7 @@ pub use init::{kaiming_uniform, uniform_fan_in};
 pub use io::{
     Metadata, NamedTensors, load_safetensors, read_tensors, save_safetensors, write_tensors,
 };
+pub use kernels::bytes_to_unit;
 pub use layers::{
     Conv2d, Elu, Flatten, InstanceNorm2d, LayerNorm, Linear, Lstm, Residual, Sequential, Sigmoid,
     Tanh, infer_chunk,

@@ -22,6 +22,8 @@ pub struct Conv2d {
     in_ch: usize,
     out_ch: usize,
     stride: usize,
+    /// Whether `backward` computes dL/dinput. When false, `grad_in` holds
+    /// zeros only: nothing writes it, and growing it appends zeros.
     input_grad: bool,
     geometry: Geometry,
     input: Tensor,
@@ -125,6 +127,9 @@ impl Conv2d {
     /// col2im, and `backward` then returns zeros.
     pub fn with_input_grad(mut self, input_grad: bool) -> Self {
         self.input_grad = input_grad;
+        if !input_grad {
+            self.grad_in.fill(0.0);
+        }
         self
     }
 
@@ -218,9 +223,6 @@ impl Conv2d {
             &mut s.weight_grad,
             &mut s.bias_grad,
         );
-        if !self.input_grad {
-            self.grad_in.fill(0.0);
-        }
         for (a, &b) in self.weight.grad.iter_mut().zip(&s.weight_grad) {
             *a += b;
         }
@@ -441,8 +443,6 @@ impl Module for Conv2d {
                             m,
                             &mut dx[done * g.c * g.in_plane()..][..m * g.c * g.in_plane()],
                         );
-                    } else {
-                        dx[done * g.c * g.in_plane()..][..m * g.c * g.in_plane()].fill(0.0);
                     }
                     done += m;
                 }

@@ -88,6 +88,15 @@ fn conv_without_input_grad_keeps_weight_grads() {
     };
     assert!(close(&a.weight.grad, &b.weight.grad));
     assert!(close(&a.bias.grad, &b.bias.grad));
+    // Nothing writes the zeros again: a larger batch, then a smaller one,
+    // still gets zeros of its own shape.
+    for n in [5, 1] {
+        let x = random(&[n, 3, 4, 4], 20 + n as u64);
+        let y = b.forward(&x).clone();
+        let dx = b.backward(&random(&y.shape, 30 + n as u64));
+        assert_eq!(dx.shape, x.shape);
+        assert!(dx.data.iter().all(|&v| v == 0.0));
+    }
 }
 
 #[test]

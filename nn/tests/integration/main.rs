@@ -5,6 +5,7 @@ mod fixture;
 mod gradients;
 mod infer;
 mod io;
+mod kernels;
 mod memory;
 mod optim;
 
