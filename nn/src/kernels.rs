@@ -141,6 +141,36 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + rest
 }
 
+/// `dst[i] = src[i] / 255`: 8-bit pixels to `[0, 1]`, vectorised under
+/// [`dispatch`] and split across [`crate::threads`] when large.
+///
+/// # Panics
+/// When the slices differ in length.
+pub fn bytes_to_unit(src: &[u8], dst: &mut [f32]) {
+    use rayon::prelude::*;
+    assert_eq!(src.len(), dst.len(), "bytes_to_unit: slice lengths differ");
+    const SCALE: f32 = 1.0 / 255.0;
+    let map = |dst: &mut [f32], src: &[u8]| {
+        dispatch(
+            #[inline(always)]
+            || {
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    *d = f32::from(v) * SCALE;
+                }
+            },
+        )
+    };
+    let threads = threads_for(src.len());
+    if threads == 1 {
+        map(dst, src);
+    } else {
+        let chunk = src.len().div_ceil(threads);
+        dst.par_chunks_mut(chunk)
+            .zip(src.par_chunks(chunk))
+            .for_each(|(d, s)| map(d, s));
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
@@ -213,35 +243,5 @@ mod tests {
             (super::sum_sq_dev(&x, m) - x.iter().map(|v| (v - m) * (v - m)).sum::<f32>()).abs()
                 < 1e-2
         );
-    }
-}
-
-/// `dst[i] = src[i] / 255`: 8-bit pixels to `[0, 1]`, vectorised under
-/// [`dispatch`] and split across [`crate::threads`] when large.
-///
-/// # Panics
-/// When the slices differ in length.
-pub fn bytes_to_unit(src: &[u8], dst: &mut [f32]) {
-    use rayon::prelude::*;
-    assert_eq!(src.len(), dst.len(), "bytes_to_unit: slice lengths differ");
-    const SCALE: f32 = 1.0 / 255.0;
-    let map = |dst: &mut [f32], src: &[u8]| {
-        dispatch(
-            #[inline(always)]
-            || {
-                for (d, &v) in dst.iter_mut().zip(src) {
-                    *d = f32::from(v) * SCALE;
-                }
-            },
-        )
-    };
-    let threads = threads_for(src.len());
-    if threads == 1 {
-        map(dst, src);
-    } else {
-        let chunk = src.len().div_ceil(threads);
-        dst.par_chunks_mut(chunk)
-            .zip(src.par_chunks(chunk))
-            .for_each(|(d, s)| map(d, s));
     }
 }
