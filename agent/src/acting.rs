@@ -239,8 +239,7 @@ impl ActingNetworks {
             self.action.copy_from_slice(a);
             return Ok(&self.action);
         }
-        self.obs.to_tensor(frame, 1, &mut self.frame);
-        let feats = self.encoder.infer(&self.frame);
+        let feats = self.obs.infer(&mut self.encoder, frame, 1, &mut self.frame);
         let action = self.policy.infer(feats);
         self.action.copy_from_slice(&action.data);
         Ok(&self.action)
@@ -254,10 +253,9 @@ impl ActingNetworks {
             // Behaviour cloning has no discriminator: never below beta.
             return Ok(f32::NAN);
         }
-        self.obs.to_tensor(frame, 1, &mut self.frame);
         let feats = match &mut self.disc_net {
-            None => self.encoder.infer(&self.frame),
-            Some(n) => n.infer(&self.frame),
+            None => self.obs.infer(&mut self.encoder, frame, 1, &mut self.frame),
+            Some(n) => self.obs.infer(n.as_mut(), frame, 1, &mut self.frame),
         };
         let logit = self.disc.infer(feats).data[0];
         Ok(1.0 / (1.0 + (-logit).exp()))

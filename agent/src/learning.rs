@@ -775,10 +775,14 @@ impl Learner {
                             .copy_from_slice(&batch.next_obs[src..src + frame]);
                     }
                 }
-                obs.to_tensor(&buf.gather[..frames * frame], frames, &mut buf.next_frames);
+                let next = &buf.gather[..frames * frame];
                 let feats = match &mut self.disc_features {
-                    DiscFeatures::Value => self.encoder.infer(&buf.next_frames),
-                    DiscFeatures::Own { net, .. } => net.infer(&buf.next_frames),
+                    DiscFeatures::Value => {
+                        obs.infer(&mut self.encoder, next, frames, &mut buf.next_frames)
+                    }
+                    DiscFeatures::Own { net, .. } => {
+                        obs.infer(net.as_mut(), next, frames, &mut buf.next_frames)
+                    }
                 };
                 let logits = self.disc.infer(feats);
                 for (j, k) in steps.clone().enumerate() {
@@ -851,8 +855,7 @@ impl Learner {
             }
             None => &buf.gather[..b * frame],
         };
-        obs.to_tensor(bootstrap, b, &mut buf.frames);
-        let target_feats = self.target_encoder.infer(&buf.frames);
+        let target_feats = obs.infer(&mut self.target_encoder, bootstrap, b, &mut buf.frames);
         let target_actions = self.target_policy.infer(target_feats);
         concat_rows(
             &target_feats.data,
@@ -901,20 +904,20 @@ impl Learner {
         let value_feats = use_d && matches!(self.disc_features, DiscFeatures::Value);
         if value_feats {
             if !grad_to_torso {
-                obs.to_tensor(expert_frames, b, &mut buf.frames);
-                buf.expert_feats.copy_from(self.encoder.infer(&buf.frames));
+                let feats = obs.infer(&mut self.encoder, expert_frames, b, &mut buf.frames);
+                buf.expert_feats.copy_from(feats);
             }
             if use_goal {
-                obs.to_tensor(goal_frames, b, &mut buf.frames);
-                buf.goal_feats.copy_from(self.encoder.infer(&buf.frames));
+                let feats = obs.infer(&mut self.encoder, goal_frames, b, &mut buf.frames);
+                buf.goal_feats.copy_from(feats);
             }
         }
 
         phases.expert_features_ms = lap(&mut clock);
 
         // 3. The torso on s_t (kept for its backward), then the policy loss.
-        obs.to_tensor(obs_bytes, b, &mut buf.obs);
-        buf.features.copy_from(self.encoder.forward(&buf.obs));
+        buf.features
+            .copy_from(obs.forward(&mut self.encoder, obs_bytes, b, &mut buf.obs));
         let policy_actions = self.policy.forward(&buf.features);
         concat_rows(
             &buf.features.data,
@@ -1008,9 +1011,8 @@ impl Learner {
             None => {}
             Some(DiscFeatures::Value) => {
                 if grad_to_torso {
-                    obs.to_tensor(expert_frames, b, &mut buf.frames);
-                    buf.expert_feats
-                        .copy_from(self.encoder.forward(&buf.frames));
+                    let feats = obs.forward(&mut self.encoder, expert_frames, b, &mut buf.frames);
+                    buf.expert_feats.copy_from(feats);
                 }
                 let (l, acc) = disc_half(
                     &mut self.disc,
@@ -1030,9 +1032,9 @@ impl Learner {
             Some(DiscFeatures::Own { net, trainable }) => {
                 let trainable = *trainable;
                 buf.agent_feats.copy_from(if trainable {
-                    net.forward(&buf.obs)
+                    obs.forward(net.as_mut(), obs_bytes, b, &mut buf.obs)
                 } else {
-                    net.infer(&buf.obs)
+                    obs.infer(net.as_mut(), obs_bytes, b, &mut buf.obs)
                 });
                 let (l, acc) = disc_half(
                     &mut self.disc,
@@ -1048,11 +1050,10 @@ impl Learner {
                 if trainable {
                     net.backward(&buf.d_agent_grad);
                 }
-                obs.to_tensor(expert_frames, b, &mut buf.frames);
                 buf.expert_feats.copy_from(if trainable {
-                    net.forward(&buf.frames)
+                    obs.forward(net.as_mut(), expert_frames, b, &mut buf.frames)
                 } else {
-                    net.infer(&buf.frames)
+                    obs.infer(net.as_mut(), expert_frames, b, &mut buf.frames)
                 });
                 let (l, acc) = disc_half(
                     &mut self.disc,
@@ -1069,8 +1070,8 @@ impl Learner {
                     net.backward(&buf.d_expert_grad);
                 }
                 if use_goal {
-                    obs.to_tensor(goal_frames, b, &mut buf.frames);
-                    buf.goal_feats.copy_from(net.infer(&buf.frames));
+                    let feats = obs.infer(net.as_mut(), goal_frames, b, &mut buf.frames);
+                    buf.goal_feats.copy_from(feats);
                 }
             }
         }
@@ -1210,8 +1211,9 @@ impl Learner {
         let b = self.config.d4pg.batch_size;
         check_len("frames", b * frame_len(&self.config), frames.len())?;
         check_len("out", b * self.action_dim, out.len())?;
-        self.obs.to_tensor(frames, b, &mut self.buf.frames);
-        let feats = self.encoder.infer(&self.buf.frames);
+        let feats = self
+            .obs
+            .infer(&mut self.encoder, frames, b, &mut self.buf.frames);
         out.copy_from_slice(&self.policy.infer(feats).data);
         Ok(())
     }
@@ -1227,10 +1229,10 @@ impl Learner {
         let b = self.config.d4pg.batch_size;
         check_len("frames", b * frame_len(&self.config), frames.len())?;
         check_len("out", b, out.len())?;
-        self.obs.to_tensor(frames, b, &mut self.buf.frames);
+        let scratch = &mut self.buf.frames;
         let feats = match &mut self.disc_features {
-            DiscFeatures::Value => self.encoder.infer(&self.buf.frames),
-            DiscFeatures::Own { net, .. } => net.infer(&self.buf.frames),
+            DiscFeatures::Value => self.obs.infer(&mut self.encoder, frames, b, scratch),
+            DiscFeatures::Own { net, .. } => self.obs.infer(net.as_mut(), frames, b, scratch),
         };
         let logits = self.disc.infer(feats);
         for (o, &z) in out.iter_mut().zip(&logits.data) {

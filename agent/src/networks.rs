@@ -114,6 +114,47 @@ impl ObsSpec {
             ObsSpec::State { dim } => states_to_tensor(obs, n, dim, out),
         }
     }
+
+    /// `net.forward` on `n` observations: frames through
+    /// [`Module::forward_pixels`] (on oneDNN the first convolution reads
+    /// the bytes, `scratch` untouched), states through [`Self::to_tensor`]
+    /// into `scratch`.
+    pub fn forward<'a>(
+        &self,
+        net: &'a mut dyn Module,
+        obs: &[u8],
+        n: usize,
+        scratch: &mut Tensor,
+    ) -> &'a Tensor {
+        match *self {
+            ObsSpec::Pixels { size, stack } => {
+                net.forward_pixels(nn::Pixels::new(obs, n, size, size, 3 * stack), scratch)
+            }
+            ObsSpec::State { dim } => {
+                states_to_tensor(obs, n, dim, scratch);
+                net.forward(scratch)
+            }
+        }
+    }
+
+    /// `net.infer` on `n` observations, as [`Self::forward`] is `forward`.
+    pub fn infer<'a>(
+        &self,
+        net: &'a mut dyn Module,
+        obs: &[u8],
+        n: usize,
+        scratch: &mut Tensor,
+    ) -> &'a Tensor {
+        match *self {
+            ObsSpec::Pixels { size, stack } => {
+                net.infer_pixels(nn::Pixels::new(obs, n, size, size, 3 * stack), scratch)
+            }
+            ObsSpec::State { dim } => {
+                states_to_tensor(obs, n, dim, scratch);
+                net.infer(scratch)
+            }
+        }
+    }
 }
 
 /// Converts `n` state vectors of `dim` little-endian f32 into `[N, dim]`.
@@ -315,41 +356,7 @@ pub fn discriminator_head<R: Rng + ?Sized>(
 /// NHWC, the frames' own order, when oneDNN runs the convolutions), reusing
 /// `out`'s allocation.
 pub fn frames_to_tensor(frames: &[u8], n: usize, size: usize, channels: usize, out: &mut Tensor) {
-    let plane = size * size;
-    assert_eq!(
-        frames.len(),
-        n * plane * channels,
-        "frames: expected {n} frames of {size}x{size}x{channels}"
-    );
-    out.resize(&[n, channels, size, size]);
-    const SCALE: f32 = 1.0 / 255.0;
-    // oneDNN's convolutions read NHWC as it is: the frames' own order.
-    if nn::current_backend().0 == nn::Backend::OneDnn {
-        out.layout = nn::Layout::Nhwc;
-        nn::bytes_to_unit(frames, &mut out.data);
-        return;
-    }
-    out.layout = nn::Layout::Nchw;
-    for (frame, dst) in frames
-        .chunks_exact(plane * channels)
-        .zip(out.data.chunks_exact_mut(plane * channels))
-    {
-        if channels == 3 {
-            let (r, rest) = dst.split_at_mut(plane);
-            let (g, b) = rest.split_at_mut(plane);
-            for (i, px) in frame.chunks_exact(3).enumerate() {
-                r[i] = f32::from(px[0]) * SCALE;
-                g[i] = f32::from(px[1]) * SCALE;
-                b[i] = f32::from(px[2]) * SCALE;
-            }
-        } else {
-            for (i, px) in frame.chunks_exact(channels).enumerate() {
-                for (c, &v) in px.iter().enumerate() {
-                    dst[c * plane + i] = f32::from(v) * SCALE;
-                }
-            }
-        }
-    }
+    nn::Pixels::new(frames, n, size, size, channels).to_tensor(out);
 }
 
 /// Copies every parameter value of `src` into `dst` (same architecture,

@@ -171,8 +171,69 @@ pub fn bytes_to_unit(src: &[u8], dst: &mut [f32]) {
     }
 }
 
+/// `dst[i]` = the bf16 bits of `src[i] / 255` (the f32 quotient rounded to
+/// nearest even, as oneDNN converts f32 to bf16): 8-bit pixels straight
+/// into a bf16 primitive's input. Vectorised and split like
+/// [`bytes_to_unit`].
+///
+/// # Panics
+/// When the slices differ in length.
+pub(crate) fn bytes_to_unit_bf16(src: &[u8], dst: &mut [u16]) {
+    use rayon::prelude::*;
+    assert_eq!(
+        src.len(),
+        dst.len(),
+        "bytes_to_unit_bf16: slice lengths differ"
+    );
+    const SCALE: f32 = 1.0 / 255.0;
+    let map = |dst: &mut [u16], src: &[u8]| {
+        dispatch(
+            #[inline(always)]
+            || {
+                for (d, &v) in dst.iter_mut().zip(src) {
+                    let bits = (f32::from(v) * SCALE).to_bits();
+                    // Round to nearest even on the 16 bits dropped (finite
+                    // values in [0, 1] only: no NaN or overflow to handle).
+                    *d = ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16;
+                }
+            },
+        )
+    };
+    let threads = threads_for(src.len());
+    if threads == 1 {
+        map(dst, src);
+    } else {
+        let chunk = src.len().div_ceil(threads);
+        dst.par_chunks_mut(chunk)
+            .zip(src.par_chunks(chunk))
+            .for_each(|(d, s)| map(d, s));
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn pixels_become_the_nearest_bf16_ties_to_even() {
+        let src: Vec<u8> = (0..=255).collect();
+        let mut dst = vec![0u16; 256];
+        super::bytes_to_unit_bf16(&src, &mut dst);
+        for (&v, &b) in src.iter().zip(&dst) {
+            let f = f32::from(v) * (1.0 / 255.0);
+            let lo = f.to_bits() & 0xffff_0000;
+            let (down, up) = (f32::from_bits(lo), f32::from_bits(lo + 0x1_0000));
+            let want = match (f - down).partial_cmp(&(up - f)).unwrap() {
+                std::cmp::Ordering::Less => down,
+                std::cmp::Ordering::Greater => up,
+                // A tie goes to the even bf16 mantissa.
+                std::cmp::Ordering::Equal if (lo >> 16) & 1 == 0 => down,
+                std::cmp::Ordering::Equal => up,
+            };
+            assert_eq!(f32::from_bits(u32::from(b) << 16), want, "pixel {v}");
+        }
+        assert_eq!(dst[0], 0);
+        assert_eq!(f32::from_bits(u32::from(dst[255]) << 16), 1.0);
+    }
+
     #[test]
     fn exp_is_accurate() {
         let mut worst = 0.0f64;

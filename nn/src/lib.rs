@@ -106,7 +106,7 @@ pub use onednn::{
 pub use optim::{
     Adam, clip_grad_global_norm, clip_grad_global_norm_many, global_grad_norm, zero_grad,
 };
-pub use tensor::{Layout, Tensor};
+pub use tensor::{Layout, Pixels, Tensor};
 
 use std::sync::atomic::{AtomicUsize, Ordering};
 

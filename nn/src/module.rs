@@ -1,5 +1,5 @@
-use crate::Tensor;
 use crate::infer::SampleSteps;
+use crate::{Pixels, Tensor};
 
 /// A named, trainable array with its gradient.
 #[derive(Clone, Debug, PartialEq)]
@@ -75,6 +75,22 @@ pub trait Module: Send {
     /// `backward` after an `infer` still differentiates that `forward`.
     fn infer(&mut self, input: &Tensor) -> &Tensor {
         self.forward(input)
+    }
+
+    /// `forward` on 8-bit images read as `x / 255` (the result `forward`
+    /// gives for [`Pixels::to_tensor`]'s tensor). The default writes that
+    /// tensor into `scratch` and calls `forward`; a convolution on oneDNN
+    /// (and a chain that starts with one) converts the bytes straight into
+    /// its primitive's input instead, leaving `scratch` alone.
+    fn forward_pixels(&mut self, pixels: Pixels<'_>, scratch: &mut Tensor) -> &Tensor {
+        pixels.to_tensor(scratch);
+        self.forward(scratch)
+    }
+
+    /// `infer` on 8-bit images, as [`Module::forward_pixels`] is `forward`.
+    fn infer_pixels(&mut self, pixels: Pixels<'_>, scratch: &mut Tensor) -> &Tensor {
+        pixels.to_tensor(scratch);
+        self.infer(scratch)
     }
 
     /// Appends this module's per-sample inference program to `steps` and

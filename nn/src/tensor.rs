@@ -25,6 +25,13 @@ pub enum Layout {
 }
 
 impl Tensor {
+    /// The empty tensor (what `Tensor::default()` gives, as a constant).
+    pub const EMPTY: Tensor = Tensor {
+        shape: Vec::new(),
+        data: Vec::new(),
+        layout: Layout::Nchw,
+    };
+
     /// A tensor of zeros.
     pub fn zeros(shape: impl Into<Vec<usize>>) -> Self {
         let shape = shape.into();
@@ -147,6 +154,86 @@ pub(crate) fn permute(src: &[f32], dst: &mut [f32], n: usize, a: usize, b: usize
         for i in 0..a {
             for j in 0..b {
                 d[j * a + i] = s[i * b + j];
+            }
+        }
+    }
+}
+
+/// A batch of 8-bit images `[N, H, W, C]` (row-major, channels innermost,
+/// as a renderer writes RGB frames; `C = 3k` for `k` stacked frames) that a
+/// network reads as `x / 255`, in `[0, 1]`.
+///
+/// [`crate::Module::forward_pixels`] and [`crate::Module::infer_pixels`]
+/// take them: on oneDNN a first convolution converts them straight into
+/// the type and layout its primitive reads (bf16 NHWC), with no f32 copy
+/// between; elsewhere they become an f32 tensor ([`Pixels::to_tensor`]).
+#[derive(Clone, Copy, Debug)]
+pub struct Pixels<'a> {
+    /// `n * h * w * c` bytes.
+    pub data: &'a [u8],
+    /// Images.
+    pub n: usize,
+    /// Rows.
+    pub h: usize,
+    /// Columns.
+    pub w: usize,
+    /// Channels.
+    pub c: usize,
+}
+
+impl<'a> Pixels<'a> {
+    /// `n` images of `h x w x c` in `data`.
+    ///
+    /// # Panics
+    /// When `data` does not hold exactly that many bytes.
+    pub fn new(data: &'a [u8], n: usize, h: usize, w: usize, c: usize) -> Self {
+        assert_eq!(
+            data.len(),
+            n * h * w * c,
+            "pixels: expected {n} images of {h}x{w}x{c} bytes, got {} bytes",
+            data.len()
+        );
+        Pixels { data, n, h, w, c }
+    }
+
+    /// Images `first .. first + count`.
+    pub fn images(&self, first: usize, count: usize) -> Pixels<'a> {
+        assert!(first + count <= self.n, "pixels: images out of range");
+        let per = self.h * self.w * self.c;
+        Pixels {
+            data: &self.data[first * per..(first + count) * per],
+            n: count,
+            ..*self
+        }
+    }
+
+    /// The tensor shape `[N, C, H, W]`.
+    pub fn shape(&self) -> [usize; 4] {
+        [self.n, self.c, self.h, self.w]
+    }
+
+    /// The images as an f32 tensor `[N, C, H, W]` in `[0, 1]`, in the
+    /// layout the current backend's convolutions read: NHWC (the bytes'
+    /// own order) on oneDNN, NCHW on faer. Reuses `out`'s allocation.
+    pub fn to_tensor(&self, out: &mut Tensor) {
+        out.resize(&self.shape());
+        if crate::onednn::active().is_some() {
+            out.layout = Layout::Nhwc;
+            crate::kernels::bytes_to_unit(self.data, &mut out.data);
+            return;
+        }
+        out.layout = Layout::Nchw;
+        const SCALE: f32 = 1.0 / 255.0;
+        let (plane, c) = (self.h * self.w, self.c);
+        for (image, dst) in self
+            .data
+            .chunks_exact(plane * c)
+            .zip(out.data.chunks_exact_mut(plane * c))
+        {
+            for (i, px) in image.chunks_exact(c).enumerate() {
+                for (ch, &v) in px.iter().enumerate() {
+                    dst[ch * plane + i] = f32::from(v) * SCALE;
+                }
             }
         }
     }

@@ -47,6 +47,14 @@ fn have_onednn() -> bool {
     }
 }
 
+/// Holds the process's thread count (`nn::set_threads`) for one test at a
+/// time: a test that compares two passes bit for bit needs both at the
+/// same count.
+fn lock_threads() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// Everything a forward + backward gives: output, infer output, input
 /// gradient and every parameter gradient (concatenated).
 struct Pass {
@@ -90,6 +98,7 @@ fn compare_in(
     layout: Layout,
     bf16_products: bool,
 ) {
+    let _threads = lock_threads();
     set_threads(threads);
     let want = with_backend(Backend::Faer, Precision::F32, || {
         pass(make().as_mut(), x, 7)
@@ -260,6 +269,88 @@ fn an_encoder_agrees_with_faer() {
         &x,
         2,
     );
+}
+
+/// Output, inference output and parameter gradients of `net` on 8-bit
+/// images, read either through `forward_pixels` / `infer_pixels` or as the
+/// f32 tensor `Pixels::to_tensor` gives.
+fn pixel_pass(net: &mut dyn Module, px: Pixels<'_>, through_bytes: bool) -> Pass {
+    zero_grad(net);
+    let mut scratch = Tensor::default();
+    let x = {
+        let mut x = Tensor::default();
+        px.to_tensor(&mut x);
+        x
+    };
+    let y = if through_bytes {
+        net.forward_pixels(px, &mut scratch).clone()
+    } else {
+        net.forward(&x).clone()
+    };
+    let gy = random(&y.to_nchw().shape, 41).to_layout(y.layout);
+    let inferred = if through_bytes {
+        net.infer_pixels(px, &mut scratch).to_nchw().data
+    } else {
+        net.infer(&x).to_nchw().data
+    };
+    net.backward(&gy);
+    let mut grads = Vec::new();
+    net.visit_params(&mut |p| grads.extend_from_slice(&p.grad));
+    Pass {
+        out: y.to_nchw().data,
+        inferred,
+        grad_in: Vec::new(),
+        grads,
+    }
+}
+
+#[test]
+fn pixels_read_by_the_first_convolution_give_what_their_tensor_gives() {
+    if !have_onednn() {
+        return;
+    }
+    let _threads = lock_threads();
+    set_threads(2);
+    // 3 stacked RGB frames (9 channels); one batch under the inference
+    // chunk and one over it (chunked, the last chunk short).
+    for n in [5, infer_chunk() + 3] {
+        let mut r = ChaCha8Rng::seed_from_u64(n as u64);
+        let bytes: Vec<u8> = (0..n * 32 * 32 * 9).map(|_| r.random()).collect();
+        let px = Pixels::new(&bytes, n, 32, 32, 9);
+        let encoder9 = || -> Box<dyn Module> {
+            let mut r = ChaCha8Rng::seed_from_u64(21);
+            Box::new(Sequential::new(vec![
+                Box::new(Conv2d::new("c0", 9, 16, 2, &mut r).with_input_grad(false)),
+                Box::new(InstanceNorm2d::new("n0", 16)),
+                Box::new(Elu::new()),
+                Box::new(Conv2d::new("c1", 16, 16, 1, &mut r)),
+                Box::new(Flatten::new()),
+                Box::new(Linear::new("fc", 16 * 16 * 16, 8, &mut r)),
+            ]))
+        };
+        for backend in [
+            (Backend::Faer, Precision::F32),
+            (Backend::OneDnn, Precision::F32),
+            (Backend::OneDnn, Precision::Bf16),
+        ] {
+            let (direct, via_tensor) = with_backend(backend.0, backend.1, || {
+                let (mut a, mut b) = (encoder9(), encoder9());
+                (
+                    pixel_pass(a.as_mut(), px, true),
+                    pixel_pass(b.as_mut(), px, false),
+                )
+            })
+            .unwrap();
+            // Bit for bit: the bytes are converted as oneDNN converts the
+            // f32 tensor (x / 255, rounded to nearest even in bf16).
+            let label = format!("batch {n}, {backend:?}");
+            assert_eq!(direct.out, via_tensor.out, "{label}: forward");
+            assert_eq!(direct.inferred, via_tensor.inferred, "{label}: infer");
+            assert_eq!(direct.grads, via_tensor.grads, "{label}: gradients");
+            assert!(direct.grads.iter().any(|&g| g != 0.0), "{label}");
+        }
+    }
+    set_threads(1);
 }
 
 #[test]

@@ -1,5 +1,5 @@
 use crate::infer::{Runner, SampleSteps, Step};
-use crate::{Layout, Module, Param, Tensor, kernels};
+use crate::{Layout, Module, Param, Pixels, Tensor, kernels};
 
 /// Modules applied in order.
 pub struct Sequential {
@@ -64,6 +64,32 @@ impl Module for Sequential {
         x
     }
 
+    /// The first module reads the pixels (on oneDNN a convolution writes
+    /// them straight into its primitive's input), the rest run as in `forward`.
+    fn forward_pixels(&mut self, pixels: Pixels<'_>, scratch: &mut Tensor) -> &Tensor {
+        if self.modules.is_empty() {
+            pixels.to_tensor(scratch);
+            return self.forward(scratch);
+        }
+        let (first, rest) = self.modules.split_first_mut().expect("not empty");
+        let mut x = first.forward_pixels(pixels, scratch);
+        for m in rest {
+            x = m.forward(x);
+        }
+        x
+    }
+
+    /// As `infer` on [`Pixels::to_tensor`]'s tensor; on oneDNN the first
+    /// module reads the bytes, chunk by chunk where `infer` would chunk.
+    fn infer_pixels(&mut self, pixels: Pixels<'_>, scratch: &mut Tensor) -> &Tensor {
+        if self.modules.is_empty() || crate::onednn::active().is_none() {
+            pixels.to_tensor(scratch);
+            return self.infer(scratch);
+        }
+        static UNUSED: Tensor = Tensor::EMPTY;
+        self.infer_from(&UNUSED, Some((pixels, scratch)))
+    }
+
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
         let Some((last, rest)) = self.modules.split_last_mut() else {
             self.identity.copy_from(grad_output);
@@ -86,73 +112,7 @@ impl Module for Sequential {
     /// other module runs by its own `infer`, an instance norm and the ELU
     /// after it in one pass.
     fn infer(&mut self, input: &Tensor) -> &Tensor {
-        let Sequential {
-            modules,
-            identity,
-            runner,
-            inferred,
-            chunk,
-        } = self;
-        if modules.is_empty() {
-            identity.copy_from(input);
-            return identity;
-        }
-        if inferred.len() < modules.len() {
-            inferred.resize_with(modules.len(), Tensor::default);
-        }
-        let mut outs = inferred.iter_mut();
-        // The last output (None: the input, whose lifetime is not self's).
-        let mut last: Option<&Tensor> = None;
-        let mut rest: &mut [Box<dyn Module>] = modules;
-        let on_onednn = crate::onednn::active().is_some();
-        while !rest.is_empty() {
-            let x = last.unwrap_or(input);
-            let run = rest
-                .iter()
-                .take_while(|m| m.sample_steps(&mut SampleSteps::probe()))
-                .count();
-            if run > 0 {
-                let mut steps = runner.steps();
-                for m in &rest[..run] {
-                    m.sample_steps(&mut steps);
-                }
-                if Runner::worth_running(&steps) {
-                    let out = outs.next().expect("one output per run");
-                    runner.run(&steps, x, out);
-                    runner.recycle(steps);
-                    last = Some(out);
-                    rest = &mut std::mem::take(&mut rest)[run..];
-                    continue;
-                }
-                runner.recycle(steps);
-            }
-            if on_onednn {
-                let run = rest.iter().take_while(|m| m.infer_per_sample()).count();
-                let k = infer_chunk();
-                if run >= 2 && k > 0 && x.shape.first().is_some_and(|&n| n > k) {
-                    let out = outs.next().expect("one output per run");
-                    infer_chunked(&mut rest[..run], x, k, chunk, out);
-                    last = Some(out);
-                    rest = &mut std::mem::take(&mut rest)[run..];
-                    continue;
-                }
-            }
-            let alpha = rest.get(1).and_then(|m| m.elu_alpha());
-            let (first, tail) = std::mem::take(&mut rest)
-                .split_first_mut()
-                .expect("not empty");
-            match alpha {
-                Some(alpha) if first.fuses_elu() => {
-                    last = Some(first.infer_elu(x, alpha));
-                    rest = &mut tail[1..];
-                }
-                _ => {
-                    last = Some(first.infer(x));
-                    rest = tail;
-                }
-            }
-        }
-        last.expect("at least one module")
+        self.infer_from(input, None)
     }
 
     fn infer_per_sample(&self) -> bool {
@@ -183,6 +143,98 @@ impl Module for Sequential {
     }
 }
 
+impl Sequential {
+    /// `infer` on `input`, or, when `pixels` is given (on oneDNN, with at
+    /// least one module), on those pixels, `input` unused.
+    fn infer_from(&mut self, input: &Tensor, pixels: Option<(Pixels<'_>, &mut Tensor)>) -> &Tensor {
+        let Sequential {
+            modules,
+            identity,
+            runner,
+            inferred,
+            chunk,
+        } = self;
+        if modules.is_empty() {
+            identity.copy_from(input);
+            return identity;
+        }
+        if inferred.len() < modules.len() {
+            inferred.resize_with(modules.len(), Tensor::default);
+        }
+        let mut outs = inferred.iter_mut();
+        // The last output (None: the input, whose lifetime is not self's).
+        let mut last: Option<&Tensor> = None;
+        let mut rest: &mut [Box<dyn Module>] = modules;
+        let on_onednn = crate::onednn::active().is_some();
+        if let Some((pixels, scratch)) = pixels {
+            // The first module reads the bytes: in chunks where a tensor
+            // input would be chunked (below), else batch-wide.
+            let run = rest.iter().take_while(|m| m.infer_per_sample()).count();
+            let k = infer_chunk();
+            if run >= 2 && k > 0 && pixels.n > k {
+                let out = outs.next().expect("one output per run");
+                infer_chunked(&mut rest[..run], ChunkInput::Pixels(pixels), k, chunk, out);
+                last = Some(out);
+                rest = &mut std::mem::take(&mut rest)[run..];
+            } else {
+                let (first, tail) = std::mem::take(&mut rest)
+                    .split_first_mut()
+                    .expect("not empty");
+                last = Some(first.infer_pixels(pixels, scratch));
+                rest = tail;
+            }
+        }
+        while !rest.is_empty() {
+            let x = last.unwrap_or(input);
+            let run = rest
+                .iter()
+                .take_while(|m| m.sample_steps(&mut SampleSteps::probe()))
+                .count();
+            if run > 0 {
+                let mut steps = runner.steps();
+                for m in &rest[..run] {
+                    m.sample_steps(&mut steps);
+                }
+                if Runner::worth_running(&steps) {
+                    let out = outs.next().expect("one output per run");
+                    runner.run(&steps, x, out);
+                    runner.recycle(steps);
+                    last = Some(out);
+                    rest = &mut std::mem::take(&mut rest)[run..];
+                    continue;
+                }
+                runner.recycle(steps);
+            }
+            if on_onednn {
+                let run = rest.iter().take_while(|m| m.infer_per_sample()).count();
+                let k = infer_chunk();
+                if run >= 2 && k > 0 && x.shape.first().is_some_and(|&n| n > k) {
+                    let out = outs.next().expect("one output per run");
+                    infer_chunked(&mut rest[..run], ChunkInput::Tensor(x), k, chunk, out);
+                    last = Some(out);
+                    rest = &mut std::mem::take(&mut rest)[run..];
+                    continue;
+                }
+            }
+            let alpha = rest.get(1).and_then(|m| m.elu_alpha());
+            let (first, tail) = std::mem::take(&mut rest)
+                .split_first_mut()
+                .expect("not empty");
+            match alpha {
+                Some(alpha) if first.fuses_elu() => {
+                    last = Some(first.infer_elu(x, alpha));
+                    rest = &mut tail[1..];
+                }
+                _ => {
+                    last = Some(first.infer(x));
+                    rest = tail;
+                }
+            }
+        }
+        last.expect("at least one module")
+    }
+}
+
 /// Samples per chunk of a chunked inference run on oneDNN (see
 /// [`Sequential::infer`]): `NN_INFER_CHUNK` when set (0 runs every module
 /// batch-wide), else 64. Measured on `configs/bench-cpu.toml` (2 threads):
@@ -202,28 +254,49 @@ pub fn infer_chunk() -> usize {
 /// See [`infer_chunk`].
 const DEFAULT_INFER_CHUNK: usize = 64;
 
+/// The input of a chunked run.
+#[derive(Clone, Copy)]
+enum ChunkInput<'a> {
+    Tensor(&'a Tensor),
+    /// Read by the run's first module.
+    Pixels(Pixels<'a>),
+}
+
 /// Runs `modules` on `input` (`[N, ...]`) `k` samples at a time into `out`,
-/// with `chunk` holding each chunk's input.
+/// with `chunk` holding each chunk's input (a tensor's samples; scratch
+/// for pixels).
 fn infer_chunked(
     modules: &mut [Box<dyn Module>],
-    input: &Tensor,
+    input: ChunkInput<'_>,
     k: usize,
     chunk: &mut Tensor,
     out: &mut Tensor,
 ) {
-    let n = input.shape[0];
-    let per_in = input.len() / n;
+    let n = match input {
+        ChunkInput::Tensor(t) => t.shape[0],
+        ChunkInput::Pixels(p) => p.n,
+    };
     for first in (0..n).step_by(k) {
         let m = k.min(n - first);
-        chunk.shape.clear();
-        chunk.shape.extend_from_slice(&input.shape);
-        chunk.shape[0] = m;
-        chunk.layout = input.layout;
-        chunk.data.clear();
-        chunk
-            .data
-            .extend_from_slice(&input.data[first * per_in..(first + m) * per_in]);
-        let y = infer_each(&mut *modules, chunk);
+        let y = match input {
+            ChunkInput::Tensor(input) => {
+                let per_in = input.len() / n;
+                chunk.shape.clear();
+                chunk.shape.extend_from_slice(&input.shape);
+                chunk.shape[0] = m;
+                chunk.layout = input.layout;
+                chunk.data.clear();
+                chunk
+                    .data
+                    .extend_from_slice(&input.data[first * per_in..(first + m) * per_in]);
+                infer_each(&mut *modules, chunk)
+            }
+            ChunkInput::Pixels(pixels) => {
+                let (head, tail) = modules.split_first_mut().expect("a run of modules");
+                let y = head.infer_pixels(pixels.images(first, m), chunk);
+                infer_each(tail, y)
+            }
+        };
         if first == 0 {
             out.shape.clear();
             out.shape.extend_from_slice(&y.shape);

@@ -1,6 +1,6 @@
 use crate::infer::{Runner, SampleSteps, Step};
-use crate::onednn::{ConvInfer, ConvTrain, conv::ConvShape};
-use crate::{Layout, Module, Param, Tensor, init};
+use crate::onednn::{ConvInfer, ConvSrc, ConvTrain, conv::ConvShape};
+use crate::{Layout, Module, Param, Pixels, Tensor, init};
 use rand::Rng;
 
 /// A 3x3 convolution with padding 1 and a stride, on NCHW input.
@@ -231,10 +231,16 @@ impl Conv2d {
         }
     }
 
-    /// `infer` on oneDNN, with primitives kept for the last few shapes.
-    fn infer_dnnl(&mut self, input: &Tensor, precision: crate::onednn::Precision) {
-        let [n, c, h, w] = self.check_input(input);
-        let shape = self.dnnl_shape(n, h, w, input.layout);
+    /// `infer` on oneDNN of an input `[n, c, h, w]` in `layout`, with
+    /// primitives kept for the last few shapes.
+    fn infer_dnnl(
+        &mut self,
+        [n, c, h, w]: [usize; 4],
+        layout: Layout,
+        input: ConvSrc<'_>,
+        precision: crate::onednn::Precision,
+    ) {
+        let shape = self.dnnl_shape(n, h, w, layout);
         let (ho, wo) = self.output_size(h, w);
         let plan = crate::onednn::cached_plan(
             &mut self.dnnl_infer,
@@ -245,11 +251,64 @@ impl Conv2d {
         self.inferred.resize(&[n, self.out_ch, ho, wo]);
         self.inferred.layout = Layout::Nhwc;
         plan.run(
-            &input.data,
+            input,
             &self.weight.value,
             &self.bias.value,
             &mut self.inferred.data,
         );
+    }
+
+    /// The input `[n, c, h, w]` of a forward: its geometry, FLOPs and
+    /// output buffer.
+    fn start_forward(&mut self, [n, c, h, w]: [usize; 4]) {
+        let (ho, wo) = self.output_size(h, w);
+        let g = Geometry {
+            n,
+            c,
+            h,
+            w,
+            ho,
+            wo,
+            stride: self.stride,
+        };
+        self.geometry = g;
+        crate::count_flops(self.macs(&g));
+        self.out.resize(&[n, self.out_ch, ho, wo]);
+    }
+
+    /// `forward` on oneDNN (after [`Conv2d::start_forward`]).
+    fn forward_dnnl(
+        &mut self,
+        layout: Layout,
+        input: ConvSrc<'_>,
+        precision: crate::onednn::Precision,
+    ) -> &Tensor {
+        let g = self.geometry;
+        let shape = self.dnnl_shape(g.n, g.h, g.w, layout);
+        if !matches!(&self.dnnl_train, Some(t) if t.shape == shape && t.precision() == precision) {
+            self.dnnl_train = Some(ConvTrain::new(shape, precision, self.input_grad));
+        }
+        let plan = self.dnnl_train.as_mut().expect("made above");
+        plan.forward(
+            input,
+            &self.weight.value,
+            &self.bias.value,
+            &mut self.out.data,
+        );
+        self.dnnl_forward = true;
+        self.out.layout = Layout::Nhwc;
+        self.grad_in.layout = layout;
+        &self.out
+    }
+
+    /// Pixels' `[n, c, h, w]`, checked against the layer.
+    fn check_pixels(&self, pixels: &Pixels<'_>) -> [usize; 4] {
+        assert_eq!(
+            pixels.c, self.in_ch,
+            "{}: pixels have {} channels, expected {}",
+            self.weight.name, pixels.c, self.in_ch
+        );
+        pixels.shape()
     }
 
     /// Threads to use and samples per thread for a batch of `n`.
@@ -289,37 +348,12 @@ fn for_each_share<F>(
 
 impl Module for Conv2d {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
-        let [n, c, h, w] = self.check_input(input);
-        let (ho, wo) = self.output_size(h, w);
-        let g = Geometry {
-            n,
-            c,
-            h,
-            w,
-            ho,
-            wo,
-            stride: self.stride,
-        };
-        self.geometry = g;
-        crate::count_flops(self.macs(&g));
-        self.out.resize(&[n, self.out_ch, ho, wo]);
+        let dims = self.check_input(input);
+        self.start_forward(dims);
+        let g = self.geometry;
+        let [n, c, ..] = dims;
         if let Some(precision) = crate::onednn::active() {
-            let shape = self.dnnl_shape(n, h, w, input.layout);
-            if !matches!(&self.dnnl_train, Some(t) if t.shape == shape && t.precision() == precision)
-            {
-                self.dnnl_train = Some(ConvTrain::new(shape, precision, self.input_grad));
-            }
-            let plan = self.dnnl_train.as_ref().expect("made above");
-            plan.forward(
-                &input.data,
-                &self.weight.value,
-                &self.bias.value,
-                &mut self.out.data,
-            );
-            self.dnnl_forward = true;
-            self.out.layout = Layout::Nhwc;
-            self.grad_in.layout = input.layout;
-            return &self.out;
+            return self.forward_dnnl(input.layout, ConvSrc::F32(&input.data), precision);
         }
         assert_eq!(
             input.layout,
@@ -459,9 +493,33 @@ impl Module for Conv2d {
         &self.grad_in
     }
 
+    /// On oneDNN, the bytes go straight into the primitive's input (bf16
+    /// or f32 NHWC); on faer, through [`Pixels::to_tensor`] and `forward`.
+    fn forward_pixels(&mut self, pixels: Pixels<'_>, scratch: &mut Tensor) -> &Tensor {
+        let Some(precision) = crate::onednn::active() else {
+            pixels.to_tensor(scratch);
+            return self.forward(scratch);
+        };
+        let dims = self.check_pixels(&pixels);
+        self.start_forward(dims);
+        self.forward_dnnl(Layout::Nhwc, ConvSrc::Pixels(pixels.data), precision)
+    }
+
+    /// As [`Conv2d::forward_pixels`], for `infer`.
+    fn infer_pixels(&mut self, pixels: Pixels<'_>, scratch: &mut Tensor) -> &Tensor {
+        let Some(precision) = crate::onednn::active() else {
+            pixels.to_tensor(scratch);
+            return self.infer(scratch);
+        };
+        let dims = self.check_pixels(&pixels);
+        self.infer_dnnl(dims, Layout::Nhwc, ConvSrc::Pixels(pixels.data), precision);
+        &self.inferred
+    }
+
     fn infer(&mut self, input: &Tensor) -> &Tensor {
         if let Some(precision) = crate::onednn::active() {
-            self.infer_dnnl(input, precision);
+            let dims = self.check_input(input);
+            self.infer_dnnl(dims, input.layout, ConvSrc::F32(&input.data), precision);
             return &self.inferred;
         }
         assert_eq!(

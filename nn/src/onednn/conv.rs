@@ -2,7 +2,7 @@
 //! layer at one input shape, made once and reused.
 
 use super::ffi::{self, ConvDesc, MemoryDesc};
-use super::{Mem, Precision, Prim, Stage, api, arg, dt_of, md, md_equal, ok};
+use super::{Mem, PixelWrite, Precision, Prim, Stage, api, arg, dt_of, md, md_equal, ok};
 
 /// The shape of one convolution call.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -32,6 +32,22 @@ impl ConvShape {
         let s = self.stride as i64;
         let right = |o: usize, i: usize| ((o as i64 - 1) * s + 3 - i as i64 - 1).max(0);
         ([s, s], [1, 1], [right(ho, self.h), right(wo, self.w)])
+    }
+
+    /// Elements of the input.
+    pub fn src_len(&self) -> usize {
+        self.n * self.c * self.h * self.w
+    }
+
+    /// How pixels reach `prim`'s input through `stage`.
+    fn pixel_write(&self, stage: &Stage, prim: &Prim) -> PixelWrite {
+        if !self.src_nhwc {
+            return PixelWrite::Convert;
+        }
+        stage.pixel_write(
+            [self.n, self.c, self.h, self.w],
+            &prim.md(ffi::QUERY_SRC_MD),
+        )
     }
 
     fn user_mds(&self) -> [MemoryDesc; 4] {
@@ -104,6 +120,14 @@ fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
     prim
 }
 
+/// A convolution's input: f32 in the shape's layout, or 8-bit pixels
+/// (NHWC, read as `x / 255`).
+#[derive(Clone, Copy)]
+pub(crate) enum ConvSrc<'a> {
+    F32(&'a [f32]),
+    Pixels(&'a [u8]),
+}
+
 /// Inference: a forward primitive with its input, weight and output stages.
 pub(crate) struct ConvInfer {
     pub shape: ConvShape,
@@ -113,6 +137,10 @@ pub(crate) struct ConvInfer {
     wei: Stage,
     bias: Mem,
     dst: Stage,
+    /// How pixels reach the primitive's input.
+    pixel_write: PixelWrite,
+    /// Their f32 copy where they cannot be written straight in.
+    pixel_scratch: Vec<f32>,
 }
 
 impl ConvInfer {
@@ -120,8 +148,11 @@ impl ConvInfer {
         let label = format!("conv fwd inference {}", precision.name());
         let fwd = forward_prim(&shape, precision, ffi::FORWARD_INFERENCE, &label);
         let [u_src, u_wei, u_bias, u_dst] = shape.user_mds();
+        let src = Stage::input(&u_src, &fwd.md(ffi::QUERY_SRC_MD), false);
         ConvInfer {
-            src: Stage::input(&u_src, &fwd.md(ffi::QUERY_SRC_MD), false),
+            pixel_write: shape.pixel_write(&src, &fwd),
+            pixel_scratch: Vec::new(),
+            src,
             wei: Stage::input(&u_wei, &fwd.md(ffi::QUERY_WEIGHTS_MD), false),
             bias: Mem::user(&u_bias),
             dst: Stage::output(&fwd.md(ffi::QUERY_DST_MD), &u_dst),
@@ -156,8 +187,20 @@ impl ConvInfer {
     }
 
     /// `out = conv(x)`; every slice has the shape's size.
-    pub fn run(&self, x: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) {
-        let s = self.src.load(x.as_ptr());
+    pub fn run(&mut self, x: ConvSrc<'_>, weight: &[f32], bias: &[f32], out: &mut [f32]) {
+        let s = match x {
+            ConvSrc::F32(x) => self.src.load(x.as_ptr()),
+            ConvSrc::Pixels(p) => {
+                assert!(self.shape.src_nhwc, "pixels are NHWC");
+                assert_eq!(
+                    p.len(),
+                    self.shape.src_len(),
+                    "pixels: one byte per input element"
+                );
+                self.src
+                    .load_pixels(p, self.pixel_write, &mut self.pixel_scratch)
+            }
+        };
         let w = self.wei.load(weight.as_ptr());
         self.bias.point(bias.as_ptr());
         let d = self.dst.target(out.as_mut_ptr());
@@ -202,8 +245,11 @@ impl ConvTrain {
         let [a_src, a_wei, ..] = shape.any_mds(precision);
         let f32_any = shape.any_mds(Precision::F32);
         let (strides, pl, pr) = shape.geometry();
+        let src = Stage::input(&u_src, &fwd_prim.md(ffi::QUERY_SRC_MD), true);
         let fwd = ConvInfer {
-            src: Stage::input(&u_src, &fwd_prim.md(ffi::QUERY_SRC_MD), true),
+            pixel_write: shape.pixel_write(&src, &fwd_prim),
+            pixel_scratch: Vec::new(),
+            src,
             wei: Stage::input(&u_wei, &fwd_prim.md(ffi::QUERY_WEIGHTS_MD), false),
             bias: Mem::user(&u_bias),
             dst: Stage::output(&fwd_prim.md(ffi::QUERY_DST_MD), &u_dst),
@@ -301,7 +347,7 @@ impl ConvTrain {
     }
 
     /// The forward pass; its converted input is kept for [`ConvTrain::backward`].
-    pub fn forward(&self, x: &[f32], weight: &[f32], bias: &[f32], out: &mut [f32]) {
+    pub fn forward(&mut self, x: ConvSrc<'_>, weight: &[f32], bias: &[f32], out: &mut [f32]) {
         self.fwd.run(x, weight, bias, out);
     }
 

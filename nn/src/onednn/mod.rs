@@ -23,7 +23,7 @@ pub(crate) mod conv;
 mod ffi;
 pub(crate) mod matmul;
 
-pub(crate) use conv::{ConvInfer, ConvTrain};
+pub(crate) use conv::{ConvInfer, ConvSrc, ConvTrain};
 pub(crate) use matmul::LinearPlan;
 
 use ffi::{Api, ExecArg, MemoryDesc};
@@ -719,6 +719,17 @@ fn arg(arg: c_int, m: ffi::Memory) -> ExecArg {
     ExecArg { arg, memory: m }
 }
 
+/// How 8-bit pixels become a primitive's input ([`Stage::load_pixels`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum PixelWrite {
+    /// Straight into the primitive's plain NHWC bf16 buffer.
+    Bf16,
+    /// Straight into its plain NHWC f32 buffer.
+    F32,
+    /// Through an f32 NHWC copy and the stage's usual conversion.
+    Convert,
+}
+
 /// A tensor crossing between this crate's layout (f32, plain) and a
 /// primitive's: a memory over our buffer and, when the two descriptors
 /// differ (or a copy must be kept), a library-owned buffer in the
@@ -758,6 +769,52 @@ impl Stage {
                 m.0
             }
             None => self.outer.0,
+        }
+    }
+
+    /// Input from 8-bit pixels read as `x / 255`, in this stage's user
+    /// layout (NHWC): written straight into the primitive's buffer where
+    /// `write` says it is plain NHWC bf16 or f32, else converted to f32 in
+    /// `scratch` first and loaded as usual.
+    fn load_pixels(&self, pixels: &[u8], write: PixelWrite, scratch: &mut Vec<f32>) -> ffi::Memory {
+        match (write, &self.inner) {
+            (PixelWrite::Bf16, Some((m, _))) => {
+                // SAFETY: `write` is Bf16 only for a buffer of exactly one
+                // bf16 per pixel byte (checked when the stage's plan was made).
+                let dst =
+                    unsafe { std::slice::from_raw_parts_mut(m.handle() as *mut u16, pixels.len()) };
+                crate::kernels::bytes_to_unit_bf16(pixels, dst);
+                m.0
+            }
+            (PixelWrite::F32, Some((m, _))) => {
+                // SAFETY: as above, one f32 per pixel byte.
+                let dst =
+                    unsafe { std::slice::from_raw_parts_mut(m.handle() as *mut f32, pixels.len()) };
+                crate::kernels::bytes_to_unit(pixels, dst);
+                m.0
+            }
+            _ => {
+                // Grows or shrinks only (no zeroing of a buffer of this size).
+                scratch.resize(pixels.len(), 0.0);
+                crate::kernels::bytes_to_unit(pixels, scratch);
+                self.load(scratch.as_ptr())
+            }
+        }
+    }
+
+    /// How pixels `[n, c, h, w]` (NHWC bytes) reach the primitive of
+    /// `prim` through this stage: straight into its own buffer when it has
+    /// one in plain NHWC bf16 or f32, else through f32.
+    fn pixel_write(&self, dims: [usize; 4], prim: &MemoryDesc) -> PixelWrite {
+        if self.inner.is_none() {
+            return PixelWrite::Convert;
+        }
+        if md_equal(prim, &md(&dims, ffi::DT_BF16, ffi::TAG_ACDB)) {
+            PixelWrite::Bf16
+        } else if md_equal(prim, &md(&dims, ffi::DT_F32, ffi::TAG_ACDB)) {
+            PixelWrite::F32
+        } else {
+            PixelWrite::Convert
         }
     }
 
