@@ -115,7 +115,10 @@ impl ActingNetworks {
                     &mut rng,
                 )))
             }
-            FeatureKind::Cpc => return Err(AgentError::MissingFeatureExtractor),
+            FeatureKind::Cpc => {
+                let features = crate::cpc::CpcFeatures::from_config(config)?;
+                return Self::with_feature_extractor(blob, config, Box::new(features));
+            }
         };
         Self::build(blob, config, disc_net, config.network.feature_dim)
     }

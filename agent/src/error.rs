@@ -45,9 +45,12 @@ pub enum AgentError {
     /// A malformed checkpoint manifest.
     #[error("checkpoint manifest {path}: {message}")]
     Manifest { path: PathBuf, message: String },
+    /// `imitation.cpc_checkpoint` is missing, unreadable or does not fit the run.
+    #[error("imitation.cpc_checkpoint = {path}: {reason}")]
+    CpcCheckpoint { path: PathBuf, reason: String },
     /// CPC features were configured but no extractor was supplied.
     #[error(
-        "imitation.features = \"cpc\" needs a pretrained FeatureExtractor (Learner::with_feature_extractor)"
+        "imitation.features = \"cpc\" needs imitation.cpc_checkpoint (or a FeatureExtractor: Learner::with_feature_extractor)"
     )]
     MissingFeatureExtractor,
 }

@@ -386,11 +386,13 @@ fn disc_half(
 
 impl Learner {
     /// Builds every network from `config` (seeded by `run.seed`), the target
-    /// networks as copies of the online ones. CPC features need
-    /// [`Learner::with_feature_extractor`].
+    /// networks as copies of the online ones. CPC features come from the
+    /// frozen encoder of `imitation.cpc_checkpoint`
+    /// ([`crate::cpc::CpcFeatures`]; or [`Learner::with_feature_extractor`]).
     pub fn new(config: &Config) -> Result<Self, AgentError> {
         if config.imitation.features == FeatureKind::Cpc {
-            return Err(AgentError::MissingFeatureExtractor);
+            let features = crate::cpc::CpcFeatures::from_config(config)?;
+            return Self::build(config, Some(Box::new(features)));
         }
         Self::build(config, None)
     }

@@ -45,6 +45,7 @@ pub mod augment;
 pub mod bc;
 pub mod blob;
 pub mod checkpoint;
+pub mod cpc;
 pub mod distributional;
 mod error;
 pub mod expert;

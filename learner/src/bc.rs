@@ -14,13 +14,17 @@
 //! export-policy` writes) that `actor eval` runs with the LSTM state carried
 //! through each episode, and the config.
 
+use crate::demo_windows::{load_split, sample_windows, split_validation, write_file};
 use agent::bc::BcNetwork;
 use indicatif::{ProgressBar, ProgressStyle};
 use protocol::Config;
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use serde::Serialize;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
+
+/// Errors of `learner bc` (those of every training on demonstration windows).
+pub use crate::demo_windows::WindowsError as BcError;
 
 /// Arguments of `learner bc`.
 #[derive(Debug, Clone, clap::Args)]
@@ -65,115 +69,6 @@ pub struct BcSummary {
     pub out: PathBuf,
 }
 
-/// Errors of `learner bc`.
-#[derive(Debug, thiserror::Error)]
-pub enum BcError {
-    #[error(transparent)]
-    Config(#[from] protocol::ConfigError),
-    #[error(transparent)]
-    Demos(#[from] demos::DemoError),
-    #[error(transparent)]
-    Agent(#[from] agent::AgentError),
-    #[error("demonstrations {path}: {reason}")]
-    Demonstrations { path: PathBuf, reason: String },
-    #[error("{what} must be at least 1")]
-    Zero { what: &'static str },
-    #[error("cannot write {path}: {source}")]
-    Write {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-}
-
-/// One episode's frames and actions.
-struct Episode {
-    frames: Vec<u8>,
-    actions: Vec<f32>,
-    len: usize,
-}
-
-fn load_split(
-    path: &Path,
-    config: &Config,
-    split: demos::Split,
-    max_episodes: usize,
-    min_len: usize,
-) -> Result<Vec<Episode>, BcError> {
-    let reader = demos::DemoReader::open(path)?;
-    let info = reader.info();
-    let size = config.env.image_size;
-    if info.width != size || info.height != size {
-        return Err(BcError::Demonstrations {
-            path: path.to_owned(),
-            reason: format!(
-                "frames are {}x{}, env.image_size is {size}",
-                info.width, info.height
-            ),
-        });
-    }
-    let a = agent::networks::action_dim(config.env.task);
-    if info.action_dim as usize != a {
-        return Err(BcError::Demonstrations {
-            path: path.to_owned(),
-            reason: format!(
-                "actions have {} values, the task's have {a}",
-                info.action_dim
-            ),
-        });
-    }
-    let mut out = Vec::new();
-    for e in reader.episodes() {
-        if e.split != split || (e.length as usize) < min_len {
-            continue;
-        }
-        if max_episodes > 0 && out.len() == max_episodes {
-            break;
-        }
-        let frames = reader.load_frames(e.index)?.data;
-        let steps = reader.load_steps(e.index)?;
-        out.push(Episode {
-            frames,
-            actions: steps.actions,
-            len: e.length as usize,
-        });
-    }
-    Ok(out)
-}
-
-/// `batch` windows of `t` steps, time-major, into `frames` and `actions`.
-#[allow(clippy::too_many_arguments)]
-fn sample_windows<R: Rng>(
-    episodes: &[Episode],
-    t: usize,
-    batch: usize,
-    frame_bytes: usize,
-    a: usize,
-    rng: &mut R,
-    frames: &mut Vec<u8>,
-    actions: &mut Vec<f32>,
-) {
-    frames.resize(t * batch * frame_bytes, 0);
-    actions.resize(t * batch * a, 0.0);
-    for j in 0..batch {
-        let e = &episodes[rng.random_range(0..episodes.len())];
-        let start = rng.random_range(0..=e.len - t);
-        for s in 0..t {
-            let (src, dst) = (start + s, s * batch + j);
-            frames[dst * frame_bytes..(dst + 1) * frame_bytes]
-                .copy_from_slice(&e.frames[src * frame_bytes..(src + 1) * frame_bytes]);
-            actions[dst * a..(dst + 1) * a].copy_from_slice(&e.actions[src * a..(src + 1) * a]);
-        }
-    }
-}
-
-fn write_file(path: &Path, bytes: &[u8]) -> Result<(), BcError> {
-    std::fs::write(path, bytes).map_err(|source| BcError::Write {
-        path: path.to_owned(),
-        source,
-    })
-}
-
 /// Trains and writes the checkpoint; prints progress to stderr and returns
 /// the summary (the caller prints it as the final JSON line).
 pub fn run(args: &BcArgs) -> Result<BcSummary, BcError> {
@@ -204,34 +99,8 @@ pub fn run(args: &BcArgs) -> Result<BcSummary, BcError> {
             reason: format!("no train episode of at least --seq-len = {t} steps"),
         });
     }
-    let (validation, source) = match &args.validation {
-        Some(p) => (
-            load_split(p, &config, demos::Split::Validation, 0, t)?,
-            format!("{} (validation split)", p.display()),
-        ),
-        None => {
-            let v = load_split(demos_path, &config, demos::Split::Validation, 0, t)?;
-            if v.is_empty() {
-                let keep = (train.len() * 9 / 10).max(1);
-                let held = train.split_off(keep.min(train.len()));
-                (
-                    held,
-                    format!(
-                        "the last tenth of the train episodes of {}",
-                        demos_path.display()
-                    ),
-                )
-            } else {
-                (v, format!("{} (validation split)", demos_path.display()))
-            }
-        }
-    };
-    if validation.is_empty() || train.is_empty() {
-        return Err(BcError::Demonstrations {
-            path: demos_path.clone(),
-            reason: "too few episodes to train and validate (give --validation FILE)".into(),
-        });
-    }
+    let (validation, source) =
+        split_validation(&mut train, &config, args.validation.as_deref(), t)?;
     let seed = args.seed.unwrap_or(config.run.seed);
     let mut net = BcNetwork::new(&config, seed)?;
     let a = net.action_dim();

@@ -13,5 +13,7 @@
 
 pub mod bc;
 pub mod bench;
+pub mod cpc;
+mod demo_windows;
 pub mod lockstep;
 pub mod train;

@@ -44,6 +44,10 @@ enum Command {
     Status(learner::train::status::StatusArgs),
     /// Behaviour cloning on the demonstrations' frames and actions (the baseline).
     Bc(learner::bc::BcArgs),
+    /// Contrastive predictive coding on the demonstrations' frames alone.
+    Cpc(learner::cpc::CpcArgs),
+    /// The paper's Figure 5: a CPC model's prediction matrices on expert and non-expert episodes.
+    CpcMatrix(learner::cpc::CpcMatrixArgs),
 }
 
 fn main() {
@@ -109,6 +113,14 @@ fn run() -> anyhow::Result<()> {
         }
         Command::Bc(args) => {
             let summary = learner::bc::run(&args)?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::Cpc(args) => {
+            let summary = learner::cpc::run(&args)?;
+            println!("{}", serde_json::to_string(&summary)?);
+        }
+        Command::CpcMatrix(args) => {
+            let summary = learner::cpc::run_matrix(&args)?;
             println!("{}", serde_json::to_string(&summary)?);
         }
         Command::Status(args) => {

@@ -94,10 +94,10 @@ pub use io::{
 };
 pub use kernels::bytes_to_unit;
 pub use layers::{
-    Conv2d, Elu, Flatten, InstanceNorm2d, LayerNorm, Linear, Lstm, Residual, Sequential, Sigmoid,
-    Tanh, infer_chunk,
+    Conv2d, Elu, Flatten, Gru, InstanceNorm2d, LayerNorm, Linear, Lstm, Residual, Sequential,
+    Sigmoid, Tanh, infer_chunk,
 };
-pub use loss::{sigmoid_bce_with_logits, softmax_cross_entropy};
+pub use loss::{info_nce, sigmoid_bce_with_logits, softmax_cross_entropy};
 pub use module::{Module, Param};
 pub use onednn::{
     Backend, BackendChoice, BackendRequest, Precision, available as onednn_available,

@@ -350,6 +350,10 @@ pub struct ImitationConfig {
     /// (0 = all): the demonstration budget of the paper's Figure 6 from one
     /// recording.
     pub max_demo_episodes: usize,
+    /// The CPC checkpoint directory (`learner cpc --out`) whose frozen
+    /// encoder gives D its features with `features = "cpc"` (learner and
+    /// actors); empty otherwise.
+    pub cpc_checkpoint: PathBuf,
 }
 
 impl Default for ImitationConfig {
@@ -368,6 +372,7 @@ impl Default for ImitationConfig {
             reward_from_actor_scores: false,
             goal_fraction_m: 3,
             max_demo_episodes: 0,
+            cpc_checkpoint: PathBuf::new(),
         }
     }
 }
@@ -695,6 +700,13 @@ impl Config {
                 "must be at least 1",
             ));
         }
+        if i.features == FeatureKind::Cpc && i.cpc_checkpoint.as_os_str().is_empty() {
+            return Err(invalid(
+                "imitation.cpc_checkpoint",
+                "\"\"".into(),
+                "features = \"cpc\" needs the directory `learner cpc --out` wrote",
+            ));
+        }
         if i.goal_fraction_m == 0 {
             return Err(invalid(
                 "imitation.goal_fraction_m",
@@ -750,6 +762,10 @@ mod tests {
                 "imitation.discriminator_clip_norm",
             ),
             ("[network]\nfeature_dim = 0\n", "network.feature_dim"),
+            (
+                "[imitation]\nfeatures = \"cpc\"\n",
+                "imitation.cpc_checkpoint",
+            ),
             (
                 "[network]\nconvs_per_block = 4\n",
                 "network.convs_per_block",

@@ -5,6 +5,7 @@
 
 mod bad_input;
 mod bc;
+mod cpc;
 mod experiment;
 mod faults;
 mod lockstep;

@@ -3,6 +3,7 @@
 mod activation;
 mod container;
 mod conv;
+mod gru;
 mod linear;
 mod lstm;
 mod norm;
@@ -11,6 +12,7 @@ pub(crate) use activation::sigmoid;
 pub use activation::{Elu, Sigmoid, Tanh};
 pub use container::{Flatten, Residual, Sequential, infer_chunk};
 pub use conv::Conv2d;
+pub use gru::Gru;
 pub use linear::Linear;
 pub use lstm::Lstm;
 pub use norm::{InstanceNorm2d, LayerNorm};

@@ -282,6 +282,49 @@ fn softmax_cross_entropy_gradient_and_values() {
 }
 
 #[test]
+fn info_nce_by_hand_and_its_gradients() {
+    // Two rows of one dimension: scores s_ij = p_i z_j.
+    let (p, z) = ([1.0f32, 0.5], [2.0f32, 0.5]);
+    let (mut gp, mut gz, mut scratch) = ([0.0f32; 2], [0.0f32; 2], Vec::new());
+    let (loss, acc) = info_nce(&p, &z, 2, 1, &mut gp, &mut gz, &mut scratch);
+    let row = |i: usize| {
+        let s = [p[i] * z[0], p[i] * z[1]];
+        let lse = (s[0].exp() + s[1].exp()).ln();
+        lse - s[i]
+    };
+    let want = (row(0) + row(1)) / 2.0;
+    assert!((loss - want).abs() < 1e-6, "{loss} vs {want}");
+    // Row 0 scores (2, 0.5): its own target wins; row 1 (1, 0.25): not.
+    assert_eq!(acc, 0.5);
+    // Gradients against finite differences, on a larger random case.
+    let (m, d) = (5, 3);
+    let pred = random(&[m, d], 30).data;
+    let targ = random(&[m, d], 31).data;
+    let (mut gp, mut gz) = (vec![0.0f32; m * d], vec![0.0f32; m * d]);
+    info_nce(&pred, &targ, m, d, &mut gp, &mut gz, &mut scratch);
+    let loss_of = |p: &[f32], t: &[f32]| {
+        let (mut a, mut b, mut s) = (vec![0.0; m * d], vec![0.0; m * d], Vec::new());
+        f64::from(info_nce(p, t, m, d, &mut a, &mut b, &mut s).0)
+    };
+    let np = numeric_grad(&pred, 1e-2, |x| loss_of(x, &targ));
+    let nz = numeric_grad(&targ, 1e-2, |x| loss_of(&pred, x));
+    for i in 0..m * d {
+        assert!(
+            (f64::from(gp[i]) - np[i]).abs() < 1e-3,
+            "pred {i}: {} vs {}",
+            gp[i],
+            np[i]
+        );
+        assert!(
+            (f64::from(gz[i]) - nz[i]).abs() < 1e-3,
+            "targets {i}: {} vs {}",
+            gz[i],
+            nz[i]
+        );
+    }
+}
+
+#[test]
 fn softmax_cross_entropy_is_stable_for_large_logits() {
     let logits = Tensor::from_vec([1, 3], vec![1000.0, 0.0, -1000.0]);
     let target = Tensor::from_vec([1, 3], vec![1.0, 0.0, 0.0]);
