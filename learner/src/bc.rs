@@ -83,6 +83,8 @@ pub fn run(args: &BcArgs) -> Result<BcSummary, BcError> {
             return Err(BcError::Zero { what });
         }
     }
+    let backend = agent::select_backend(&config, config.learner.threads)?;
+    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let started = Instant::now();
     let t = args.seq_len;
     let demos_path = &config.run.demos;

@@ -120,6 +120,8 @@ pub fn run(args: &CpcArgs) -> Result<CpcSummary, WindowsError> {
             ),
         });
     }
+    let backend = agent::select_backend(&config, config.learner.threads)?;
+    tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let started = Instant::now();
     let t = args.seq_len;
     let demos_path = &config.run.demos;
@@ -300,6 +302,7 @@ pub struct MatrixSummary {
 /// what it wrote.
 pub fn run_matrix(args: &CpcMatrixArgs) -> Result<MatrixSummary, WindowsError> {
     let config = Config::from_file(args.checkpoint.join("config.toml"))?;
+    agent::select_backend(&config, config.learner.threads)?;
     let (mut cpc, manifest) = Cpc::load(&args.checkpoint)?;
     let (t, k) = (args.seq_len, manifest.steps);
     if t <= k {
