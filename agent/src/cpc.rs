@@ -157,6 +157,28 @@ impl Cpc {
         &self.settings
     }
 
+    /// `t * b` after checking that `frames` holds `b` windows of `t` RGB
+    /// frames of the model's size and that a window is longer than the
+    /// prediction steps.
+    fn check_windows(&self, frames: &[u8], t: usize, b: usize) -> Result<usize, AgentError> {
+        if t <= self.settings.steps {
+            return Err(AgentError::Config {
+                field: "cpc",
+                value: format!("windows of {t} frames"),
+                reason: "a window must be longer than the prediction steps",
+            });
+        }
+        let (n, s) = (t * b, self.size);
+        if frames.len() != n * s * s * 3 {
+            return Err(AgentError::LengthMismatch {
+                name: "cpc frames",
+                expected: n * s * s * 3,
+                got: frames.len(),
+            });
+        }
+        Ok(n)
+    }
+
     /// InfoNCE on `b` windows of `t` frames (`frames`: `t * b` RGB frames
     /// of the model's size, time-major); with `train`, one Adam step on its
     /// gradient. Needs `t > K`.
@@ -168,21 +190,7 @@ impl Cpc {
         train: bool,
     ) -> Result<CpcMetrics, AgentError> {
         let (s, d, steps) = (self.size, self.settings.dim, self.settings.steps);
-        if t <= steps {
-            return Err(AgentError::Config {
-                field: "cpc",
-                value: format!("windows of {t} frames"),
-                reason: "a window must be longer than the prediction steps",
-            });
-        }
-        let n = t * b;
-        if frames.len() != n * s * s * 3 {
-            return Err(AgentError::LengthMismatch {
-                name: "cpc frames",
-                expected: n * s * s * 3,
-                got: frames.len(),
-            });
-        }
+        let n = self.check_windows(frames, t, b)?;
         let px = Pixels::new(frames, n, s, s, 3);
         let mut z = if train {
             self.encoder.forward_pixels(px, &mut self.scratch).clone()
@@ -288,21 +296,7 @@ impl Cpc {
         b: usize,
     ) -> Result<Vec<f32>, AgentError> {
         let (s, d, steps) = (self.size, self.settings.dim, self.settings.steps);
-        if t <= steps {
-            return Err(AgentError::Config {
-                field: "cpc",
-                value: format!("windows of {t} frames"),
-                reason: "a window must be longer than the prediction steps",
-            });
-        }
-        let n = t * b;
-        if frames.len() != n * s * s * 3 {
-            return Err(AgentError::LengthMismatch {
-                name: "cpc frames",
-                expected: n * s * s * 3,
-                got: frames.len(),
-            });
-        }
+        let n = self.check_windows(frames, t, b)?;
         let mut z = self
             .encoder
             .infer_pixels(Pixels::new(frames, n, s, s, 3), &mut self.scratch)

@@ -14,7 +14,7 @@
 //! export-policy` writes) that `actor eval` runs with the LSTM state carried
 //! through each episode, and the config.
 
-use crate::demo_windows::{load_split, sample_windows, split_validation, write_file};
+use crate::demo_windows::{sample_windows, train_and_validation, write_file};
 use agent::bc::BcNetwork;
 use indicatif::{ProgressBar, ProgressStyle};
 use protocol::Config;
@@ -87,22 +87,7 @@ pub fn run(args: &BcArgs) -> Result<BcSummary, BcError> {
     tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let started = Instant::now();
     let t = args.seq_len;
-    let demos_path = &config.run.demos;
-    let mut train = load_split(
-        demos_path,
-        &config,
-        demos::Split::Train,
-        config.imitation.max_demo_episodes,
-        t,
-    )?;
-    if train.is_empty() {
-        return Err(BcError::Demonstrations {
-            path: demos_path.clone(),
-            reason: format!("no train episode of at least --seq-len = {t} steps"),
-        });
-    }
-    let (validation, source) =
-        split_validation(&mut train, &config, args.validation.as_deref(), t)?;
+    let (train, validation, source) = train_and_validation(&config, args.validation.as_deref(), t)?;
     let seed = args.seed.unwrap_or(config.run.seed);
     let mut net = BcNetwork::new(&config, seed)?;
     let a = net.action_dim();

@@ -13,7 +13,7 @@
 //! validation loss and prediction accuracy per step `k` (with chance, one
 //! over the candidates, beside it).
 
-use crate::demo_windows::{WindowsError, load_split, sample_windows, split_validation};
+use crate::demo_windows::{WindowsError, load_split, sample_windows, train_and_validation};
 use agent::cpc::{Cpc, CpcMetrics, CpcSettings};
 use indicatif::{ProgressBar, ProgressStyle};
 use protocol::Config;
@@ -124,22 +124,7 @@ pub fn run(args: &CpcArgs) -> Result<CpcSummary, WindowsError> {
     tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let started = Instant::now();
     let t = args.seq_len;
-    let demos_path = &config.run.demos;
-    let mut train = load_split(
-        demos_path,
-        &config,
-        demos::Split::Train,
-        config.imitation.max_demo_episodes,
-        t,
-    )?;
-    if train.is_empty() {
-        return Err(WindowsError::Demonstrations {
-            path: demos_path.clone(),
-            reason: format!("no train episode of at least --seq-len = {t} steps"),
-        });
-    }
-    let (validation, source) =
-        split_validation(&mut train, &config, args.validation.as_deref(), t)?;
+    let (train, validation, source) = train_and_validation(&config, args.validation.as_deref(), t)?;
     let seed = args.seed.unwrap_or(config.run.seed);
     let settings = CpcSettings {
         dim: args.dim,

@@ -119,7 +119,7 @@ pub(crate) fn write_file(path: &Path, bytes: &[u8]) -> Result<(), WindowsError> 
 /// steps): the validation split of `validation` when given, else of
 /// `run.demos`, else the last tenth of `train`, moved out of it. Also says
 /// where they came from.
-pub(crate) fn split_validation(
+fn split_validation(
     train: &mut Vec<Episode>,
     config: &Config,
     validation: Option<&Path>,
@@ -155,4 +155,30 @@ pub(crate) fn split_validation(
         });
     }
     Ok((held, source))
+}
+
+/// The train episodes of `run.demos` (its first
+/// `imitation.max_demo_episodes`) of at least `t` steps, and the validation
+/// episodes [`split_validation`] picks, with where they came from.
+pub(crate) fn train_and_validation(
+    config: &Config,
+    validation: Option<&Path>,
+    t: usize,
+) -> Result<(Vec<Episode>, Vec<Episode>, String), WindowsError> {
+    let demos_path = &config.run.demos;
+    let mut train = load_split(
+        demos_path,
+        config,
+        demos::Split::Train,
+        config.imitation.max_demo_episodes,
+        t,
+    )?;
+    if train.is_empty() {
+        return Err(WindowsError::Demonstrations {
+            path: demos_path.clone(),
+            reason: format!("no train episode of at least --seq-len = {t} steps"),
+        });
+    }
+    let (held, source) = split_validation(&mut train, config, validation, t)?;
+    Ok((train, held, source))
 }

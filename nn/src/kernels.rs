@@ -141,21 +141,21 @@ pub(crate) fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + rest
 }
 
-/// `dst[i] = src[i] / 255`: 8-bit pixels to `[0, 1]`, vectorised under
-/// [`dispatch`] and split across [`crate::threads`] when large.
+/// `dst[i] = f(src[i])` for 8-bit pixels, vectorised under [`dispatch`]
+/// and split across [`crate::threads`] when large.
 ///
 /// # Panics
 /// When the slices differ in length.
-pub fn bytes_to_unit(src: &[u8], dst: &mut [f32]) {
+#[inline(always)]
+fn map_bytes<T: Send>(src: &[u8], dst: &mut [T], what: &str, f: impl Fn(u8) -> T + Sync) {
     use rayon::prelude::*;
-    assert_eq!(src.len(), dst.len(), "bytes_to_unit: slice lengths differ");
-    const SCALE: f32 = 1.0 / 255.0;
-    let map = |dst: &mut [f32], src: &[u8]| {
+    assert_eq!(src.len(), dst.len(), "{what}: slice lengths differ");
+    let map = |dst: &mut [T], src: &[u8]| {
         dispatch(
             #[inline(always)]
             || {
                 for (d, &v) in dst.iter_mut().zip(src) {
-                    *d = f32::from(v) * SCALE;
+                    *d = f(v);
                 }
             },
         )
@@ -171,43 +171,27 @@ pub fn bytes_to_unit(src: &[u8], dst: &mut [f32]) {
     }
 }
 
+/// `dst[i] = src[i] / 255`: 8-bit pixels to `[0, 1]` (see [`map_bytes`]).
+///
+/// # Panics
+/// When the slices differ in length.
+pub fn bytes_to_unit(src: &[u8], dst: &mut [f32]) {
+    map_bytes(src, dst, "bytes_to_unit", |v| f32::from(v) * (1.0 / 255.0));
+}
+
 /// `dst[i]` = the bf16 bits of `src[i] / 255` (the f32 quotient rounded to
 /// nearest even, as oneDNN converts f32 to bf16): 8-bit pixels straight
-/// into a bf16 primitive's input. Vectorised and split like
-/// [`bytes_to_unit`].
+/// into a bf16 primitive's input (see [`map_bytes`]).
 ///
 /// # Panics
 /// When the slices differ in length.
 pub(crate) fn bytes_to_unit_bf16(src: &[u8], dst: &mut [u16]) {
-    use rayon::prelude::*;
-    assert_eq!(
-        src.len(),
-        dst.len(),
-        "bytes_to_unit_bf16: slice lengths differ"
-    );
-    const SCALE: f32 = 1.0 / 255.0;
-    let map = |dst: &mut [u16], src: &[u8]| {
-        dispatch(
-            #[inline(always)]
-            || {
-                for (d, &v) in dst.iter_mut().zip(src) {
-                    let bits = (f32::from(v) * SCALE).to_bits();
-                    // Round to nearest even on the 16 bits dropped (finite
-                    // values in [0, 1] only: no NaN or overflow to handle).
-                    *d = ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16;
-                }
-            },
-        )
-    };
-    let threads = threads_for(src.len());
-    if threads == 1 {
-        map(dst, src);
-    } else {
-        let chunk = src.len().div_ceil(threads);
-        dst.par_chunks_mut(chunk)
-            .zip(src.par_chunks(chunk))
-            .for_each(|(d, s)| map(d, s));
-    }
+    map_bytes(src, dst, "bytes_to_unit_bf16", |v| {
+        let bits = (f32::from(v) * (1.0 / 255.0)).to_bits();
+        // Round to nearest even on the 16 bits dropped (finite values in
+        // [0, 1] only: no NaN or overflow to handle).
+        ((bits + 0x7fff + ((bits >> 16) & 1)) >> 16) as u16
+    });
 }
 
 #[cfg(test)]
