@@ -649,6 +649,48 @@ mod tests {
     }
 
     #[test]
+    fn d_sees_the_newest_frame_of_each_stack_through_the_frozen_encoder() {
+        let settings = CpcSettings {
+            dim: 8,
+            steps: 2,
+            lr: 1e-3,
+        };
+        let mut cpc = Cpc::new(&small(), 16, settings, 3).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        cpc.save(dir.path(), 0).unwrap();
+        let mut config = protocol::Config::default();
+        config.env.image_size = 16;
+        config.env.frame_stack = 2;
+        config.network = small();
+        config.imitation.features = protocol::config::FeatureKind::Cpc;
+        config.imitation.cpc_checkpoint = dir.path().to_owned();
+        let mut features = CpcFeatures::from_config(&config).unwrap();
+        // Two stacked observations: per pixel the older frame's RGB, then
+        // the newest's (a moving dot); the older frames are noise.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let newest = moving_dot(2, 1, &mut rng);
+        let mut obs = Vec::new();
+        for px in newest.chunks_exact(3) {
+            obs.extend((0..3).map(|_| rng.random::<u8>()));
+            obs.extend_from_slice(px);
+        }
+        let mut x = Tensor::default();
+        Pixels::new(&obs, 2, 16, 16, 6).to_tensor(&mut x);
+        let got = features.infer(&x).clone();
+        assert_eq!(got.shape, [2, 8]);
+        assert_eq!(got.data, cpc.embed(&newest, 2).data);
+        // Frames of another size than the checkpoint's are refused by key.
+        config.env.image_size = 32;
+        let err = CpcFeatures::from_config(&config)
+            .err()
+            .expect("16 is not 32");
+        assert!(
+            err.to_string().contains("imitation.cpc_checkpoint"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn a_missing_checkpoint_names_its_file() {
         let dir = tempfile::tempdir().unwrap();
         let err = Cpc::load(dir.path()).err().expect("no checkpoint there");
