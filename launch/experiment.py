@@ -227,11 +227,12 @@ class Runner:
     def run_dir(self, arm: dict, seed: int) -> Path:
         return self.out / arm["name"] / f"seed-{seed}"
 
-    def run_all(self, only: set[str] | None) -> int:
+    def run_all(self, only: set[str] | None, seeds: set[int] | None = None) -> int:
         # Seed-major: the first seed of every arm, then the second, so that
         # an experiment cut short still compares every arm.
         arms = [a for a in self.exp["arms"] if only is None or a["name"] in only]
         todo = [(a, a["seeds"][k]) for k in range(max(len(a["seeds"]) for a in arms)) for a in arms if k < len(a["seeds"])]
+        todo = [(a, s) for a, s in todo if seeds is None or s in seeds]
         n_done = sum((self.run_dir(a, s) / "result.json").exists() for a, s in todo)
         log(
             f"experiment {self.exp['name']}: {len(todo)} runs ({n_done} finished before), "
@@ -622,6 +623,7 @@ def main() -> int:
     p.add_argument("file", type=Path)
     p.add_argument("--out", type=Path, help="results directory (default runs/experiments/<name>)")
     p.add_argument("--only", help="comma-separated arm names to run (the results still list every arm)")
+    p.add_argument("--seeds", help="comma-separated seeds to run (of those the file lists)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="one more override for every arm (after the file's), e.g. run.demos='\"other.mcap\"'")
     p.add_argument("--no-build", action="store_true", help="use the binaries in target/release as they are")
@@ -638,6 +640,15 @@ def main() -> int:
             unknown = only - {arm["name"] for arm in exp["arms"]}
             if unknown:
                 raise ExperimentError(f"--only: {a.file} has no arm {', '.join(sorted(unknown))}")
+        seeds = None
+        if a.seeds:
+            try:
+                seeds = {int(x) for x in a.seeds.split(",")}
+            except ValueError:
+                raise ExperimentError(f"--seeds: {a.seeds!r} is not a comma-separated list of integers") from None
+            listed = {s for arm in exp["arms"] for s in arm["seeds"]}
+            if seeds - listed:
+                raise ExperimentError(f"--seeds: {a.file} lists no seed {', '.join(map(str, sorted(seeds - listed)))}")
         out = (a.out or REPO / "runs/experiments" / exp["name"]).resolve()
         out.mkdir(parents=True, exist_ok=True)
         lock = out / ".runner.pid"
@@ -658,7 +669,7 @@ def main() -> int:
         if a.dry_run:
             for arm in exp["arms"]:
                 if only is None or arm["name"] in only:
-                    for seed in arm["seeds"]:
+                    for seed in [s for s in arm["seeds"] if seeds is None or s in seeds]:
                         d = runner.run_dir(arm, seed)
                         state = "finished" if (d / "result.json").exists() else f"at step {learner_steps(d)}" if d.exists() else "pending"
                         print(f"{arm['name']}\tseed {seed}\t{state}\t{' '.join(exp['overrides'] + arm['overrides'])}")
@@ -667,7 +678,7 @@ def main() -> int:
         signal.signal(signal.SIGINT, runner.interrupt)
         signal.signal(signal.SIGTERM, runner.interrupt)
         try:
-            return runner.run_all(only)
+            return runner.run_all(only, seeds)
         finally:
             lock.unlink(missing_ok=True)
     except ExperimentError as e:
