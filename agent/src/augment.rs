@@ -10,6 +10,7 @@
 //! learner draws what an uninterrupted one would.
 
 use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
 
 /// An offset `(dx, dy)`, each in `0..=2 * pad`.
 pub type ShiftOffset = (usize, usize);
@@ -93,13 +94,25 @@ pub fn shift_batch(
 ) {
     let len = size * size * channels;
     assert_eq!(src.len(), offsets.len() * len, "shift_batch: source size");
-    for ((s, d), &o) in src
-        .chunks_exact(len)
-        .zip(dst.chunks_exact_mut(len))
-        .zip(offsets)
-    {
-        shift_into(s, size, channels, pad, o, d);
-    }
+    assert_eq!(dst.len(), src.len(), "shift_batch: destination size");
+    // Row copies: split across the threads in a few chunks of samples
+    // (a batch of 128 stacks of 64x64x9 is 4.7 MB).
+    let per = offsets
+        .len()
+        .div_ceil(rayon::current_num_threads().max(1))
+        .max(8);
+    src.par_chunks(per * len)
+        .zip(dst.par_chunks_mut(per * len))
+        .zip(offsets.par_chunks(per))
+        .for_each(|((src, dst), offsets)| {
+            for ((s, d), &o) in src
+                .chunks_exact(len)
+                .zip(dst.chunks_exact_mut(len))
+                .zip(offsets)
+            {
+                shift_into(s, size, channels, pad, o, d);
+            }
+        });
 }
 
 #[cfg(test)]
@@ -178,5 +191,22 @@ mod tests {
         assert_ne!(a, draw(1, 7, ShiftStream::Expert));
         assert!(a.iter().all(|&(x, y)| x <= 8 && y <= 8));
         assert!(a.iter().any(|&(x, _)| x == 0) && a.iter().any(|&(x, _)| x == 8));
+    }
+
+    /// A batch (split across threads in chunks of samples, one chunk
+    /// shorter) shifts each sample by its own offset, as one sample alone.
+    #[test]
+    fn a_batch_shifts_each_sample_by_its_offset() {
+        let (size, c, pad, n) = (8, 3, 2, 37);
+        let len = size * size * c;
+        let src: Vec<u8> = (0..n * len).map(|i| (i * 53 % 241) as u8).collect();
+        let offsets: Vec<ShiftOffset> = (0..n).map(|i| (i % 5, (i * 3) % 5)).collect();
+        let mut batch = vec![0u8; n * len];
+        shift_batch(&src, size, c, pad, &offsets, &mut batch);
+        for (i, &o) in offsets.iter().enumerate() {
+            let mut one = vec![0u8; len];
+            shift_into(&src[i * len..(i + 1) * len], size, c, pad, o, &mut one);
+            assert_eq!(&batch[i * len..(i + 1) * len], &one[..], "sample {i}");
+        }
     }
 }

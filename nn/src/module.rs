@@ -114,10 +114,20 @@ pub trait Module: Send {
         false
     }
 
-    /// Whether [`Module::infer_elu`] exists: `infer` and an ELU after it in
-    /// one pass (the instance norm). False by default.
+    /// Whether [`Module::infer_elu`] and [`Module::forward_elu`] exist:
+    /// `infer` or `forward` and an ELU after it in one pass (the instance
+    /// norm). False by default.
     fn fuses_elu(&self) -> bool {
         false
+    }
+
+    /// `forward` followed by an ELU of `alpha`, in one pass, bit for bit
+    /// what the two modules compute; the next `backward` takes the
+    /// gradient at the ELU's output and includes the ELU's backward. Only
+    /// called where [`Module::fuses_elu`] is true (the default panics).
+    fn forward_elu(&mut self, input: &Tensor, alpha: f32) -> &Tensor {
+        let _ = (input, alpha);
+        panic!("forward_elu: this module fuses no ELU (see Module::fuses_elu)")
     }
 
     /// `infer` followed by an ELU of `alpha`, in one pass; only called

@@ -11,6 +11,10 @@ pub struct Sequential {
     inferred: Vec<Tensor>,
     /// The samples of the current chunk of a chunked run.
     chunk: Tensor,
+    /// Per module, whether the last forward ran it inside the module
+    /// before it (an ELU after an instance norm, [`Module::forward_elu`]):
+    /// its backward is then part of that module's.
+    fused: Vec<bool>,
 }
 
 impl Sequential {
@@ -22,6 +26,7 @@ impl Sequential {
             runner: Runner::default(),
             inferred: Vec::new(),
             chunk: Tensor::default(),
+            fused: Vec::new(),
         }
     }
 
@@ -52,16 +57,34 @@ impl Sequential {
 }
 
 impl Module for Sequential {
+    /// Each module's forward in order, an instance norm and the ELU after
+    /// it in one pass ([`Module::forward_elu`]; the same numbers).
     fn forward(&mut self, input: &Tensor) -> &Tensor {
-        let Some((first, rest)) = self.modules.split_first_mut() else {
-            self.identity.copy_from(input);
-            return &self.identity;
-        };
-        let mut x = first.forward(input);
-        for m in rest {
-            x = m.forward(x);
+        let Sequential {
+            modules,
+            identity,
+            fused,
+            ..
+        } = self;
+        if modules.is_empty() {
+            identity.copy_from(input);
+            return identity;
         }
-        x
+        fused.clear();
+        fused.resize(modules.len(), false);
+        let alpha = modules.get(1).and_then(|m| m.elu_alpha());
+        let (first, rest) = modules.split_first_mut().expect("not empty");
+        match alpha {
+            Some(alpha) if first.fuses_elu() => {
+                fused[1] = true;
+                let x = first.forward_elu(input, alpha);
+                forward_each(&mut rest[1..], x, &mut fused[2..])
+            }
+            _ => {
+                let x = first.forward(input);
+                forward_each(rest, x, &mut fused[1..])
+            }
+        }
     }
 
     /// The first module reads the pixels (on oneDNN a convolution writes
@@ -71,12 +94,12 @@ impl Module for Sequential {
             pixels.to_tensor(scratch);
             return self.forward(scratch);
         }
-        let (first, rest) = self.modules.split_first_mut().expect("not empty");
-        let mut x = first.forward_pixels(pixels, scratch);
-        for m in rest {
-            x = m.forward(x);
-        }
-        x
+        let Sequential { modules, fused, .. } = self;
+        fused.clear();
+        fused.resize(modules.len(), false);
+        let (first, rest) = modules.split_first_mut().expect("not empty");
+        let x = first.forward_pixels(pixels, scratch);
+        forward_each(rest, x, &mut fused[1..])
     }
 
     /// As `infer` on [`Pixels::to_tensor`]'s tensor; on oneDNN the first
@@ -90,14 +113,30 @@ impl Module for Sequential {
         self.infer_from(&UNUSED, Some((pixels, scratch)))
     }
 
+    /// The backward of the last forward, module by module in reverse
+    /// (an ELU that ran inside the norm before it, inside that norm's).
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
-        let Some((last, rest)) = self.modules.split_last_mut() else {
-            self.identity.copy_from(grad_output);
-            return &self.identity;
-        };
-        let mut g = last.backward(grad_output);
-        for m in rest.iter_mut().rev() {
-            g = m.backward(g);
+        let Sequential {
+            modules,
+            identity,
+            fused,
+            ..
+        } = self;
+        if modules.is_empty() {
+            identity.copy_from(grad_output);
+            return identity;
+        }
+        let ran = |i: usize| !fused.get(i).copied().unwrap_or(false);
+        let last = (0..modules.len())
+            .rev()
+            .find(|&i| ran(i))
+            .expect("the first module always runs");
+        let (head, tail) = modules.split_at_mut(last);
+        let mut g = tail[0].backward(grad_output);
+        for (i, m) in head.iter_mut().enumerate().rev() {
+            if ran(i) {
+                g = m.backward(g);
+            }
         }
         g
     }
@@ -153,6 +192,7 @@ impl Sequential {
             runner,
             inferred,
             chunk,
+            ..
         } = self;
         if modules.is_empty() {
             identity.copy_from(input);
@@ -307,6 +347,33 @@ fn infer_chunked(
         }
         out.data.extend_from_slice(&y.data);
     }
+}
+
+/// `modules`' `forward` in order on `x`, an instance norm and the ELU after
+/// it in one pass; `fused[i]` (one per module) is set where module `i` ran
+/// so, inside module `i - 1`.
+fn forward_each<'a>(
+    mut rest: &'a mut [Box<dyn Module>],
+    mut x: &'a Tensor,
+    fused: &mut [bool],
+) -> &'a Tensor {
+    let mut i = 0;
+    while let Some((first, tail)) = std::mem::take(&mut rest).split_first_mut() {
+        match tail.first().and_then(|m| m.elu_alpha()) {
+            Some(alpha) if first.fuses_elu() => {
+                x = first.forward_elu(x, alpha);
+                fused[i + 1] = true;
+                rest = &mut tail[1..];
+                i += 2;
+            }
+            _ => {
+                x = first.forward(x);
+                rest = tail;
+                i += 1;
+            }
+        }
+    }
+    x
 }
 
 /// `modules`' `infer` in order on `x`, an instance norm and the ELU after

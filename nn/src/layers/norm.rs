@@ -40,6 +40,9 @@ pub struct InstanceNorm2d {
     inferred: Tensor,
     /// The layout of the last forward's input.
     layout: Layout,
+    /// The alpha of the ELU the last forward applied after the norm
+    /// ([`Module::forward_elu`]); its backward then starts with the ELU's.
+    elu: Option<f32>,
 }
 
 impl InstanceNorm2d {
@@ -57,15 +60,17 @@ impl InstanceNorm2d {
             runner: Runner::default(),
             inferred: Tensor::default(),
             layout: Layout::Nchw,
+            elu: None,
         }
     }
 
     /// Forward over a whole batch into `out` (NCHW or NHWC, as `input`),
-    /// keeping `xhat` and `rstd` (the training forward, and `infer` on the
-    /// oneDNN path, which has no per-sample program).
+    /// keeping `xhat` and `rstd` (the training forward), then an ELU of
+    /// `elu = Some(alpha)` in the same pass.
     fn batch_forward(
         &self,
         input: &Tensor,
+        elu: Option<f32>,
         xhat: &mut Vec<f32>,
         rstd: &mut Vec<f32>,
         out: &mut Tensor,
@@ -80,11 +85,20 @@ impl InstanceNorm2d {
         let run = |x: &[f32], xhat: &mut [f32], out: &mut [f32], rstd: &mut [f32]| {
             kernels::dispatch(
                 #[inline(always)]
-                || {
-                    if nhwc {
-                        instance_forward_nhwc(x, xhat, out, rstd, p, gammas, betas)
-                    } else {
-                        instance_forward(x, xhat, out, rstd, p, gammas, betas)
+                || match (nhwc, elu) {
+                    (true, None) => {
+                        instance_forward_nhwc(x, xhat, out, rstd, p, gammas, betas, |v| v)
+                    }
+                    (true, Some(a)) => {
+                        instance_forward_nhwc(x, xhat, out, rstd, p, gammas, betas, |v| {
+                            kernels::elu(v, a)
+                        })
+                    }
+                    (false, None) => instance_forward(x, xhat, out, rstd, p, gammas, betas, |v| v),
+                    (false, Some(a)) => {
+                        instance_forward(x, xhat, out, rstd, p, gammas, betas, |v| {
+                            kernels::elu(v, a)
+                        })
                     }
                 },
             )
@@ -103,6 +117,21 @@ impl InstanceNorm2d {
                 .zip(rstd.par_chunks_mut(planes))
                 .for_each(|(((x, xh), o), r)| run(x, xh, o, r));
         }
+    }
+
+    /// The training forward, an ELU of `elu = Some(alpha)` after it in the
+    /// same pass (its backward then in [`Module::backward`]).
+    fn forward_with(&mut self, input: &Tensor, elu: Option<f32>) -> &Tensor {
+        let (mut xhat, mut rstd, mut out) = (
+            std::mem::take(&mut self.xhat),
+            std::mem::take(&mut self.rstd),
+            std::mem::take(&mut self.out),
+        );
+        self.batch_forward(input, elu, &mut xhat, &mut rstd, &mut out);
+        (self.xhat, self.rstd, self.out) = (xhat, rstd, out);
+        self.layout = input.layout;
+        self.elu = elu;
+        &self.out
     }
 
     /// `(samples, channels, pixels per plane)` of an `[N, C, H, W]` input
@@ -185,8 +214,9 @@ impl InstanceNorm2d {
 }
 
 /// Forward over whole samples: `x`, `xhat`, `out` hold `rstd.len()` planes
-/// of `p` elements, the first of channel 0.
+/// of `p` elements, the first of channel 0; `out = act(gamma * xhat + beta)`.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn instance_forward(
     x: &[f32],
     xhat: &mut [f32],
@@ -195,6 +225,7 @@ fn instance_forward(
     p: usize,
     gammas: &[f32],
     betas: &[f32],
+    act: impl Fn(f32) -> f32,
 ) {
     let c = gammas.len();
     for (plane, plane_rstd) in rstd.iter_mut().enumerate() {
@@ -203,7 +234,7 @@ fn instance_forward(
         *plane_rstd = normalise(&x[range.clone()], &mut xhat[range.clone()]);
         let (gamma, beta) = (gammas[ci], betas[ci]);
         for (o, &x) in out[range.clone()].iter_mut().zip(&xhat[range]) {
-            *o = gamma * x + beta;
+            *o = act(gamma * x + beta);
         }
     }
 }
@@ -211,6 +242,7 @@ fn instance_forward(
 /// [`instance_forward`] on NHWC samples (`rstd` of sample `s`, channel `c`
 /// at `s * C + c`, as there).
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn instance_forward_nhwc(
     x: &[f32],
     xhat: &mut [f32],
@@ -219,6 +251,7 @@ fn instance_forward_nhwc(
     p: usize,
     gammas: &[f32],
     betas: &[f32],
+    act: impl Fn(f32) -> f32,
 ) {
     let c = gammas.len();
     let mut stack = [0.0f32; 2 * STACK_CHANNELS];
@@ -253,7 +286,7 @@ fn instance_forward_nhwc(
             {
                 let h = (x - m) * r;
                 *hv = h;
-                *o = g * h + b;
+                *o = act(g * h + b);
             }
         }
     }
@@ -422,10 +455,27 @@ fn instance_infer_nhwc(
     }
 }
 
+/// The gradient at the norm's output, into `d`: `g`, or with the ELU of
+/// alpha `a` after the norm (its output `y`), `g * ELU'` as `Elu`'s
+/// backward computes it.
+#[inline(always)]
+fn output_grad(g: &[f32], elu: Option<(&[f32], f32)>, d: &mut [f32]) {
+    match elu {
+        None => d.copy_from_slice(g),
+        Some((y, a)) => {
+            for ((d, &g), &y) in d.iter_mut().zip(g).zip(y) {
+                *d = g * if y > 0.0 { 1.0 } else { y + a };
+            }
+        }
+    }
+}
+
 /// [`instance_backward`] on NHWC samples.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn instance_backward_nhwc(
     g: &[f32],
+    elu: Option<(&[f32], f32)>,
     xhat: &[f32],
     rstd: &[f32],
     grad_in: &mut [f32],
@@ -441,8 +491,13 @@ fn instance_backward_nhwc(
     let (gxsum, scale) = rest.split_at_mut(c);
     let len = p * c;
     for (s, r) in rstd.chunks_exact(c).enumerate() {
-        let (gs, xs) = (&g[s * len..][..len], &xhat[s * len..][..len]);
-        channel_sums_g_gx(gs, xs, c, gsum, gxsum);
+        let (d, xs) = (&mut grad_in[s * len..][..len], &xhat[s * len..][..len]);
+        output_grad(
+            &g[s * len..][..len],
+            elu.map(|(y, a)| (&y[s * len..][..len], a)),
+            d,
+        );
+        channel_sums_g_gx(d, xs, c, gsum, gxsum);
         for ((((w, b), s), sx), (sc, (&g, &r))) in wgrad
             .iter_mut()
             .zip(bgrad.iter_mut())
@@ -457,31 +512,28 @@ fn instance_backward_nhwc(
             *sx /= p as f32;
             *sc = g * r;
         }
-        let d = &mut grad_in[s * len..][..len];
-        for ((dpx, gpx), xpx) in d
-            .chunks_exact_mut(c)
-            .zip(gs.chunks_exact(c))
-            .zip(xs.chunks_exact(c))
-        {
-            for (((((d, &g), &x), &s), &sx), &sc) in dpx
+        for (dpx, xpx) in d.chunks_exact_mut(c).zip(xs.chunks_exact(c)) {
+            for ((((d, &x), &s), &sx), &sc) in dpx
                 .iter_mut()
-                .zip(gpx)
                 .zip(xpx)
                 .zip(gsum.iter())
                 .zip(gxsum.iter())
                 .zip(scale.iter())
             {
-                *d = sc * (g - s - x * sx);
+                *d = sc * (*d - s - x * sx);
             }
         }
     }
 }
 
 /// Backward over whole samples; adds the scale and shift gradients into
-/// `partial` (`[weight grad; c] ++ [bias grad; c]`).
+/// `partial` (`[weight grad; c] ++ [bias grad; c]`). With `elu`, the
+/// gradient `g` is at the output of the ELU after the norm.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn instance_backward(
     g: &[f32],
+    elu: Option<(&[f32], f32)>,
     xhat: &[f32],
     rstd: &[f32],
     grad_in: &mut [f32],
@@ -494,30 +546,32 @@ fn instance_backward(
     for (plane, &plane_rstd) in rstd.iter().enumerate() {
         let ci = plane % c;
         let range = plane * p..(plane + 1) * p;
-        let (g, xhat) = (&g[range.clone()], &xhat[range.clone()]);
-        let gsum = kernels::sum(g);
-        let gxsum = kernels::dot(g, xhat);
+        let d = &mut grad_in[range.clone()];
+        output_grad(
+            &g[range.clone()],
+            elu.map(|(y, a)| (&y[range.clone()], a)),
+            d,
+        );
+        let xhat = &xhat[range];
+        let gsum = kernels::sum(d);
+        let gxsum = kernels::dot(d, xhat);
         wgrad[ci] += gxsum;
         bgrad[ci] += gsum;
         let scale = gammas[ci] * plane_rstd;
         let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
-        for ((d, &g), &x) in grad_in[range].iter_mut().zip(g).zip(xhat) {
-            *d = scale * (g - mg - x * mgx);
+        for (d, &x) in d.iter_mut().zip(xhat) {
+            *d = scale * (*d - mg - x * mgx);
         }
     }
 }
 
 impl Module for InstanceNorm2d {
     fn forward(&mut self, input: &Tensor) -> &Tensor {
-        let (mut xhat, mut rstd, mut out) = (
-            std::mem::take(&mut self.xhat),
-            std::mem::take(&mut self.rstd),
-            std::mem::take(&mut self.out),
-        );
-        self.batch_forward(input, &mut xhat, &mut rstd, &mut out);
-        (self.xhat, self.rstd, self.out) = (xhat, rstd, out);
-        self.layout = input.layout;
-        &self.out
+        self.forward_with(input, None)
+    }
+
+    fn forward_elu(&mut self, input: &Tensor, alpha: f32) -> &Tensor {
+        self.forward_with(input, Some(alpha))
     }
 
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
@@ -537,36 +591,41 @@ impl Module for InstanceNorm2d {
         self.partial.resize(shares * 2 * c, 0.0);
         let gammas = &self.weight.value[..];
         let nhwc = self.layout == Layout::Nhwc;
+        let elu = self.elu;
         self.grad_in.layout = self.layout;
-        let (xhat, rstd, grad_in, partial) = (
+        let (xhat, rstd, y, grad_in, partial) = (
             &self.xhat[..],
             &self.rstd[..],
+            &self.out.data[..],
             &mut self.grad_in.data[..],
             &mut self.partial[..],
         );
-        let run = |g: &[f32], xh: &[f32], r: &[f32], gi: &mut [f32], part: &mut [f32]| {
-            kernels::dispatch(
-                #[inline(always)]
-                || {
-                    if nhwc {
-                        instance_backward_nhwc(g, xh, r, gi, part, p, gammas)
-                    } else {
-                        instance_backward(g, xh, r, gi, part, p, gammas)
-                    }
-                },
-            )
-        };
+        let run =
+            |g: &[f32], y: &[f32], xh: &[f32], r: &[f32], gi: &mut [f32], part: &mut [f32]| {
+                let elu = elu.map(|a| (y, a));
+                kernels::dispatch(
+                    #[inline(always)]
+                    || {
+                        if nhwc {
+                            instance_backward_nhwc(g, elu, xh, r, gi, part, p, gammas)
+                        } else {
+                            instance_backward(g, elu, xh, r, gi, part, p, gammas)
+                        }
+                    },
+                )
+            };
         if shares == 1 {
-            run(&grad_output.data, xhat, rstd, grad_in, partial);
+            run(&grad_output.data, y, xhat, rstd, grad_in, partial);
         } else {
             grad_output
                 .data
                 .par_chunks(planes * p)
+                .zip(y.par_chunks(planes * p))
                 .zip(xhat.par_chunks(planes * p))
                 .zip(rstd.par_chunks(planes))
                 .zip(grad_in.par_chunks_mut(planes * p))
                 .zip(partial.par_chunks_mut(2 * c))
-                .for_each(|((((g, xh), r), gi), part)| run(g, xh, r, gi, part));
+                .for_each(|(((((g, y), xh), r), gi), part)| run(g, y, xh, r, gi, part));
         }
         for part in self.partial.chunks_exact(2 * c) {
             for ci in 0..c {

@@ -567,3 +567,45 @@ fn conv_forward_in_row_tiles_matches_direct_convolution() {
         }
     }
 }
+
+/// A chain runs an instance norm and the ELU after it as one pass
+/// (`Module::forward_elu`, its backward inside the norm's): the output, the
+/// input gradient and the norm's parameter gradients are bit for bit those
+/// of the two modules run one after the other, in both layouts, and a
+/// module after the pair still gets its own backward.
+#[test]
+fn fused_norm_and_elu_match_the_two_modules() {
+    for layout in [Layout::Nchw, Layout::Nhwc] {
+        let x = random(&[3, 5, 4, 6], 40).to_layout(layout);
+        let g = random(&[3, 5, 4, 6], 41).to_layout(layout);
+        let mut norm = InstanceNorm2d::new("n", 5);
+        norm.weight.value = vec![0.5, -1.0, 2.0, 1.5, 0.0];
+        norm.bias.value = vec![0.1, -0.3, 0.0, 0.7, -0.2];
+        let (mut elu, mut tanh) = (Elu::with_alpha(0.7), Tanh::new());
+        let y = tanh.forward(elu.forward(norm.forward(&x))).clone();
+        let gx = norm.backward(elu.backward(tanh.backward(&g))).clone();
+
+        let mut fused_norm = InstanceNorm2d::new("n", 5);
+        fused_norm.weight.value = norm.weight.value.clone();
+        fused_norm.bias.value = norm.bias.value.clone();
+        let mut chain = Sequential::new(vec![
+            Box::new(fused_norm),
+            Box::new(Elu::with_alpha(0.7)),
+            Box::new(Tanh::new()),
+        ]);
+        assert_eq!(chain.forward(&x).data, y.data, "{layout:?}: output");
+        assert_eq!(
+            chain.backward(&g).data,
+            gx.data,
+            "{layout:?}: input gradient"
+        );
+        let mut grads = Vec::new();
+        chain.visit_params(&mut |p| grads.push(p.grad.clone()));
+        assert_eq!(
+            grads,
+            vec![norm.weight.grad.clone(), norm.bias.grad.clone()]
+        );
+        // Negative inputs of the ELU were reached (its derivative matters).
+        assert!(y.data.iter().filter(|&&v| v < 0.0).count() > 10);
+    }
+}
