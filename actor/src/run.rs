@@ -114,6 +114,11 @@ pub struct RunArgs {
     /// Evaluation results (JSON lines; with --eval).
     #[arg(long)]
     pub eval_log: Option<PathBuf>,
+    /// Training episodes (JSON lines, appended; without --eval): one line
+    /// per finished episode with its length, returns, mean D(s') and
+    /// whether D ended it (the paper's Figure 7b).
+    #[arg(long)]
+    pub episode_log: Option<PathBuf>,
     /// Stop after this many environment steps (overrides actor.max_steps; 0 = never).
     #[arg(long)]
     pub max_steps: Option<u64>,
@@ -179,7 +184,7 @@ pub struct ActorStats {
     /// Parameter blobs refused (other layout version, or not loadable).
     pub params_rejected: u64,
     /// The learner process whose parameters were applied last (its
-    /// incarnation; 0: none yet, or the lockstep mode's own learner).
+    /// incarnation; 0: none yet).
     pub learner_incarnation_applied: u64,
     /// Parameter version (learner step) of the acting policy; 0 = none yet.
     pub param_version_applied: u64,
@@ -288,6 +293,27 @@ impl<S: Service> ShmSink<S> {
     ) -> Result<Self, RunError> {
         Ok(Self {
             link: ActorLink::open(run_id, actor_id, geometry, INSERT_TIMEOUT)?,
+            loan: None,
+            private_frame: None,
+        })
+    }
+
+    /// As [`ShmSink::open`] with a fixed incarnation (the lockstep mode:
+    /// the actor's random stream mixes it in, and must repeat with the seed).
+    pub fn open_with_incarnation(
+        run_id: &RunId,
+        actor_id: u32,
+        geometry: (u32, u32, u32),
+        incarnation: u64,
+    ) -> Result<Self, RunError> {
+        Ok(Self {
+            link: ActorLink::open_with_incarnation(
+                run_id,
+                actor_id,
+                geometry,
+                INSERT_TIMEOUT,
+                incarnation,
+            )?,
             loan: None,
             private_frame: None,
         })
@@ -406,6 +432,85 @@ pub struct EpisodeOutcome {
     pub early_terminated: bool,
     /// A stop was requested mid-episode.
     pub interrupted: bool,
+    /// Sum of the actor's D(s') over the episode's steps that had one
+    /// (every step after the first, where the actor scores D).
+    pub d_score_sum: f64,
+    /// Steps that had a D(s') score.
+    pub d_scored_steps: u32,
+}
+
+/// One training episode (a line of `--episode-log`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct TrainEpisode {
+    /// The actor's episode counter.
+    pub episode: u64,
+    pub param_version: u64,
+    /// Environment steps taken.
+    pub steps: u32,
+    /// Ended by D(s') < beta (Algorithm 1).
+    pub early_terminated: bool,
+    pub success: bool,
+    pub dense_stage: f32,
+    pub sparse_return: f32,
+    pub dense_return: f32,
+    /// Mean D(s') over the scored steps (`null` where the actor scores no
+    /// D: no early termination and no actor-scored reward).
+    pub mean_d_score: Option<f64>,
+    pub mean_velocity: Option<f64>,
+    /// Wall clock at the episode's end (seconds since the Unix epoch).
+    pub unix_s: f64,
+}
+
+impl TrainEpisode {
+    fn new(episode: u64, param_version: u64, out: &EpisodeOutcome) -> Self {
+        TrainEpisode {
+            episode,
+            param_version,
+            steps: out.steps,
+            early_terminated: out.early_terminated,
+            success: out.success,
+            dense_stage: out.dense_stage,
+            sparse_return: out.sparse_return,
+            dense_return: out.dense_return,
+            mean_d_score: (out.d_scored_steps > 0)
+                .then(|| out.d_score_sum / f64::from(out.d_scored_steps)),
+            mean_velocity: out.mean_velocity,
+            unix_s: unix_now(),
+        }
+    }
+}
+
+/// Seconds since the Unix epoch (0 if the clock is before it).
+fn unix_now() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// An append-only JSON-lines file (one `write` per line).
+struct JsonLines {
+    file: File,
+    path: PathBuf,
+}
+
+impl JsonLines {
+    fn append(path: &Path) -> Result<Self, RunError> {
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(path)
+            .map_err(io_err(path))?;
+        Ok(JsonLines {
+            file,
+            path: path.to_owned(),
+        })
+    }
+
+    fn write<T: Serialize>(&mut self, record: &T) -> Result<(), RunError> {
+        let mut line = serde_json::to_vec(record).expect("record serialises");
+        line.push(b'\n');
+        self.file.write_all(&line).map_err(io_err(&self.path))
+    }
 }
 
 /// Set in every evaluation episode's seed and clear in every training
@@ -534,7 +639,7 @@ impl<K: Sink> Actor<K> {
         })
     }
 
-    /// The sink (the lockstep mode reaches its in-memory table through it).
+    /// The sink.
     pub fn sink_mut(&mut self) -> &mut K {
         &mut self.sink
     }
@@ -587,18 +692,6 @@ impl<K: Sink> Actor<K> {
             );
         })?;
         changed
-    }
-
-    /// Loads a parameter blob handed over directly (the lockstep mode).
-    pub fn apply_params(&mut self, blob: &[u8], param_version: u64) -> Result<bool, RunError> {
-        apply_blob(
-            &mut self.policy,
-            &mut self.stats,
-            &self.config,
-            agent::PARAM_BLOB_VERSION,
-            (0, param_version),
-            blob,
-        )
     }
 
     /// Whether the actor has parameters to act with.
@@ -721,6 +814,10 @@ impl<K: Sink> Actor<K> {
             (Some(p), true) if t > 0 => p.discriminator_score(obs)?,
             _ => f32::NAN,
         };
+        if d_score.is_finite() {
+            ep.outcome.d_score_sum += f64::from(d_score);
+            ep.outcome.d_scored_steps += 1;
+        }
         let mut step_flags = if t == 0 { flags::FIRST } else { 0 };
         if eval {
             step_flags |= flags::EVALUATION;
@@ -980,12 +1077,24 @@ fn train_loop(
     args: &RunArgs,
 ) -> Result<(), RunError> {
     let max_steps = args.max_steps.unwrap_or(config.actor.max_steps);
+    let mut episodes = match &args.episode_log {
+        Some(path) => Some(JsonLines::append(path)?),
+        None => None,
+    };
     actor.pull_params()?;
     let mut last_log = Instant::now();
     while !actor.termination_requested() {
         let seed = actor.next_episode_seed();
+        let episode = actor.stats.episodes;
         let out = actor.run_episode(seed, config.env.episode_steps, true)?;
         tracing::trace!(?out, "episode");
+        if let Some(log) = episodes.as_mut().filter(|_| !out.interrupted) {
+            log.write(&TrainEpisode::new(
+                episode,
+                actor.stats.param_version_applied,
+                &out,
+            ))?;
+        }
         if last_log.elapsed() >= Duration::from_secs(10) {
             last_log = Instant::now();
             let s = actor.stats();
@@ -1014,14 +1123,7 @@ fn eval_loop(
     args: &RunArgs,
 ) -> Result<(), RunError> {
     let mut log = match &args.eval_log {
-        Some(path) => Some((
-            std::fs::OpenOptions::new()
-                .create(true)
-                .append(true)
-                .open(path)
-                .map_err(io_err(path))?,
-            path.clone(),
-        )),
+        Some(path) => Some(JsonLines::append(path)?),
         None => None,
     };
     let per_round = u64::from(config.eval.episodes.max(1));
@@ -1065,9 +1167,7 @@ fn eval_loop(
             dense_return: out.dense_return,
             mean_velocity: out.mean_velocity,
             time_s: started.elapsed().as_secs_f64(),
-            unix_s: std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or(0.0, |d| d.as_secs_f64()),
+            unix_s: unix_now(),
         };
         tracing::info!(
             episode,
@@ -1078,10 +1178,8 @@ fn eval_loop(
             mean_velocity = out.mean_velocity,
             "evaluation episode"
         );
-        if let Some((file, path)) = &mut log {
-            let mut line = serde_json::to_vec(&record).expect("record serialises");
-            line.push(b'\n');
-            file.write_all(&line).map_err(io_err(path))?;
+        if let Some(log) = &mut log {
+            log.write(&record)?;
         }
         episode += 1;
         if args.max_episodes > 0 && episode >= args.max_episodes {
@@ -1169,7 +1267,7 @@ pub fn transport_overhead(
     if let Err(message) = ready {
         return Err(RunError::Transport(TransportError::OpenService {
             service: format!("{run_id}/actor_to_replay"),
-            message,
+            source: message.into(),
         }));
     }
     let result = (|| {
@@ -1315,6 +1413,14 @@ mod tests {
                 assert_eq!(seen[6].discount, 1.0);
                 assert!(seen[1..].iter().all(|h| h.d_score > 0.9));
             }
+            // The episode's line of --episode-log: the mean of the scores
+            // the transitions carried (every step after the first).
+            let record = TrainEpisode::new(0, 0, &out);
+            assert_eq!(record.early_terminated, ends_early);
+            assert_eq!(record.steps as usize, seen.len() - 1);
+            let scores: Vec<f64> = seen[1..].iter().map(|h| f64::from(h.d_score)).collect();
+            let mean = scores.iter().sum::<f64>() / scores.len() as f64;
+            assert!((record.mean_d_score.unwrap() - mean).abs() < 1e-9);
         }
     }
 

@@ -1,94 +1,44 @@
-//! `learner train --lockstep --seed S --steps N`: actor, replay and learner
-//! in one process, in a fixed order, for reproducible tests and debugging.
+//! `learner train --lockstep --seed S --steps N`: actor, replay server and
+//! learner in one process, in a fixed order, for reproducible tests and
+//! debugging.
 //!
-//! The same code as the distributed run, without iceoryx2: the actor loop
-//! of `actor::run` sends into a [`TableSink`] that inserts straight into a
-//! `replay_server::ReplayTable` in memory, and the learner's
-//! [`Trainer`](crate::train::Trainer) samples from that table. One round:
+//! The three are the production ones: the actor's
+//! [`Actor::step`](actor::run::Actor::step) over its shared-memory link,
+//! the replay server's [`ReplayProcess::poll`] (credits, rate limiter,
+//! priorities, batches into shared memory) and the learner's
+//! [`LearnerProcess::step`], opened on iceoryx2's process-local service
+//! (`local::Service`) under one run id of this process. One round:
 //!
 //! 1. the actor takes `env_steps_per_update` environment steps (episodes
-//!    continue across rounds; the first round fills the table to
-//!    `max(replay.min_size, d4pg.batch_size)` items first);
-//! 2. the table samples one prioritized batch;
-//! 3. the learner updates on it, and the new priorities go back to the table;
-//! 4. every `learner.param_publish_interval` updates the actor loads the
-//!    learner's parameter blob.
+//!    continue across rounds; before the first round the table is filled to
+//!    `max(replay.min_size, d4pg.batch_size)` items), the replay server
+//!    polling after each (so the actor's queue never fills);
+//! 2. the learner takes the next batch the replay server sent against its
+//!    credits (when the rate limiter held it back, the actor takes one more
+//!    step and the server polls again, until one comes), updates, and
+//!    sends the priorities back with one more credit;
+//! 3. every `learner.param_publish_interval` updates the learner publishes
+//!    its parameters and the actor pulls them.
 //!
 //! Every random stream (episode seeds, exploration noise, replay sampling,
 //! expert-frame sampling, network initialisation) derives from the seed,
-//! so the same seed and config give the same losses, step for step. The
-//! report (one JSON line on stdout) lists them.
+//! and the actor's link has a fixed incarnation, so the same seed and
+//! config give the same losses, step for step. The report (one JSON line on
+//! stdout) lists them, with the replay server's counters.
 
-use crate::train::{MetricsLine, TrainArgs, TrainError, Trainer, expert_frames_for};
-use actor::run::{Actor, Episode, RunError, Sink};
+use crate::train::{LearnerFiles, LearnerProcess, TrainArgs, TrainError};
+use actor::run::{Actor, Episode, RunError, ShmSink};
+use iceoryx2::prelude::local;
 use protocol::Config;
-use protocol::actor_to_replay::TransitionHeader;
-use protocol::learner_to_actor::ParamsHeader;
-use protocol::replay_to_learner::{AlignedBuffer, BatchView};
-use protocol::transport::{ActorLinkCounters, Delivery};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use replay_server::{ReplayTable, Sequencer, TableConfig};
+use protocol::transport::RunId;
+use replay_server::{ReplayProcess, ServerOptions};
 use serde::Serialize;
 use std::path::PathBuf;
+use std::time::Duration;
 
-/// The lockstep actor's sink: transitions go straight into a replay table.
-pub struct TableSink {
-    pub table: ReplayTable,
-    frame: Vec<u8>,
-    sequencer: Sequencer,
-    counters: ActorLinkCounters,
-}
-
-impl TableSink {
-    /// A table of `config`'s replay settings, fed by actor `actor_id`.
-    pub fn new(config: &Config, actor_id: u32) -> Result<Self, TrainError> {
-        let table = ReplayTable::new(
-            TableConfig::from_config(config).map_err(|e| TrainError::Lockstep(e.to_string()))?,
-        )
-        .map_err(|e| TrainError::Lockstep(e.to_string()))?;
-        Ok(Self {
-            table,
-            frame: vec![0; config.observation_len()],
-            sequencer: Sequencer::new(actor_id, 1),
-            counters: ActorLinkCounters::default(),
-        })
-    }
-}
-
-impl Sink for TableSink {
-    fn begin(&mut self) -> Result<&mut [u8], RunError> {
-        Ok(&mut self.frame)
-    }
-
-    fn send(&mut self, mut header: TransitionHeader) -> Result<Delivery, RunError> {
-        self.sequencer.stamp(&mut header);
-        self.table.insert(&header, &self.frame);
-        self.counters.published += 1;
-        self.counters.delivered += 1;
-        Ok(Delivery::Delivered)
-    }
-
-    fn pull_params(
-        &mut self,
-        _apply: &mut dyn FnMut(&ParamsHeader, &[u8]),
-    ) -> Result<(), RunError> {
-        // Parameters are handed over directly (`Actor::apply_params`).
-        Ok(())
-    }
-
-    fn counters(&self) -> ActorLinkCounters {
-        self.counters
-    }
-
-    fn incarnation(&self) -> u64 {
-        self.sequencer.incarnation
-    }
-
-    fn termination_requested(&self) -> bool {
-        false
-    }
-}
+/// Environment steps the lockstep actor may take waiting for one batch
+/// before the run is declared stuck (the rate limiter never admitting one).
+const MAX_STEPS_FOR_ONE_BATCH: u64 = 100_000;
 
 /// What a lockstep run prints (one JSON line).
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -99,8 +49,17 @@ pub struct LockstepReport {
     pub env_steps: u64,
     pub episodes: u64,
     pub transitions: u64,
+    /// Transitions the actor's link did not deliver (0 in a healthy run).
+    pub transitions_dropped: u64,
     pub env_steps_per_update: u64,
     pub param_versions_applied: u64,
+    /// The replay server's counters: batches sent, items inserted.
+    pub batches_sampled: u64,
+    pub items_inserted: u64,
+    /// The rate limiter's counters: transitions it let in and sampled items
+    /// it counted (`batches_sampled * d4pg.batch_size`).
+    pub rate_limiter_inserts: u64,
+    pub rate_limiter_samples: u64,
     /// Per learner step, in order.
     pub critic_loss: Vec<f32>,
     pub policy_loss: Vec<f32>,
@@ -118,24 +77,32 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     if let Some(d) = &run_dir {
         std::fs::create_dir_all(d).map_err(crate::train::io_err(d))?;
     }
-    let expert = expert_frames_for(&config)?;
+    let expert = crate::train::expert_frames_for(&config)?;
     let backend = agent::select_backend(&config, config.learner.threads)?;
     tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
-    let mut trainer = Trainer::new(&config, expert, seed ^ 0x1EA2)?;
-    if let Some(d) = &run_dir {
-        trainer.write_metrics_to(&d.join("metrics.jsonl"))?;
-    }
-    let sink = TableSink::new(&config, 0)?;
+    let run_id = RunId::new(&format!("lockstep-{}-{seed}", std::process::id()))?;
+    // The replay server first: it subscribes before the learner asks for
+    // batches and the actor publishes.
+    let mut replay =
+        ReplayProcess::<local::Service>::open(&config, &run_id, &ServerOptions::default())
+            .map_err(|e| TrainError::Lockstep(format!("replay server: {e}")))?;
+    let files = LearnerFiles {
+        checkpoint_dir: None,
+        metrics: run_dir.as_ref().map(|d| d.join("metrics.jsonl")),
+        stats: None,
+    };
+    let mut learner = LearnerProcess::<local::Service>::open(&config, expert, &run_id, files)?;
+    let geometry = config.observation_geometry();
+    let sink = ShmSink::<local::Service>::open_with_incarnation(&run_id, 0, geometry, 1)
+        .map_err(actor_err)?;
     let mut actor = Actor::new(config.clone(), sink, 0, false).map_err(actor_err)?;
-    let mut sample_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x005A_3F1E);
+
     let b = config.d4pg.batch_size;
     let per_update = args.env_steps_per_update.unwrap_or_else(|| {
         let spi = f64::from(config.replay.samples_per_insert).max(1e-9);
         ((b as f64 / spi).round() as u64).max(1)
     });
     let fill_to = config.replay.min_size.max(b);
-    let mut buf = AlignedBuffer::default();
-    let mut blob = vec![0u8; trainer.learner.blob_len()];
     let publish_every = config.learner.param_publish_interval.max(1);
     let episode_steps = config.env.episode_steps;
     let mut episode: Option<Episode> = None;
@@ -146,74 +113,85 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
         env_steps: 0,
         episodes: 0,
         transitions: 0,
+        transitions_dropped: 0,
         env_steps_per_update: per_update,
         param_versions_applied: 0,
+        batches_sampled: 0,
+        items_inserted: 0,
+        rate_limiter_inserts: 0,
+        rate_limiter_samples: 0,
         critic_loss: Vec::new(),
         policy_loss: Vec::new(),
         d_loss: Vec::new(),
         mean_imitation_reward: Vec::new(),
         seconds: 0.0,
     };
-    let mut act = |actor: &mut Actor<TableSink>, steps: u64| -> Result<(), TrainError> {
-        let target = actor.stats().env_steps + steps;
-        while actor.stats().env_steps < target {
-            let ep = match &mut episode {
-                Some(ep) if !ep.done => ep,
-                slot => {
-                    let seed = actor.next_episode_seed();
-                    slot.insert(actor.begin_episode(seed))
-                }
-            };
-            actor.step(ep, episode_steps).map_err(actor_err)?;
-        }
+    // One environment step, then one round of the replay server.
+    let mut act = |actor: &mut Actor<ShmSink<local::Service>>,
+                   replay: &mut ReplayProcess<local::Service>|
+     -> Result<(), TrainError> {
+        let ep = match &mut episode {
+            Some(ep) if !ep.done => ep,
+            slot => {
+                let seed = actor.next_episode_seed();
+                slot.insert(actor.begin_episode(seed))
+            }
+        };
+        actor.step(ep, episode_steps).map_err(actor_err)?;
+        replay
+            .poll()
+            .map_err(|e| TrainError::Lockstep(format!("replay server: {e}")))?;
         Ok(())
     };
-    while actor.sink_mut().table.items() < fill_to {
-        act(&mut actor, 1)?;
+    while replay.server.table.items() < fill_to {
+        act(&mut actor, &mut replay)?;
     }
     for _ in 0..args.steps {
-        act(&mut actor, per_update)?;
-        let seq = trainer.learner.step();
-        let header = actor
-            .sink_mut()
-            .table
-            .sample_batch(&mut sample_rng, b, seq, &mut buf)
-            .map_err(|e| TrainError::Lockstep(e.to_string()))?;
-        let view = BatchView::new(&header, buf.as_bytes())?;
-        let started = std::time::Instant::now();
-        let m = trainer.update(&view)?;
-        let update_ms = started.elapsed().as_secs_f64() * 1e3;
-        for e in trainer.priority_entries() {
-            actor.sink_mut().table.update_priority(e.key, e.priority);
+        for _ in 0..per_update {
+            act(&mut actor, &mut replay)?;
         }
-        let step = trainer.learner.step();
-        if step.is_multiple_of(publish_every) {
-            let n = trainer.learner.write_blob(&mut blob)?;
-            if actor.apply_params(&blob[..n], step).map_err(actor_err)? {
-                report.param_versions_applied += 1;
+        let mut extra = 0u64;
+        let m = loop {
+            if let Some(m) = learner.step(Duration::ZERO)? {
+                break m;
             }
+            if extra >= MAX_STEPS_FOR_ONE_BATCH {
+                return Err(TrainError::Lockstep(format!(
+                    "no batch after {extra} more environment steps: the rate limiter \
+                     (replay.samples_per_insert, replay.samples_per_insert_tolerance) never admitted one"
+                )));
+            }
+            act(&mut actor, &mut replay)?;
+            extra += 1;
+        };
+        // The priorities and the credit reach the server at its next poll
+        // (the next round's first step).
+        if learner.trainer.learner.step().is_multiple_of(publish_every)
+            && actor.pull_params().map_err(actor_err)?
+        {
+            report.param_versions_applied += 1;
         }
-        trainer.log_metrics(&MetricsLine {
-            update: m,
-            time_s: trainer.elapsed_s(),
-            update_ms,
-            wait_ms: 0.0,
-            batch_seq: seq,
-            replay_size: header.replay_size,
-            replay_inserts: header.inserts,
-        })?;
         report.critic_loss.push(m.critic_loss);
         report.policy_loss.push(m.policy_loss);
         report.d_loss.push(m.d_loss);
         report.mean_imitation_reward.push(m.mean_imitation_reward);
     }
-    trainer.flush_metrics()?;
+    let stats = learner.finish(Ok(()))?;
     let s = actor.stats();
-    report.learner_steps = trainer.learner.step();
+    drop(actor);
+    let replay_stats = replay
+        .finish()
+        .map_err(|e| TrainError::Lockstep(format!("replay server: {e}")))?;
+    report.learner_steps = stats.learner_steps;
     report.env_steps = s.env_steps;
     report.episodes = s.episodes;
     report.transitions = s.published;
-    report.seconds = trainer.elapsed_s();
+    report.transitions_dropped = s.published - s.delivered;
+    report.batches_sampled = replay_stats.stats.batches_sampled;
+    report.items_inserted = replay_stats.stats.items_inserted;
+    report.rate_limiter_inserts = replay_stats.rate_limiter.inserts;
+    report.rate_limiter_samples = replay_stats.rate_limiter.samples;
+    report.seconds = stats.uptime_s;
     Ok(report)
 }
 

@@ -388,7 +388,254 @@ pub fn write_json_atomic<T: Serialize>(path: &Path, value: &T) -> Result<(), Tra
     std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
-/// `learner train`: the whole process (also the body of `main`).
+/// Where a [`LearnerProcess`] keeps its files (all optional: the lockstep
+/// mode without `--run-dir` writes none).
+#[derive(Debug, Clone, Default)]
+pub struct LearnerFiles {
+    /// Checkpoints: resumed from when one is there, written every
+    /// `learner.checkpoint_interval` updates and by [`LearnerProcess::finish`].
+    pub checkpoint_dir: Option<PathBuf>,
+    /// One line per update.
+    pub metrics: Option<PathBuf>,
+    /// The counters, rewritten every 2 s and at exit.
+    pub stats: Option<PathBuf>,
+}
+
+/// The learner over its link: [`LearnerProcess::step`] is one round of the
+/// process loop (receive a batch, update, send priorities and a credit,
+/// publish parameters and checkpoint on schedule), the same in `learner
+/// train` and in the lockstep mode (on iceoryx2's process-local service).
+pub struct LearnerProcess<S: iceoryx2::prelude::Service> {
+    pub trainer: Trainer,
+    link: LearnerLink<S>,
+    pub stats: LearnerStats,
+    files: LearnerFiles,
+    publish_every: u64,
+    checkpoint_every: u64,
+    last_log: Instant,
+    last_stats: Instant,
+    wait_started: Instant,
+    last_request: Instant,
+}
+
+impl<S: iceoryx2::prelude::Service> LearnerProcess<S> {
+    /// Builds the learner of `config` on `expert`'s frames
+    /// ([`expert_frames_for`]: loaded before the math backend is chosen, so
+    /// that a missing file is the first thing said), resumes it from the
+    /// checkpoint in `files.checkpoint_dir` when there is one, opens its
+    /// side of run `run_id`, publishes its parameters at once when it
+    /// resumed, and asks the replay server for the first batches.
+    pub fn open(
+        config: &Config,
+        expert: Option<ExpertFrames>,
+        run_id: &RunId,
+        files: LearnerFiles,
+    ) -> Result<Self, TrainError> {
+        match &expert {
+            Some(e) => tracing::info!(
+                demos = %config.run.demos.display(),
+                frames = e.len(),
+                episodes = e.episodes(),
+                "expert frames loaded"
+            ),
+            None => tracing::info!(
+                reward = ?config.imitation.reward,
+                "no discriminator in the reward: no demonstrations loaded"
+            ),
+        }
+        let mut trainer = Trainer::new(config, expert, config.run.seed ^ 0x1EA2)?;
+        let mut stats = LearnerStats {
+            pid: std::process::id(),
+            ..LearnerStats::default()
+        };
+        if let Some(dir) = &files.checkpoint_dir
+            && agent::checkpoint::latest_checkpoint(dir).is_some()
+        {
+            let step = trainer.learner.restore(dir)?;
+            stats.resumed_from_step = step;
+            tracing::info!(step, dir = %dir.display(), "resumed from checkpoint");
+        }
+        if let Some(path) = &files.metrics {
+            trainer.write_metrics_to(path)?;
+        }
+        let blob_len = trainer.learner.blob_len();
+        let link = LearnerLink::<S>::open(run_id, config.d4pg.batch_size, blob_len)?;
+        stats.incarnation = link.incarnation();
+        tracing::info!(run_id = %run_id, blob_bytes = blob_len, "learner connected");
+        let now = Instant::now();
+        let mut process = Self {
+            trainer,
+            link,
+            stats,
+            files,
+            publish_every: config.learner.param_publish_interval.max(1),
+            checkpoint_every: config.learner.checkpoint_interval,
+            last_log: now,
+            last_stats: now,
+            wait_started: now,
+            last_request: now,
+        };
+        if process.trainer.learner.step() > 0 {
+            process.publish_params()?;
+        }
+        let step = process.trainer.learner.step();
+        process
+            .link
+            .request_batches(MAX_BATCH_CREDITS as u32, step)?;
+        Ok(process)
+    }
+
+    /// The learner's side of the run's services.
+    pub fn link(&self) -> &LearnerLink<S> {
+        &self.link
+    }
+
+    fn publish_params(&mut self) -> Result<(), TrainError> {
+        let step = self.trainer.learner.step();
+        let mut loan = self.link.loan_params(self.trainer.learner.blob_len())?;
+        self.trainer.learner.write_blob(loan.blob_mut())?;
+        let reached = self
+            .link
+            .publish_params(loan, step, agent::PARAM_BLOB_VERSION, step)?;
+        self.stats.param_versions_published += 1;
+        self.stats.last_param_version = step;
+        tracing::debug!(version = step, actors = reached, "parameters published");
+        Ok(())
+    }
+
+    /// One round: waits up to `wait` for a batch (None: none came); on one,
+    /// updates, sends the new priorities with one more credit, and publishes
+    /// parameters, checkpoints, logs and rewrites the stats file when due.
+    pub fn step(&mut self, wait: Duration) -> Result<Option<UpdateMetrics>, TrainError> {
+        let Some(sample) = self.link.recv_batch(wait)? else {
+            return Ok(None);
+        };
+        let wait_ms = self.wait_started.elapsed().as_secs_f64() * 1e3;
+        let update_started = Instant::now();
+        let view = sample.view()?;
+        let header = view.header;
+        let metrics = self.trainer.update(&view)?;
+        drop(sample);
+        let step = self.trainer.learner.step();
+        self.link
+            .send_priorities(header.batch_seq, self.trainer.priority_entries(), 1, step)?;
+        // A restarted actor gets the newest parameters (the channel's
+        // history) now, not at the next publication.
+        self.link.update_connections()?;
+        let update_ms = update_started.elapsed().as_secs_f64() * 1e3;
+        let stats = &mut self.stats;
+        stats.batches_received += 1;
+        stats.updates_this_run += 1;
+        stats.update_s += update_ms / 1e3;
+        stats.wait_s += wait_ms / 1e3;
+        self.trainer.log_metrics(&MetricsLine {
+            update: metrics,
+            time_s: self.trainer.elapsed_s(),
+            update_ms,
+            wait_ms,
+            batch_seq: header.batch_seq,
+            replay_size: header.replay_size,
+            replay_inserts: header.inserts,
+        })?;
+        if step.is_multiple_of(self.publish_every) {
+            self.publish_params()?;
+        }
+        if let Some(dir) = &self.files.checkpoint_dir
+            && self.checkpoint_every > 0
+            && step.is_multiple_of(self.checkpoint_every)
+        {
+            self.trainer.learner.save_checkpoint(dir)?;
+            self.stats.checkpoints_written += 1;
+        }
+        if self.last_log.elapsed() >= Duration::from_secs(10) {
+            self.last_log = Instant::now();
+            self.trainer.flush_metrics()?;
+            tracing::info!(
+                step,
+                critic_loss = metrics.critic_loss,
+                d_loss = metrics.d_loss,
+                d_accuracy_agent = metrics.d_accuracy_agent,
+                d_accuracy_expert = metrics.d_accuracy_expert,
+                mean_imitation_reward = metrics.mean_imitation_reward,
+                update_ms,
+                replay_size = header.replay_size,
+                "learning"
+            );
+        }
+        if self.last_stats.elapsed() >= Duration::from_secs(2) {
+            self.last_stats = Instant::now();
+            self.write_stats()?;
+        }
+        self.wait_started = Instant::now();
+        Ok(Some(metrics))
+    }
+
+    /// After a round without a batch: credits sent before the replay server
+    /// subscribed are lost (the channel keeps no history), so a learner
+    /// idle for a second asks again. The server caps credits at
+    /// [`MAX_BATCH_CREDITS`], so a repeated request never grants more
+    /// batches than that. (The lockstep mode opens the replay server first
+    /// and never needs it.)
+    pub fn ask_again_when_idle(&mut self) -> Result<(), TrainError> {
+        if self.wait_started.elapsed() >= Duration::from_secs(1)
+            && self.last_request.elapsed() >= Duration::from_secs(1)
+        {
+            let step = self.trainer.learner.step();
+            self.link.request_batches(MAX_BATCH_CREDITS as u32, step)?;
+            self.last_request = Instant::now();
+        }
+        Ok(())
+    }
+
+    fn write_stats(&mut self) -> Result<(), TrainError> {
+        if let Some(path) = &self.files.stats {
+            let stats = &mut self.stats;
+            stats.learner_steps = self.trainer.learner.step();
+            stats.uptime_s = self.trainer.elapsed_s();
+            stats.learner_steps_per_s = stats.updates_this_run as f64 / stats.uptime_s.max(1e-9);
+            write_json_atomic(path, stats)?;
+        }
+        Ok(())
+    }
+
+    /// Stops after the loop ended with `result`: on success a last
+    /// checkpoint (when this process made updates) and the final stats
+    /// record; after an error the last good checkpoint is kept.
+    pub fn finish(mut self, result: Result<(), TrainError>) -> Result<LearnerStats, TrainError> {
+        self.stats.learner_steps = self.trainer.learner.step();
+        self.stats.uptime_s = self.trainer.elapsed_s();
+        self.stats.learner_steps_per_s =
+            self.stats.updates_this_run as f64 / self.trainer.elapsed_s().max(1e-9);
+        self.trainer.flush_metrics()?;
+        match &result {
+            Ok(()) => {
+                if let Some(dir) = &self.files.checkpoint_dir
+                    && self.stats.updates_this_run > 0
+                {
+                    self.trainer.learner.save_checkpoint(dir)?;
+                    self.stats.checkpoints_written += 1;
+                }
+                self.stats.final_record = true;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "learner stopped; the last good checkpoint is kept")
+            }
+        }
+        if let Some(path) = &self.files.stats {
+            write_json_atomic(path, &self.stats)?;
+        }
+        tracing::info!(
+            learner_steps = self.stats.learner_steps,
+            param_versions = self.stats.param_versions_published,
+            "learner stopped"
+        );
+        result.map(|()| self.stats)
+    }
+}
+
+/// `learner train`: the whole process (also the body of `main`): the loop
+/// over [`LearnerProcess::step`] until SIGTERM / SIGINT or
+/// `learner.max_steps`.
 pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
     let mut config = Config::from_file(&args.config)?;
     if let Some(s) = args.max_steps {
@@ -408,181 +655,34 @@ pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
         .clone()
         .unwrap_or_else(|| PathBuf::from("runs").join(run_id.as_str()));
     std::fs::create_dir_all(&run_dir).map_err(io_err(&run_dir))?;
-
     let expert = expert_frames_for(&config)?;
     let backend = agent::select_backend(&config, config.learner.threads)?;
     tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
-    match &expert {
-        Some(e) => tracing::info!(
-            demos = %config.run.demos.display(),
-            frames = e.len(),
-            episodes = e.episodes(),
-            "expert frames loaded"
-        ),
-        None => tracing::info!(
-            reward = ?config.imitation.reward,
-            "no discriminator in the reward: no demonstrations loaded"
-        ),
-    }
-    let mut trainer = Trainer::new(&config, expert, config.run.seed ^ 0x1EA2)?;
-    let checkpoint_dir = run_dir.join("checkpoint");
-    let mut stats = LearnerStats {
-        pid: std::process::id(),
-        ..LearnerStats::default()
+    let files = LearnerFiles {
+        checkpoint_dir: Some(run_dir.join("checkpoint")),
+        metrics: Some(run_dir.join("metrics.jsonl")),
+        stats: args.stats.clone(),
     };
-    if agent::checkpoint::latest_checkpoint(&checkpoint_dir).is_some() {
-        let step = trainer.learner.restore(&checkpoint_dir)?;
-        stats.resumed_from_step = step;
-        tracing::info!(step, dir = %checkpoint_dir.display(), "resumed from checkpoint");
-    }
-    trainer.write_metrics_to(&run_dir.join("metrics.jsonl"))?;
-
-    let blob_len = trainer.learner.blob_len();
-    let link = LearnerLink::<ipc::Service>::open(&run_id, config.d4pg.batch_size, blob_len)?;
-    stats.incarnation = link.incarnation();
-    tracing::info!(run_id = %run_id, blob_bytes = blob_len, "learner connected");
-
-    let result = train_loop(
-        &mut trainer,
-        &link,
-        &config,
-        &checkpoint_dir,
-        args,
-        &mut stats,
-    );
-    stats.learner_steps = trainer.learner.step();
-    stats.uptime_s = trainer.elapsed_s();
-    trainer.flush_metrics()?;
-    match &result {
-        Ok(()) => {
-            if stats.updates_this_run > 0 {
-                trainer.learner.save_checkpoint(&checkpoint_dir)?;
-                stats.checkpoints_written += 1;
-            }
-            stats.final_record = true;
-        }
-        Err(e) => tracing::error!(error = %e, "learner stopped; the last good checkpoint is kept"),
-    }
-    if let Some(path) = &args.stats {
-        write_json_atomic(path, &stats)?;
-    }
-    tracing::info!(
-        learner_steps = stats.learner_steps,
-        param_versions = stats.param_versions_published,
-        "learner stopped"
-    );
-    result
-}
-
-fn publish_params(
-    trainer: &Trainer,
-    link: &LearnerLink<ipc::Service>,
-    stats: &mut LearnerStats,
-) -> Result<(), TrainError> {
-    let step = trainer.learner.step();
-    let mut loan = link.loan_params(trainer.learner.blob_len())?;
-    trainer.learner.write_blob(loan.blob_mut())?;
-    let reached = link.publish_params(loan, step, agent::PARAM_BLOB_VERSION, step)?;
-    stats.param_versions_published += 1;
-    stats.last_param_version = step;
-    tracing::debug!(version = step, actors = reached, "parameters published");
-    Ok(())
-}
-
-fn train_loop(
-    trainer: &mut Trainer,
-    link: &LearnerLink<ipc::Service>,
-    config: &Config,
-    checkpoint_dir: &Path,
-    args: &TrainArgs,
-    stats: &mut LearnerStats,
-) -> Result<(), TrainError> {
-    let publish_every = config.learner.param_publish_interval.max(1);
-    let checkpoint_every = config.learner.checkpoint_interval;
+    let mut process = LearnerProcess::<ipc::Service>::open(&config, expert, &run_id, files)?;
     let max_steps = config.learner.max_steps;
-    if trainer.learner.step() > 0 {
-        publish_params(trainer, link, stats)?;
-    }
-    link.request_batches(MAX_BATCH_CREDITS as u32, trainer.learner.step())?;
-    let mut last_log = Instant::now();
-    let mut last_stats = Instant::now();
-    let mut wait_started = Instant::now();
-    let mut last_request = Instant::now();
-    while !link.termination_requested() {
-        if max_steps > 0 && trainer.learner.step() >= max_steps {
+    let mut result = Ok(());
+    while !process.link().termination_requested() {
+        if max_steps > 0 && process.trainer.learner.step() >= max_steps {
             break;
         }
-        let Some(sample) = link.recv_batch(Duration::from_millis(100))? else {
-            // Credits sent before the replay server subscribed are lost
-            // (the channel keeps no history), so an idle learner asks
-            // again. The server caps credits at MAX_BATCH_CREDITS, so a
-            // repeated request never grants more batches than that.
-            if wait_started.elapsed() >= Duration::from_secs(1)
-                && last_request.elapsed() >= Duration::from_secs(1)
-            {
-                link.request_batches(MAX_BATCH_CREDITS as u32, trainer.learner.step())?;
-                last_request = Instant::now();
+        match process.step(Duration::from_millis(100)) {
+            Ok(Some(_)) => {}
+            Ok(None) => {
+                if let Err(e) = process.ask_again_when_idle() {
+                    result = Err(e);
+                    break;
+                }
             }
-            continue;
-        };
-        let wait_ms = wait_started.elapsed().as_secs_f64() * 1e3;
-        let update_started = Instant::now();
-        let view = sample.view()?;
-        let header = view.header;
-        let metrics = trainer.update(&view)?;
-        drop(sample);
-        let step = trainer.learner.step();
-        link.send_priorities(header.batch_seq, trainer.priority_entries(), 1, step)?;
-        // A restarted actor gets the newest parameters (the channel's
-        // history) now, not at the next publication.
-        link.update_connections()?;
-        let update_ms = update_started.elapsed().as_secs_f64() * 1e3;
-        stats.batches_received += 1;
-        stats.updates_this_run += 1;
-        stats.update_s += update_ms / 1e3;
-        stats.wait_s += wait_ms / 1e3;
-        trainer.log_metrics(&MetricsLine {
-            update: metrics,
-            time_s: trainer.elapsed_s(),
-            update_ms,
-            wait_ms,
-            batch_seq: header.batch_seq,
-            replay_size: header.replay_size,
-            replay_inserts: header.inserts,
-        })?;
-        if step.is_multiple_of(publish_every) {
-            publish_params(trainer, link, stats)?;
-        }
-        if checkpoint_every > 0 && step.is_multiple_of(checkpoint_every) {
-            trainer.learner.save_checkpoint(checkpoint_dir)?;
-            stats.checkpoints_written += 1;
-        }
-        if last_log.elapsed() >= Duration::from_secs(10) {
-            last_log = Instant::now();
-            trainer.flush_metrics()?;
-            tracing::info!(
-                step,
-                critic_loss = metrics.critic_loss,
-                d_loss = metrics.d_loss,
-                d_accuracy_agent = metrics.d_accuracy_agent,
-                d_accuracy_expert = metrics.d_accuracy_expert,
-                mean_imitation_reward = metrics.mean_imitation_reward,
-                update_ms,
-                replay_size = header.replay_size,
-                "learning"
-            );
-        }
-        if last_stats.elapsed() >= Duration::from_secs(2) {
-            last_stats = Instant::now();
-            if let Some(path) = &args.stats {
-                stats.learner_steps = step;
-                stats.uptime_s = trainer.elapsed_s();
-                stats.learner_steps_per_s = stats.updates_this_run as f64 / stats.uptime_s;
-                write_json_atomic(path, stats)?;
+            Err(e) => {
+                result = Err(e);
+                break;
             }
         }
-        wait_started = Instant::now();
     }
-    stats.learner_steps_per_s = stats.updates_this_run as f64 / trainer.elapsed_s().max(1e-9);
-    Ok(())
+    process.finish(result).map(|_| ())
 }

@@ -22,6 +22,10 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
 use std::fmt::Display;
 use std::mem::MaybeUninit;
 use std::sync::Arc;
@@ -49,7 +53,9 @@ const PAYLOAD_ALIGNMENT: usize = 8;
 const CONNECT_GRACE: Duration = Duration::from_millis(50);
 const EXTRA_NODES: usize = 16;
 
-/// Errors of the transport. Each names the service (or run id) it concerns.
+/// Errors of the transport. Each names the service (or run id) it concerns;
+/// iceoryx2's own error is the source (printed after a colon by the
+/// binaries' `{:#}`), typed: `downcast_ref` it to inspect the variant.
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
     #[error("invalid run id `{run_id}`: {reason}")]
@@ -66,28 +72,50 @@ pub enum TransportError {
         ours: u32,
         theirs: String,
     },
-    #[error("cannot create iceoryx2 node `{node}`: {message}")]
-    Node { node: String, message: String },
-    #[error("cannot open service `{service}`: {message}")]
-    OpenService { service: String, message: String },
-    #[error("cannot create {port} port on service `{service}`: {message}")]
+    #[error("cannot create iceoryx2 node `{node}`")]
+    Node {
+        node: String,
+        #[source]
+        source: IoxError,
+    },
+    #[error("cannot open service `{service}`")]
+    OpenService {
+        service: String,
+        #[source]
+        source: IoxError,
+    },
+    #[error("cannot create {port} port on service `{service}`")]
     CreatePort {
         service: String,
         port: &'static str,
-        message: String,
+        #[source]
+        source: IoxError,
     },
-    #[error("cannot loan {len} bytes on service `{service}`: {message}")]
+    #[error("cannot loan {len} bytes on service `{service}`")]
     Loan {
         service: String,
         len: usize,
-        message: String,
+        #[source]
+        source: IoxError,
     },
-    #[error("cannot send on service `{service}`: {message}")]
-    Send { service: String, message: String },
-    #[error("cannot receive on service `{service}`: {message}")]
-    Receive { service: String, message: String },
-    #[error("cannot wait on service `{service}`: {message}")]
-    Wait { service: String, message: String },
+    #[error("cannot send on service `{service}`")]
+    Send {
+        service: String,
+        #[source]
+        source: IoxError,
+    },
+    #[error("cannot receive on service `{service}`")]
+    Receive {
+        service: String,
+        #[source]
+        source: IoxError,
+    },
+    #[error("cannot wait on service `{service}`")]
+    Wait {
+        service: String,
+        #[source]
+        source: IoxError,
+    },
     #[error("frame of {got} bytes on service `{service}`, expected {expected}")]
     FrameLength {
         service: String,
@@ -97,6 +125,10 @@ pub enum TransportError {
     #[error(transparent)]
     Batch(#[from] BatchError),
 }
+
+/// The iceoryx2 error under a [`TransportError`], kept as its own type
+/// (`downcast_ref::<iceoryx2::port::ReceiveError>()` and so on).
+pub type IoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 fn msg(e: impl std::fmt::Debug) -> String {
     format!("{e:?}")
@@ -178,7 +210,7 @@ fn service_name(run_id: &RunId, channel: Channel) -> Result<(String, ServiceName
     let s = channel.service_name(run_id);
     let name = ServiceName::new(&s).map_err(|e| TransportError::OpenService {
         service: s.clone(),
-        message: msg(e),
+        source: e.into(),
     })?;
     Ok((s, name))
 }
@@ -206,7 +238,7 @@ fn check_version<S: Service>(
 ) -> Result<(), TransportError> {
     let details = S::details(name, config, pattern).map_err(|e| TransportError::OpenService {
         service: service.to_owned(),
-        message: msg(e),
+        source: e.into(),
     })?;
     let Some(details) = details else {
         return Ok(());
@@ -228,23 +260,52 @@ fn check_version<S: Service>(
     }
 }
 
+/// An open-or-create failure of iceoryx2 that may be a peer of another
+/// protocol version: attributes (the version) or payload types that do
+/// not match the running service's.
+trait OpenFailure: std::error::Error + Send + Sync + 'static {
+    fn incompatible(&self) -> bool;
+}
+
+impl OpenFailure for PublishSubscribeOpenOrCreateError {
+    fn incompatible(&self) -> bool {
+        matches!(
+            self,
+            PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                PublishSubscribeOpenError::IncompatibleAttributes
+                    | PublishSubscribeOpenError::IncompatibleTypes
+            )
+        )
+    }
+}
+
+impl OpenFailure for EventOpenOrCreateError {
+    fn incompatible(&self) -> bool {
+        matches!(
+            self,
+            EventOpenOrCreateError::EventOpenError(EventOpenError::IncompatibleAttributes)
+        )
+    }
+}
+
+/// The error of a failed open-or-create: [`TransportError::VersionMismatch`]
+/// where the running service speaks another version, else `OpenService`.
 fn open_error<S: Service>(
-    e: impl std::fmt::Debug,
+    e: impl OpenFailure,
     name: &ServiceName,
     service: &str,
     pattern: MessagingPattern,
     config: &Config,
     ours: u32,
 ) -> TransportError {
-    let message = msg(&e);
-    if (message.contains("IncompatibleAttributes") || message.contains("IncompatibleTypes"))
+    if e.incompatible()
         && let Err(v) = check_version::<S>(name, service, pattern, config, ours)
     {
         return v;
     }
     TransportError::OpenService {
         service: service.to_owned(),
-        message,
+        source: e.into(),
     }
 }
 
@@ -255,15 +316,70 @@ pub fn open_node<S: Service>(run_id: &RunId, role: &str) -> Result<Node<S>, Tran
     let node = format!("{}/{}", run_id.as_str(), role);
     let name = NodeName::new(&node).map_err(|e| TransportError::Node {
         node: node.clone(),
-        message: msg(e),
+        source: e.into(),
     })?;
-    NodeBuilder::new()
-        .name(&name)
-        .create::<S>()
-        .map_err(|e| TransportError::Node {
-            node,
-            message: msg(e),
-        })
+    let created =
+        NodeBuilder::new()
+            .name(&name)
+            .create::<S>()
+            .map_err(|e| TransportError::Node {
+                node,
+                source: e.into(),
+            })?;
+    let prefix =
+        String::from_utf8_lossy(Config::global_config().global.prefix.as_bytes()).into_owned();
+    restrict_global_segments(std::path::Path::new(SHM_DIR), &prefix);
+    Ok(created)
+}
+
+/// Where iceoryx2 keeps its POSIX shared memory on Linux.
+const SHM_DIR: &str = "/dev/shm";
+
+/// iceoryx2 0.10 creates its global management segment (its node-id
+/// counter, `<SHM_DIR>/<prefix>*.global_mgmt`) with mode 0666, and its
+/// config has no permission setting; every other file of a run is 0600
+/// or in a 0750 directory. The first node of a user on this host therefore
+/// takes the group and other bits off those segments it owns: another user
+/// can then neither read the counter nor write it (a write could hand two
+/// nodes one id and fail the next node's creation). Segments another user
+/// owns are left as they are, with a warning. Returns how many were changed.
+pub fn restrict_global_segments(dir: &std::path::Path, prefix: &str) -> usize {
+    use std::os::unix::fs::{MetadataExt, PermissionsExt};
+    let Ok(me) = std::fs::metadata("/proc/self").map(|m| m.uid()) else {
+        return 0;
+    };
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    let mut changed = 0;
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if !name.starts_with(prefix) || !name.ends_with(".global_mgmt") {
+            continue;
+        }
+        let Ok(meta) = entry.metadata() else { continue };
+        if meta.mode() & 0o077 == 0 {
+            continue;
+        }
+        if meta.uid() != me {
+            tracing::warn!(
+                file = %entry.path().display(),
+                owner = meta.uid(),
+                mode = format!("{:o}", meta.mode() & 0o777),
+                "iceoryx2's global segment belongs to another user and is open to others"
+            );
+            continue;
+        }
+        let mode = meta.mode() & 0o700;
+        match std::fs::set_permissions(entry.path(), std::fs::Permissions::from_mode(mode)) {
+            Ok(()) => changed += 1,
+            Err(e) => {
+                tracing::warn!(file = %entry.path().display(), error = %e, "cannot restrict iceoryx2's global segment")
+            }
+        }
+    }
+    changed
 }
 
 /// Removes the resources of dead nodes of this run (a crashed earlier run
@@ -290,7 +406,7 @@ pub fn cleanup_stale<S: Service>(run_id: &RunId) -> Result<u64, TransportError> 
     })
     .map_err(|e| TransportError::Node {
         node: format!("{prefix}*"),
-        message: msg(e),
+        source: e.into(),
     })?;
     if let Some(message) = failure {
         tracing::warn!(
@@ -516,11 +632,15 @@ fn open_event<S: Service>(
     })
 }
 
-fn port_err(service: &str, port: &'static str, e: impl std::fmt::Debug) -> TransportError {
+fn port_err(
+    service: &str,
+    port: &'static str,
+    e: impl std::error::Error + Send + Sync + 'static,
+) -> TransportError {
     TransportError::CreatePort {
         service: service.to_owned(),
         port,
-        message: msg(e),
+        source: e.into(),
     }
 }
 
@@ -534,17 +654,26 @@ fn shm_bytes(slice: &mut [MaybeUninit<u8>]) -> &mut [u8] {
     unsafe { &mut *(slice as *mut [MaybeUninit<u8>] as *mut [u8]) }
 }
 
+/// Waits up to `timeout` for notifications on `listener`; a zero timeout
+/// only takes what is pending (iceoryx2's `timed_wait` with a zero
+/// timeout blocks on its socket-pair events: a receive timeout of 0 is
+/// "none" there).
 fn wait_on<S: Service>(
     listener: &Listener<S>,
     timeout: Duration,
     service: &str,
 ) -> Result<u64, TransportError> {
-    match listener.timed_wait(|_| {}, timeout) {
+    let waited = if timeout.is_zero() {
+        listener.try_wait(|_| {})
+    } else {
+        listener.timed_wait(|_| {}, timeout)
+    };
+    match waited {
         Ok(n) => Ok(n),
         Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(0),
         Err(e) => Err(TransportError::Wait {
             service: service.to_owned(),
-            message: msg(e),
+            source: e.into(),
         }),
     }
 }
@@ -672,6 +801,38 @@ impl<S: Service> ActorLink<S> {
         insert_timeout: Duration,
         version: u32,
     ) -> Result<Self, TransportError> {
+        Self::open_with(run_id, actor_id, geometry, insert_timeout, version, None)
+    }
+
+    /// As [`ActorLink::open`] with a fixed `incarnation` instead of one
+    /// drawn from the process id and the clock: the lockstep mode, whose
+    /// actor's random stream (which mixes in the incarnation) must be the
+    /// same in every run of a seed.
+    pub fn open_with_incarnation(
+        run_id: &RunId,
+        actor_id: u32,
+        geometry: (u32, u32, u32),
+        insert_timeout: Duration,
+        incarnation: u64,
+    ) -> Result<Self, TransportError> {
+        Self::open_with(
+            run_id,
+            actor_id,
+            geometry,
+            insert_timeout,
+            PROTOCOL_VERSION,
+            Some(incarnation),
+        )
+    }
+
+    fn open_with(
+        run_id: &RunId,
+        actor_id: u32,
+        geometry: (u32, u32, u32),
+        insert_timeout: Duration,
+        version: u32,
+        incarnation: Option<u64>,
+    ) -> Result<Self, TransportError> {
         let node = open_node::<S>(run_id, &format!("actor-{actor_id}"))?;
         let t = open_transitions(&node, run_id, version)?;
         let p = open_params(&node, run_id)?;
@@ -708,11 +869,13 @@ impl<S: Service> ActorLink<S> {
             .notifier_builder()
             .create()
             .map_err(|e| port_err(&w.name, "notifier", e))?;
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos() as u64)
-            .unwrap_or(0);
-        let incarnation = (u64::from(std::process::id()) << 32) ^ nanos ^ u64::from(actor_id);
+        let incarnation = incarnation.unwrap_or_else(|| {
+            let nanos = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_nanos() as u64)
+                .unwrap_or(0);
+            (u64::from(std::process::id()) << 32) ^ nanos ^ u64::from(actor_id)
+        });
         if t.factory.dynamic_config().number_of_subscribers() > 0 {
             // A replay server is up: wake it so that it connects to this new
             // publisher before the first transitions could overflow the queue.
@@ -746,7 +909,7 @@ impl<S: Service> ActorLink<S> {
                 .map_err(|e| TransportError::Loan {
                     service: self.transitions_service.clone(),
                     len,
-                    message: msg(e),
+                    source: e.into(),
                 })?;
         let h = sample.user_header_mut();
         *h = TransitionHeader {
@@ -783,7 +946,7 @@ impl<S: Service> ActorLink<S> {
             Err(e) => {
                 return Err(TransportError::Send {
                     service: self.transitions_service.clone(),
-                    message: msg(e),
+                    source: e.into(),
                 });
             }
         };
@@ -815,7 +978,7 @@ impl<S: Service> ActorLink<S> {
                     .has_samples()
                     .map_err(|e| TransportError::Receive {
                         service: self.params_service.clone(),
-                        message: msg(e),
+                        source: e.into(),
                     })?;
                 if !more {
                     return Ok(newest);
@@ -831,7 +994,7 @@ impl<S: Service> ActorLink<S> {
                 Err(e) => {
                     return Err(TransportError::Receive {
                         service: self.params_service.clone(),
-                        message: msg(e),
+                        source: e.into(),
                     });
                 }
             }
@@ -906,7 +1069,11 @@ pub struct ReplayLink<S: Service> {
     stats: Publisher<S, ReplayStats, ()>,
     learner_wake: Notifier<S>,
     wake: Listener<S>,
-    names: [String; 5],
+    transitions_service: String,
+    priorities_service: String,
+    batches_service: String,
+    stats_service: String,
+    wake_service: String,
     termination: Termination,
     _factories: ReplayFactories<S>,
     node: Node<S>,
@@ -968,7 +1135,11 @@ impl<S: Service> ReplayLink<S> {
             stats,
             learner_wake,
             wake,
-            names: [t.name, p.name, b.name, s.name, rw.name],
+            transitions_service: t.name,
+            priorities_service: p.name,
+            batches_service: b.name,
+            stats_service: s.name,
+            wake_service: rw.name,
             termination: Termination::default(),
             _factories: (
                 t.factory, p.factory, b.factory, s.factory, rw.factory, lw.factory,
@@ -986,8 +1157,8 @@ impl<S: Service> ReplayLink<S> {
             // more to take until the held samples are released.
             Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => Ok(None),
             Err(e) => Err(TransportError::Receive {
-                service: self.names[0].clone(),
-                message: msg(e),
+                service: self.transitions_service.clone(),
+                source: e.into(),
             }),
         }
     }
@@ -1000,8 +1171,8 @@ impl<S: Service> ReplayLink<S> {
         self.transitions
             .update_connections()
             .map_err(|e| TransportError::Receive {
-                service: self.names[0].clone(),
-                message: msg(e),
+                service: self.transitions_service.clone(),
+                source: e.into(),
             })
     }
 
@@ -1011,8 +1182,8 @@ impl<S: Service> ReplayLink<S> {
             .receive()
             .map(|o| o.map(|sample| PrioritySample { sample }))
             .map_err(|e| TransportError::Receive {
-                service: self.names[1].clone(),
-                message: msg(e),
+                service: self.priorities_service.clone(),
+                source: e.into(),
             })
     }
 
@@ -1023,9 +1194,9 @@ impl<S: Service> ReplayLink<S> {
             .batches
             .loan_slice_uninit(len)
             .map_err(|e| TransportError::Loan {
-                service: self.names[2].clone(),
+                service: self.batches_service.clone(),
                 len,
-                message: msg(e),
+                source: e.into(),
             })?;
         *sample.user_header_mut() = BatchHeader {
             protocol_version: PROTOCOL_VERSION,
@@ -1041,8 +1212,8 @@ impl<S: Service> ReplayLink<S> {
         // SAFETY: every byte of the payload is initialised (see `shm_bytes`).
         let sample = unsafe { loan.sample.assume_init() };
         let n = sample.send().map_err(|e| TransportError::Send {
-            service: self.names[2].clone(),
-            message: msg(e),
+            service: self.batches_service.clone(),
+            source: e.into(),
         })?;
         let _ = self.learner_wake.notify();
         Ok(n)
@@ -1054,8 +1225,8 @@ impl<S: Service> ReplayLink<S> {
             .send_copy(*stats)
             .map(|_| ())
             .map_err(|e| TransportError::Send {
-                service: self.names[3].clone(),
-                message: msg(e),
+                service: self.stats_service.clone(),
+                source: e.into(),
             })
     }
 
@@ -1064,7 +1235,7 @@ impl<S: Service> ReplayLink<S> {
     /// A signal interrupting the wait is not an error (poll
     /// [`ReplayLink::termination_requested`]).
     pub fn wait(&self, timeout: Duration) -> Result<u64, TransportError> {
-        wait_on(&self.wake, timeout, &self.names[4])
+        wait_on(&self.wake, timeout, &self.wake_service)
     }
 
     /// The listener the server blocks on (to attach to a WaitSet).
@@ -1121,7 +1292,10 @@ pub struct LearnerLink<S: Service> {
     stats: Subscriber<S, ReplayStats, ()>,
     replay_wake: Notifier<S>,
     wake: Listener<S>,
-    names: [String; 4],
+    batches_service: String,
+    priorities_service: String,
+    params_service: String,
+    stats_service: String,
     termination: Termination,
     incarnation: u64,
     _factories: LearnerFactories<S>,
@@ -1205,7 +1379,10 @@ impl<S: Service> LearnerLink<S> {
             stats,
             replay_wake,
             wake,
-            names: [b.name, p.name, a.name, s.name],
+            batches_service: b.name,
+            priorities_service: p.name,
+            params_service: a.name,
+            stats_service: s.name,
             termination: Termination::default(),
             incarnation: {
                 let nanos = std::time::SystemTime::now()
@@ -1236,14 +1413,14 @@ impl<S: Service> LearnerLink<S> {
                 .receive()
                 .map(|o| o.map(|sample| BatchSample { sample }))
                 .map_err(|e| TransportError::Receive {
-                    service: self.names[0].clone(),
-                    message: msg(e),
+                    service: self.batches_service.clone(),
+                    source: e.into(),
                 })
         };
         if let Some(b) = receive()? {
             return Ok(Some(b));
         }
-        wait_on(&self.wake, timeout, &self.names[0])?;
+        wait_on(&self.wake, timeout, &self.batches_service)?;
         receive()
     }
 
@@ -1260,9 +1437,9 @@ impl<S: Service> LearnerLink<S> {
             .priorities
             .loan_slice_uninit(entries.len())
             .map_err(|e| TransportError::Loan {
-                service: self.names[1].clone(),
+                service: self.priorities_service.clone(),
                 len: entries.len(),
-                message: msg(e),
+                source: e.into(),
             })?;
         *sample.user_header_mut() = PriorityHeader {
             protocol_version: PROTOCOL_VERSION,
@@ -1274,8 +1451,8 @@ impl<S: Service> LearnerLink<S> {
             .write_from_slice(entries)
             .send()
             .map_err(|e| TransportError::Send {
-                service: self.names[1].clone(),
-                message: msg(e),
+                service: self.priorities_service.clone(),
+                source: e.into(),
             })?;
         let _ = self.replay_wake.notify();
         Ok(())
@@ -1287,9 +1464,9 @@ impl<S: Service> LearnerLink<S> {
             self.params
                 .loan_slice_uninit(blob_len)
                 .map_err(|e| TransportError::Loan {
-                    service: self.names[2].clone(),
+                    service: self.params_service.clone(),
                     len: blob_len,
-                    message: msg(e),
+                    source: e.into(),
                 })?;
         *sample.user_header_mut() = ParamsHeader {
             blob_len: blob_len as u64,
@@ -1316,8 +1493,8 @@ impl<S: Service> LearnerLink<S> {
         // SAFETY: every byte of the payload is initialised (see `shm_bytes`).
         let sample = unsafe { loan.sample.assume_init() };
         sample.send().map_err(|e| TransportError::Send {
-            service: self.names[2].clone(),
-            message: msg(e),
+            service: self.params_service.clone(),
+            source: e.into(),
         })
     }
 
@@ -1329,8 +1506,8 @@ impl<S: Service> LearnerLink<S> {
         self.params
             .update_connections()
             .map_err(|e| TransportError::Send {
-                service: self.names[2].clone(),
-                message: msg(e),
+                service: self.params_service.clone(),
+                source: e.into(),
             })
     }
 
@@ -1339,8 +1516,8 @@ impl<S: Service> LearnerLink<S> {
     pub fn replay_stats(&self) -> Result<Option<ReplayStats>, TransportError> {
         let mut newest = None;
         while let Some(s) = self.stats.receive().map_err(|e| TransportError::Receive {
-            service: self.names[3].clone(),
-            message: msg(e),
+            service: self.stats_service.clone(),
+            source: e.into(),
         })? {
             newest = Some(*s.payload());
         }
@@ -1389,7 +1566,7 @@ impl<S: Service> ReplayStatsReader<S> {
         let mut newest = None;
         while let Some(s) = self.stats.receive().map_err(|e| TransportError::Receive {
             service: self.name.clone(),
-            message: msg(e),
+            source: e.into(),
         })? {
             newest = Some(*s.payload());
         }

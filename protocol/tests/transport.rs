@@ -297,3 +297,73 @@ fn header_defaults_are_sane() {
     assert_eq!(h.discount, 1.0);
     assert!(h.d_score.is_nan());
 }
+
+/// iceoryx2 creates its global management segment with mode 0666: a node
+/// takes the group and other bits off those of its user (and of its
+/// prefix), and touches nothing else.
+#[test]
+fn global_segments_of_this_user_are_closed_to_others() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = std::env::temp_dir().join(format!("vima-global-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let make = |name: &str, mode: u32| {
+        let path = dir.join(name);
+        std::fs::write(&path, b"0123456789abcdef").unwrap();
+        std::fs::set_permissions(&path, std::fs::Permissions::from_mode(mode)).unwrap();
+        path
+    };
+    let global = make("iox2_9204dd_node.0_10_0.global_mgmt", 0o666);
+    let data = make("iox2_0354a2_1584.data", 0o644);
+    let foreign = make("other_9204dd_node.0_10_0.global_mgmt", 0o666);
+    let mode = |p: &std::path::Path| std::fs::metadata(p).unwrap().permissions().mode() & 0o777;
+    assert_eq!(
+        protocol::transport::restrict_global_segments(&dir, "iox2_"),
+        1
+    );
+    assert_eq!(mode(&global), 0o600);
+    assert_eq!(mode(&data), 0o644, "only the global segment is changed");
+    assert_eq!(
+        mode(&foreign),
+        0o666,
+        "another prefix is another installation's"
+    );
+    assert_eq!(
+        protocol::transport::restrict_global_segments(&dir, "iox2_"),
+        0
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A transport error is typed per operation and keeps iceoryx2's own error
+/// as its source: a third loan on an actor link (which allows two) is a
+/// `Loan` error naming the service, whose source is iceoryx2's
+/// `LoanError::ExceedsMaxLoans`.
+#[test]
+fn a_transport_error_keeps_the_iceoryx2_error_as_its_typed_source() {
+    use std::error::Error;
+    let id = run_id("typed");
+    let mut actor =
+        ActorLink::<local::Service>::open(&id, 0, (W, H, 3), Duration::from_millis(10)).unwrap();
+    let _a = actor.loan().unwrap();
+    let _b = actor.loan().unwrap();
+    let err = match actor.loan() {
+        Err(e) => e,
+        Ok(_) => panic!("a third loan must fail"),
+    };
+    let TransportError::Loan { service, .. } = &err else {
+        panic!("expected a Loan error, got {err:?}");
+    };
+    assert!(service.ends_with("actor_to_replay"), "{service}");
+    let source = err.source().expect("a source");
+    assert_eq!(
+        source.downcast_ref::<iceoryx2::port::LoanError>(),
+        Some(&iceoryx2::port::LoanError::ExceedsMaxLoans),
+        "{source:?}"
+    );
+    // Printed as the binaries print errors: the operation, then the cause.
+    let chain = format!("{err}: {source}");
+    assert!(
+        chain.contains("cannot loan") && chain.contains("ExceedsMaxLoans"),
+        "{chain}"
+    );
+}

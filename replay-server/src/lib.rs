@@ -6,9 +6,11 @@
 //! - [`rate_limiter`]: samples-per-insert with tolerance (Reverb's
 //!   `SampleToInsertRatio`).
 //! - [`table`]: the frame store, N-step assembly, eviction, sampling into a
-//!   batch payload, priority updates. Usable without any transport (the
-//!   learner's lockstep mode): `ReplayTable::insert` + `sample_batch`.
-//! - [`server`]: the process: `run::<ipc::Service>(config, run_id, options)`.
+//!   batch payload, priority updates (`ReplayTable::insert` +
+//!   `sample_batch` without a transport: the bench and the table's tests).
+//! - [`server`]: the process: `ReplayProcess::poll` is one round of its
+//!   loop (the binary's `run::<ipc::Service>(config, run_id, options)`,
+//!   and the learner's lockstep mode on `local::Service`).
 //! - [`bench`]: `replay-server bench`.
 
 pub mod bench;
@@ -18,5 +20,7 @@ pub mod sum_tree;
 pub mod table;
 
 pub use rate_limiter::RateLimiter;
-pub use server::{FinalStats, ReplayServer, ServerError, ServerOptions, run};
+pub use server::{
+    FinalStats, Progress, ReplayProcess, ReplayServer, ServerError, ServerOptions, run,
+};
 pub use table::{FrameCodec, InsertOutcome, ReplayTable, Sequencer, TableConfig, TableError};

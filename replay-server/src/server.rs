@@ -158,8 +158,8 @@ impl<S: Service> Staging<S> {
     }
 }
 
-/// The server state: table, limiter, counters. Driven by [`run`] over a
-/// [`ReplayLink`]; the pieces are public for the lockstep mode.
+/// The server state: table, limiter, counters. Driven by
+/// [`ReplayProcess::poll`] over a [`ReplayLink`].
 pub struct ReplayServer {
     pub table: ReplayTable,
     pub limiter: RateLimiter,
@@ -261,28 +261,6 @@ impl ReplayServer {
             self.table.update_priority(e.key, e.priority);
         }
         self.credits = (self.credits + u64::from(credits)).min(MAX_BATCH_CREDITS as u64);
-    }
-
-    /// For the single-process lockstep mode: samples one batch into `buf`
-    /// if the rate limiter allows it (no credits involved), with the
-    /// server's seeded generator. Read it with
-    /// `BatchView::new(&header, buf.as_bytes())`.
-    pub fn try_sample(
-        &mut self,
-        buf: &mut protocol::replay_to_learner::AlignedBuffer,
-    ) -> Result<Option<protocol::replay_to_learner::BatchHeader>, TableError> {
-        if !self.limiter.can_sample(self.batch_size as u64, self.size())
-            || self.table.action_dim() == 0
-        {
-            return Ok(None);
-        }
-        let header =
-            self.table
-                .sample_batch(&mut self.rng, self.batch_size, self.batch_seq, buf)?;
-        self.limiter.record_samples(self.batch_size as u64);
-        self.batch_seq += 1;
-        self.stats.batches_sampled += 1;
-        Ok(Some(header))
     }
 
     /// The counters as published.
@@ -399,99 +377,154 @@ fn write_stats(path: &Path, stats: &FinalStats) -> Result<(), ServerError> {
 /// each).
 const MAX_DRAIN: usize = 4096;
 
-/// Runs the server until SIGINT/SIGTERM (or `max_duration`), then returns
-/// the final counters (also written to `options.stats_path`).
-pub fn run<S: Service>(
-    config: &Config,
-    run_id: &RunId,
-    options: &ServerOptions,
-) -> Result<FinalStats, ServerError> {
-    let cleaned = protocol::transport::cleanup_stale::<S>(run_id)?;
-    if cleaned > 0 {
-        tracing::info!(
-            cleaned,
-            "removed resources of dead processes of this run id"
-        );
+/// What one [`ReplayProcess::poll`] did.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Progress {
+    /// Priority messages (and credits) applied.
+    pub priority_messages: usize,
+    /// Transitions taken off the actors' queues into the staging.
+    pub transitions_taken: usize,
+    /// Transitions inserted into the table (as the rate limiter allowed).
+    pub transitions_inserted: usize,
+    /// Batches sampled and sent to the learner.
+    pub batches_sent: usize,
+}
+
+impl Progress {
+    /// Whether anything happened (else the loop may wait for a wake-up).
+    pub fn any(&self) -> bool {
+        self.priority_messages
+            + self.transitions_taken
+            + self.transitions_inserted
+            + self.batches_sent
+            > 0
     }
-    let mut server = ReplayServer::new(config)?;
-    server.table.set_decode_threads(options.decode_threads);
-    match (&options.snapshot_path, options.restore) {
-        (Some(path), true) if path.exists() => {
-            let started = Instant::now();
-            server.restore_snapshot(path)?;
+}
+
+/// The replay server over its link: [`ReplayProcess::poll`] is one round of
+/// the process loop, the same in the `replay-server` binary ([`run`]) and
+/// in the learner's lockstep mode (which polls it between the actor's
+/// steps and the learner's updates, on iceoryx2's process-local service).
+pub struct ReplayProcess<S: Service> {
+    pub server: ReplayServer,
+    link: ReplayLink<S>,
+    staging: Staging<S>,
+    options: ServerOptions,
+    next_stats: Instant,
+    next_cleanup: Instant,
+}
+
+impl<S: Service> ReplayProcess<S> {
+    /// Frees what dead processes of `run_id` left, builds the server
+    /// (restoring the snapshot when `options` ask for it) and opens its
+    /// side of the run's services.
+    pub fn open(
+        config: &Config,
+        run_id: &RunId,
+        options: &ServerOptions,
+    ) -> Result<Self, ServerError> {
+        let cleaned = protocol::transport::cleanup_stale::<S>(run_id)?;
+        if cleaned > 0 {
             tracing::info!(
-                path = %path.display(),
-                frames = server.table.frames(),
-                items = server.table.items(),
-                seconds = started.elapsed().as_secs_f64(),
-                "replay snapshot restored"
+                cleaned,
+                "removed resources of dead processes of this run id"
             );
         }
-        (Some(path), true) => tracing::warn!(
-            path = %path.display(),
-            "no replay snapshot: the table starts empty"
-        ),
-        _ => {}
-    }
-    let frame_bytes = server.table.config().stacked_frame_bytes();
-    let max_batch = protocol::replay_to_learner::BatchLayout::new(
-        server.batch_size,
-        config.d4pg.n_step,
-        protocol::actor_to_replay::ACTION_CAPACITY,
-        frame_bytes,
-    )
-    .total_bytes;
-    let link = ReplayLink::<S>::open(run_id, max_batch)?;
-    tracing::info!(
-        run_id = run_id.as_str(),
-        capacity = config.replay.capacity,
-        n_step = config.d4pg.n_step,
-        batch_size = server.batch_size,
-        frame_bytes,
-        min_size = config.replay.min_size,
-        samples_per_insert = config.replay.samples_per_insert,
-        "replay server ready"
-    );
-    let deadline = options.max_duration.map(|d| Instant::now() + d);
-    let mut next_stats = Instant::now() + options.stats_interval;
-    let mut next_cleanup = Instant::now() + Duration::from_secs(1);
-    let mut staging = Staging::<S>::default();
-    loop {
-        if link.termination_requested() || deadline.is_some_and(|d| Instant::now() >= d) {
-            break;
+        let mut server = ReplayServer::new(config)?;
+        server.table.set_decode_threads(options.decode_threads);
+        match (&options.snapshot_path, options.restore) {
+            (Some(path), true) if path.exists() => {
+                let started = Instant::now();
+                server.restore_snapshot(path)?;
+                tracing::info!(
+                    path = %path.display(),
+                    frames = server.table.frames(),
+                    items = server.table.items(),
+                    seconds = started.elapsed().as_secs_f64(),
+                    "replay snapshot restored"
+                );
+            }
+            (Some(path), true) => tracing::warn!(
+                path = %path.display(),
+                "no replay snapshot: the table starts empty"
+            ),
+            _ => {}
         }
-        let mut progress = false;
+        let frame_bytes = server.table.config().stacked_frame_bytes();
+        let max_batch = protocol::replay_to_learner::BatchLayout::new(
+            server.batch_size,
+            config.d4pg.n_step,
+            protocol::actor_to_replay::ACTION_CAPACITY,
+            frame_bytes,
+        )
+        .total_bytes;
+        let link = ReplayLink::<S>::open(run_id, max_batch)?;
+        tracing::info!(
+            run_id = run_id.as_str(),
+            capacity = config.replay.capacity,
+            n_step = config.d4pg.n_step,
+            batch_size = server.batch_size,
+            frame_bytes,
+            min_size = config.replay.min_size,
+            samples_per_insert = config.replay.samples_per_insert,
+            "replay server ready"
+        );
+        Ok(Self {
+            server,
+            link,
+            staging: Staging::default(),
+            options: options.clone(),
+            next_stats: Instant::now() + options.stats_interval,
+            next_cleanup: Instant::now() + Duration::from_secs(1),
+        })
+    }
+
+    /// The server's side of the run's services.
+    pub fn link(&self) -> &ReplayLink<S> {
+        &self.link
+    }
+
+    /// One round: priorities and credits, then transitions as far as the
+    /// rate limiter lets them in, then one batch per outstanding credit;
+    /// the stats and the cleanup of dead processes when they are due.
+    pub fn poll(&mut self) -> Result<Progress, ServerError> {
+        let Self {
+            server,
+            link,
+            staging,
+            options,
+            next_stats,
+            next_cleanup,
+        } = self;
+        let mut progress = Progress::default();
         // Priorities and credits first: they unblock sampling.
         while let Some(p) = link.recv_priorities()? {
             if p.header().protocol_version == PROTOCOL_VERSION {
                 server.apply_priorities(p.entries(), p.header().credits);
             }
-            progress = true;
+            progress.priority_messages += 1;
         }
         // Transitions: refill the staging from every actor's queue once it
         // has run dry, then insert round-robin over the actors as far as the
         // limiter allows (bounded per round so batches are served promptly).
         // See [`Staging`].
-        let mut taken = 0;
         if staging.is_empty() {
-            while taken < MAX_DRAIN {
+            while progress.transitions_taken < MAX_DRAIN {
                 let Some(t) = link.recv_transition()? else {
                     break;
                 };
                 staging.push(t);
-                taken += 1;
+                progress.transitions_taken += 1;
             }
         }
-        let mut inserted = 0;
-        while inserted < 256 && server.insert_allowed() {
+        while progress.transitions_inserted < 256 && server.insert_allowed() {
             let Some(t) = staging.pop() else {
                 break;
             };
             server.insert(t.header(), t.frame());
-            inserted += 1;
+            progress.transitions_inserted += 1;
         }
-        progress |= taken > 0 || inserted > 0;
-        if taken == 0 && server.insert_blocked_since.is_some() {
+        if progress.transitions_taken == 0 && server.insert_blocked_since.is_some() {
             link.update_connections()?;
         }
         // Batches, one per outstanding credit.
@@ -517,11 +550,11 @@ pub fn run<S: Service>(
             } else {
                 server.stats.batches_sampled += 1;
             }
-            progress = true;
+            progress.batches_sent += 1;
         }
         let now = Instant::now();
-        if now >= next_stats {
-            next_stats = now + options.stats_interval;
+        if now >= *next_stats {
+            *next_stats = now + options.stats_interval;
             let s = server.stats();
             link.publish_stats(&s)?;
             tracing::info!(
@@ -542,40 +575,64 @@ pub fn run<S: Service>(
                 write_stats(path, &server.final_stats())?;
             }
         }
-        if now >= next_cleanup {
-            next_cleanup = now + Duration::from_secs(1);
+        if now >= *next_cleanup {
+            *next_cleanup = now + Duration::from_secs(1);
             let n = link.cleanup_dead_nodes();
             if n > 0 {
                 tracing::info!(cleaned = n, "freed the ports of dead processes");
             }
         }
-        if !progress {
-            link.wait(Duration::from_millis(20))?;
+        Ok(progress)
+    }
+
+    /// Stops: whatever actors already handed over is accounted for (the
+    /// staging and the queues are drained past the rate limiter, so that
+    /// published = received + lost), the final counters are published and
+    /// written, and the table is saved when `options` name a snapshot.
+    pub fn finish(mut self) -> Result<FinalStats, ServerError> {
+        while let Some(t) = self.staging.pop() {
+            self.server.insert(t.header(), t.frame());
+        }
+        while let Some(t) = self.link.recv_transition()? {
+            self.server.insert(t.header(), t.frame());
+        }
+        let final_stats = self.server.final_stats();
+        let _ = self.link.publish_stats(&final_stats.stats);
+        if let Some(path) = &self.options.stats_path {
+            write_stats(path, &final_stats)?;
+        }
+        if let Some(path) = &self.options.snapshot_path {
+            let started = Instant::now();
+            self.server.write_snapshot(path)?;
+            tracing::info!(
+                path = %path.display(),
+                frames = self.server.table.frames(),
+                seconds = started.elapsed().as_secs_f64(),
+                "replay snapshot written"
+            );
+        }
+        Ok(final_stats)
+    }
+}
+
+/// Runs the server until SIGINT/SIGTERM (or `max_duration`), then returns
+/// the final counters (also written to `options.stats_path`): the loop
+/// over [`ReplayProcess::poll`], waiting for a wake-up (or 20 ms) after a
+/// round that did nothing.
+pub fn run<S: Service>(
+    config: &Config,
+    run_id: &RunId,
+    options: &ServerOptions,
+) -> Result<FinalStats, ServerError> {
+    let mut process = ReplayProcess::<S>::open(config, run_id, options)?;
+    let deadline = options.max_duration.map(|d| Instant::now() + d);
+    loop {
+        if process.link().termination_requested() || deadline.is_some_and(|d| Instant::now() >= d) {
+            break;
+        }
+        if !process.poll()?.any() {
+            process.link().wait(Duration::from_millis(20))?;
         }
     }
-    // Whatever actors already handed over is accounted for: drain the
-    // staging and the queues past the rate limiter, so that published =
-    // received + lost.
-    while let Some(t) = staging.pop() {
-        server.insert(t.header(), t.frame());
-    }
-    while let Some(t) = link.recv_transition()? {
-        server.insert(t.header(), t.frame());
-    }
-    let final_stats = server.final_stats();
-    let _ = link.publish_stats(&final_stats.stats);
-    if let Some(path) = &options.stats_path {
-        write_stats(path, &final_stats)?;
-    }
-    if let Some(path) = &options.snapshot_path {
-        let started = Instant::now();
-        server.write_snapshot(path)?;
-        tracing::info!(
-            path = %path.display(),
-            frames = server.table.frames(),
-            seconds = started.elapsed().as_secs_f64(),
-            "replay snapshot written"
-        );
-    }
-    Ok(final_stats)
+    process.finish()
 }

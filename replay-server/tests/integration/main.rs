@@ -405,21 +405,39 @@ fn bad_config_is_a_one_line_error() {
     assert!(err.contains("samples_per_insert_tolerance"), "{err}");
 }
 
+/// The process loop's step function on iceoryx2's process-local service,
+/// as the learner's lockstep mode drives it: an actor link publishes, the
+/// server polls (priorities, inserts past the rate limiter, one batch per
+/// credit), a learner link takes the batches and sends priorities with a
+/// credit each. The same config gives the same batches, and every one went
+/// through the credits and the limiter.
 #[test]
-fn lockstep_server_without_transport_is_deterministic() {
-    use protocol::replay_to_learner::{AlignedBuffer, BatchView};
-    use replay_server::{ReplayServer, Sequencer};
+fn polling_the_replay_process_serves_the_same_batches_for_the_same_seed() {
+    use iceoryx2::prelude::local;
+    use replay_server::{ReplayProcess, ServerOptions};
     let dir = tempfile::tempdir().unwrap();
     let config = protocol::Config::from_file(config(dir.path())).unwrap();
-    let run = || {
-        let mut server = ReplayServer::new(&config).unwrap();
-        let mut seq = Sequencer::new(0, 7);
-        let mut buf = AlignedBuffer::default();
+    let run = |tag: &str| {
+        let id = run_id(tag);
+        let mut replay =
+            ReplayProcess::<local::Service>::open(&config, &id, &ServerOptions::default()).unwrap();
+        let learner = LearnerLink::<local::Service>::open(&id, 8, 64).unwrap();
+        let mut actor = ActorLink::<local::Service>::open_with_incarnation(
+            &id,
+            0,
+            (SIDE, SIDE, 3),
+            Duration::from_secs(1),
+            7,
+        )
+        .unwrap();
+        learner
+            .request_batches(MAX_BATCH_CREDITS as u32, 0)
+            .unwrap();
         let mut keys = Vec::new();
-        let frame = vec![3u8; (SIDE * SIDE * 3) as usize];
         for step in 0..200u32 {
             let t = step % 41;
-            let mut h = TransitionHeader {
+            let mut loan = actor.loan().unwrap();
+            *loan.header_mut() = TransitionHeader {
                 episode_id: u64::from(step / 41),
                 step: t,
                 flags: if t == 0 { flags::FIRST } else { 0 }
@@ -431,13 +449,14 @@ fn lockstep_server_without_transport_is_deterministic() {
                 action_dim: 9,
                 frame_width: SIDE,
                 frame_height: SIDE,
+                frame_channels: 3,
                 ..Default::default()
             };
-            seq.stamp(&mut h);
-            assert!(server.insert_allowed());
-            server.insert(&h, &frame);
-            if let Some(header) = server.try_sample(&mut buf).unwrap() {
-                let v = BatchView::new(&header, buf.as_bytes()).unwrap();
+            loan.frame_mut().fill((step % 251) as u8);
+            assert_eq!(actor.publish(loan).unwrap(), Delivery::Delivered);
+            replay.poll().unwrap();
+            while let Some(batch) = learner.recv_batch(Duration::ZERO).unwrap() {
+                let v = batch.view().unwrap();
                 keys.extend_from_slice(v.keys);
                 let entries: Vec<_> = v
                     .keys
@@ -448,13 +467,21 @@ fn lockstep_server_without_transport_is_deterministic() {
                         reserved: 0,
                     })
                     .collect();
-                server.apply_priorities(&entries, 0);
+                learner
+                    .send_priorities(v.header.batch_seq, &entries, 1, 0)
+                    .unwrap();
             }
         }
+        let stats = replay.finish().unwrap();
+        assert_eq!(stats.rate_limiter.samples, stats.stats.batches_sampled * 8);
+        assert!(
+            stats.stats.batches_sampled > 0,
+            "the limiter let batches through"
+        );
+        assert_eq!(keys.len() as u64, stats.stats.batches_sampled * 8);
         keys
     };
-    let (a, b) = (run(), run());
-    assert!(!a.is_empty(), "the limiter let batches through");
+    let (a, b) = (run("poll-a"), run("poll-b"));
     assert_eq!(a, b, "same config and seed, same samples");
 }
 
