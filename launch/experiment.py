@@ -504,15 +504,28 @@ class Runner:
         for arm in self.exp["arms"]:
             for seed in arm["seeds"]:
                 d = self.run_dir(arm, seed)
-                if not (d / "result.json").exists():
+                if not d.exists():
                     continue
+                finished = (d / "result.json").exists()
                 t = dest / arm["name"] / f"seed-{seed}"
                 t.mkdir(parents=True, exist_ok=True)
-                for name in ("result.json", "final_eval.json", "sittings.json", "eval.jsonl", "config.toml", "summary.json"):
+                # An unfinished run (to resume in a later sitting) publishes
+                # where it stands: its sittings and evaluation rounds.
+                names = ("result.json", "final_eval.json", "sittings.json", "eval.jsonl", "config.toml", "summary.json")
+                for name in names if finished else ("sittings.json", "eval.jsonl", "config.toml"):
                     if (d / name).exists():
                         shutil.copy2(d / name, t / name)
-                if (d / "policy").is_dir():
+                if finished and (d / "policy").is_dir():
                     shutil.copytree(d / "policy", t / "policy", dirs_exist_ok=True)
+                if any(d.glob("actor-*.episodes.jsonl")):
+                    # The paper's Figure 7b for the run: episode length, task and imitation reward.
+                    r = subprocess.run(
+                        [sys.executable, str(REPO / "launch/plot_training_dynamics.py"), str(d),
+                         str(t / "training_dynamics.png"), "--json", str(t / "training_dynamics.json")],
+                        capture_output=True, text=True,
+                    )
+                    if r.returncode != 0:
+                        log(f"  training dynamics of {d} not plotted: {r.stderr.strip()[-300:]}")
         log(f"published into {dest}")
 
     def interrupt(self, signum, _frame) -> None:

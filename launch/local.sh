@@ -215,7 +215,7 @@ start() {
 start_actor() {
     local k=$1 r=${restarts[actor-$1]:-0}
     start "actor-$k" "$bin/actor" run --config "$config" --run-id "$run_id" --actor-id "$k" \
-        --stats "$run_dir/actor-$k.r$r.stats.json"
+        --stats "$run_dir/actor-$k.r$r.stats.json" --episode-log "$run_dir/actor-$k.episodes.jsonl"
 }
 
 start_eval() {

@@ -5,10 +5,26 @@
 #      nn/tests/onednn.rs, every oneDNN layer against it; the binaries
 #      (learner, actor) on learner.backend = "auto", i.e. oneDNN bf16 where
 #      libdnnl.so.2 loads;
-#   3. the binaries' tests again with NN_BACKEND=faer: the faer path alone.
+#   3. the binaries' tests again with NN_BACKEND=faer: the faer path alone;
+#   4. two scripts on real short runs: launch/soak.sh (memory flat after a
+#      warm-up, no file left after teardown; 2 minutes of configs/smoke.toml)
+#      and, as root, launch/other-user-test.sh (a second Unix user can
+#      neither read, inject nor disturb a run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash launch/setup.sh
 cargo test --release --workspace
 echo "test.sh: the binaries' tests again on the faer backend (NN_BACKEND=faer)" >&2
 NN_BACKEND=faer cargo test --release -p system-tests -p learner -p actor
+cargo build --release -q -p actor -p learner -p replay-server
+echo "test.sh: launch/soak.sh on a 2-minute run of configs/smoke.toml" >&2
+soak_dir=$(mktemp -d /tmp/vima-soak.XXXXXX)
+bash launch/soak.sh --config configs/smoke.toml --actors 2 --minutes 2 --warmup-minutes 1 \
+    --capacity 2000 --every 5 --out "$soak_dir" --no-build
+rm -rf "$soak_dir"
+if [ "$(id -u)" = 0 ]; then
+    echo "test.sh: launch/other-user-test.sh (as root: a second user against a run)" >&2
+    bash launch/other-user-test.sh
+else
+    echo "test.sh: launch/other-user-test.sh skipped (needs root to create a user)" >&2
+fi

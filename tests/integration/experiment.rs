@@ -177,6 +177,9 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
             "final_eval.json",
             "eval.jsonl",
             "policy/policy.blob",
+            // The training actors' episode logs, plotted as the paper's Figure 7b.
+            "training_dynamics.png",
+            "training_dynamics.json",
         ] {
             assert!(d.join(name).is_file(), "{} missing", d.join(name).display());
         }
