@@ -14,6 +14,9 @@ debian_packages=(
     libgl1-mesa-dri     # llvmpipe itself
     python3-venv        # the PyTorch reference benchmark's virtual environment
     python3-pip         # pip, where python3 is Debian's own
+    procps              # pgrep: launch/soak.sh finds the run's processes
+    passwd              # useradd/userdel: launch/other-user-test.sh's second user
+    util-linux          # runuser: the same script acts as that user
 )
 python_packages=(
     mcap                  # official MCAP reader: demos are checked against it
