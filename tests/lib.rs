@@ -242,6 +242,17 @@ pub fn read_json(path: &Path) -> Option<Value> {
     serde_json::from_str(t.trim()).ok()
 }
 
+/// The last line of a command's stdout, parsed as JSON (the summary line
+/// the binaries end with); panics with the command's output otherwise.
+pub fn last_json_line(o: &Output) -> Value {
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let line = stdout
+        .lines()
+        .last()
+        .unwrap_or_else(|| panic!("no JSON line: {}", text(o)));
+    serde_json::from_str(line).unwrap_or_else(|e| panic!("{e}: {}", text(o)))
+}
+
 /// A u64 field of a JSON object (0 when absent).
 pub fn field(v: &Value, key: &str) -> u64 {
     v.get(key).and_then(Value::as_u64).unwrap_or(0)

@@ -410,8 +410,6 @@ pub struct LearnerProcess<S: iceoryx2::prelude::Service> {
     link: LearnerLink<S>,
     pub stats: LearnerStats,
     files: LearnerFiles,
-    publish_every: u64,
-    checkpoint_every: u64,
     last_log: Instant,
     last_stats: Instant,
     wait_started: Instant,
@@ -468,8 +466,6 @@ impl<S: iceoryx2::prelude::Service> LearnerProcess<S> {
             link,
             stats,
             files,
-            publish_every: config.learner.param_publish_interval.max(1),
-            checkpoint_every: config.learner.checkpoint_interval,
             last_log: now,
             last_stats: now,
             wait_started: now,
@@ -537,12 +533,15 @@ impl<S: iceoryx2::prelude::Service> LearnerProcess<S> {
             replay_size: header.replay_size,
             replay_inserts: header.inserts,
         })?;
-        if step.is_multiple_of(self.publish_every) {
+        let l = &self.trainer.learner.config().learner;
+        let (publish_every, checkpoint_every) =
+            (l.param_publish_interval.max(1), l.checkpoint_interval);
+        if step.is_multiple_of(publish_every) {
             self.publish_params()?;
         }
         if let Some(dir) = &self.files.checkpoint_dir
-            && self.checkpoint_every > 0
-            && step.is_multiple_of(self.checkpoint_every)
+            && checkpoint_every > 0
+            && step.is_multiple_of(checkpoint_every)
         {
             self.trainer.learner.save_checkpoint(dir)?;
             self.stats.checkpoints_written += 1;

@@ -4,7 +4,7 @@
 
 use std::process::Command;
 use std::time::Duration;
-use system_tests::{bin, fixture, run_bounded, text};
+use system_tests::{bin, fixture, last_json_line, run_bounded, text};
 
 #[test]
 fn behaviour_cloning_trains_writes_a_policy_and_actor_eval_runs_it() {
@@ -29,9 +29,7 @@ fn behaviour_cloning_trains_writes_a_policy_and_actor_eval_runs_it() {
         Duration::from_secs(240),
     );
     assert!(o.status.success(), "{}", text(&o));
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    let summary: serde_json::Value =
-        serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON");
+    let summary = last_json_line(&o);
     assert_eq!(summary["steps"], 30, "{summary}");
     for key in ["train_loss", "validation_loss"] {
         let v = summary[key].as_f64().unwrap_or(f64::NAN);
@@ -49,9 +47,7 @@ fn behaviour_cloning_trains_writes_a_policy_and_actor_eval_runs_it() {
         Duration::from_secs(240),
     );
     assert!(e.status.success(), "{}", text(&e));
-    let line = String::from_utf8_lossy(&e.stdout);
-    let eval: serde_json::Value =
-        serde_json::from_str(line.lines().last().expect("a JSON line")).expect("JSON");
+    let eval = last_json_line(&e);
     assert_eq!(eval["episodes"], 2, "{eval}");
     assert!(eval["mean_return"].as_f64().is_some(), "{eval}");
 }

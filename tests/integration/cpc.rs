@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
-use system_tests::{bin, fixture, quote, run_bounded, text, write_config};
+use system_tests::{bin, fixture, last_json_line, quote, run_bounded, text, write_config};
 
 /// The fixture's config with `features = "cpc"` and `cpc_checkpoint = dir`.
 fn cpc_config(dir: &Path, name: &str) -> PathBuf {
@@ -48,9 +48,7 @@ fn cpc_trains_on_the_demonstrations_and_writes_a_checkpoint() {
         Duration::from_secs(240),
     );
     assert!(o.status.success(), "{}", text(&o));
-    let stdout = String::from_utf8_lossy(&o.stdout);
-    let summary: serde_json::Value =
-        serde_json::from_str(stdout.lines().last().expect("a JSON line")).expect("JSON");
+    let summary = last_json_line(&o);
     assert_eq!(summary["steps"], 20, "{summary}");
     for key in ["train_loss", "validation_loss"] {
         let v = summary[key].as_f64().unwrap_or(f64::NAN);

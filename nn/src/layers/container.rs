@@ -72,19 +72,7 @@ impl Module for Sequential {
         }
         fused.clear();
         fused.resize(modules.len(), false);
-        let alpha = modules.get(1).and_then(|m| m.elu_alpha());
-        let (first, rest) = modules.split_first_mut().expect("not empty");
-        match alpha {
-            Some(alpha) if first.fuses_elu() => {
-                fused[1] = true;
-                let x = first.forward_elu(input, alpha);
-                forward_each(&mut rest[1..], x, &mut fused[2..])
-            }
-            _ => {
-                let x = first.forward(input);
-                forward_each(rest, x, &mut fused[1..])
-            }
-        }
+        forward_each(modules, input, fused).expect("not empty")
     }
 
     /// The first module reads the pixels (on oneDNN a convolution writes
@@ -99,7 +87,7 @@ impl Module for Sequential {
         fused.resize(modules.len(), false);
         let (first, rest) = modules.split_first_mut().expect("not empty");
         let x = first.forward_pixels(pixels, scratch);
-        forward_each(rest, x, &mut fused[1..])
+        forward_each(rest, x, &mut fused[1..]).unwrap_or(x)
     }
 
     /// As `infer` on [`Pixels::to_tensor`]'s tensor; on oneDNN the first
@@ -349,31 +337,33 @@ fn infer_chunked(
     }
 }
 
-/// `modules`' `forward` in order on `x`, an instance norm and the ELU after
-/// it in one pass; `fused[i]` (one per module) is set where module `i` ran
-/// so, inside module `i - 1`.
+/// `modules`' `forward` in order on `input`, an instance norm and the ELU
+/// after it in one pass; `fused[i]` (one per module) is set where module `i`
+/// ran so, inside module `i - 1`. The last output (None: no module).
 fn forward_each<'a>(
     mut rest: &'a mut [Box<dyn Module>],
-    mut x: &'a Tensor,
+    input: &Tensor,
     fused: &mut [bool],
-) -> &'a Tensor {
+) -> Option<&'a Tensor> {
+    let mut last: Option<&'a Tensor> = None;
     let mut i = 0;
     while let Some((first, tail)) = std::mem::take(&mut rest).split_first_mut() {
+        let x = last.unwrap_or(input);
         match tail.first().and_then(|m| m.elu_alpha()) {
             Some(alpha) if first.fuses_elu() => {
-                x = first.forward_elu(x, alpha);
+                last = Some(first.forward_elu(x, alpha));
                 fused[i + 1] = true;
                 rest = &mut tail[1..];
                 i += 2;
             }
             _ => {
-                x = first.forward(x);
+                last = Some(first.forward(x));
                 rest = tail;
                 i += 1;
             }
         }
     }
-    x
+    last
 }
 
 /// `modules`' `infer` in order on `x`, an instance norm and the ELU after
@@ -616,5 +606,32 @@ fn flatten_into(input: &Tensor, out: &mut [f32]) {
     match (input.layout, input.shape.as_slice()) {
         (Layout::Nhwc, &[n, c, h, w]) => crate::tensor::permute(&input.data, out, n, h * w, c),
         _ => out.copy_from_slice(&input.data),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::{Elu, InstanceNorm2d, Tanh};
+
+    /// The fusion is taken where an instance norm meets an ELU, and only
+    /// there: the ELU after the norm is marked as run inside it (so its own
+    /// backward is skipped), an ELU after another module runs on its own.
+    #[test]
+    fn a_norm_and_the_elu_after_it_run_as_one_module() {
+        let x = Tensor::from_vec(
+            [2, 3, 2, 2],
+            (0..24).map(|v| v as f32 / 7.0 - 1.5).collect(),
+        );
+        let mut chain = Sequential::new(vec![
+            Box::new(InstanceNorm2d::new("n", 3)),
+            Box::new(Elu::new()),
+            Box::new(Tanh::new()),
+            Box::new(Elu::new()),
+        ]);
+        chain.forward(&x);
+        assert_eq!(chain.fused, vec![false, true, false, false]);
+        let g = Tensor::from_vec([2, 3, 2, 2], vec![0.5; 24]);
+        assert_eq!(chain.backward(&g).shape, x.shape);
     }
 }

@@ -1,3 +1,4 @@
+use super::recurrent::{add_bias_grad, input_backward};
 use super::sigmoid;
 use crate::{Module, Param, Tensor, gemm, init};
 use rand::Rng;
@@ -299,49 +300,16 @@ impl Module for Gru {
                     true,
                 );
             }
-            if self.b_hh.trainable {
-                for row in self.grad_gh.chunks_exact(g) {
-                    for (gb, &d) in self.b_hh.grad.iter_mut().zip(row) {
-                        *gb += d;
-                    }
-                }
-            }
+            add_bias_grad(&mut self.b_hh, &self.grad_gh);
             std::mem::swap(&mut dh_carry, &mut dh_prev);
         }
-        let rows = t_len * batch;
-        if self.w_ih.trainable {
-            gemm(
-                &mut self.w_ih.grad,
-                g,
-                i_dim,
-                rows,
-                &self.grad_gi,
-                true,
-                &self.input.data,
-                false,
-                true,
-            );
-        }
-        if self.b_ih.trainable {
-            for row in self.grad_gi.chunks_exact(g) {
-                for (gb, &d) in self.b_ih.grad.iter_mut().zip(row) {
-                    *gb += d;
-                }
-            }
-        }
-        self.grad_in.resize(&self.input.shape);
-        gemm(
-            &mut self.grad_in.data,
-            rows,
-            i_dim,
-            g,
+        input_backward(
+            &mut self.w_ih,
+            &mut self.b_ih,
             &self.grad_gi,
-            false,
-            &self.w_ih.value,
-            false,
-            false,
-        );
-        &self.grad_in
+            &self.input,
+            &mut self.grad_in,
+        )
     }
 
     fn visit_params(&self, f: &mut dyn FnMut(&Param)) {

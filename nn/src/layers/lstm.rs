@@ -1,3 +1,4 @@
+use super::recurrent::{add_bias_grad, input_backward};
 use super::sigmoid;
 use crate::{Module, Param, Tensor, gemm, init};
 use rand::Rng;
@@ -273,45 +274,15 @@ impl Module for Lstm {
             }
             std::mem::swap(&mut self.dh, &mut dh_next);
         }
-        let rows = t_len * batch;
-        if self.w_ih.trainable {
-            gemm(
-                &mut self.w_ih.grad,
-                g,
-                i_dim,
-                rows,
-                &self.grad_pre,
-                true,
-                &self.input.data,
-                false,
-                true,
-            );
-        }
-        for row in self.grad_pre.chunks_exact(g) {
-            if self.b_ih.trainable {
-                for (gb, &d) in self.b_ih.grad.iter_mut().zip(row) {
-                    *gb += d;
-                }
-            }
-            if self.b_hh.trainable {
-                for (gb, &d) in self.b_hh.grad.iter_mut().zip(row) {
-                    *gb += d;
-                }
-            }
-        }
-        self.grad_in.resize(&self.input.shape);
-        gemm(
-            &mut self.grad_in.data,
-            rows,
-            i_dim,
-            g,
+        // pre = x W_ih^T + b_ih + h W_hh^T + b_hh: both biases take grad_pre.
+        add_bias_grad(&mut self.b_hh, &self.grad_pre);
+        input_backward(
+            &mut self.w_ih,
+            &mut self.b_ih,
             &self.grad_pre,
-            false,
-            &self.w_ih.value,
-            false,
-            false,
-        );
-        &self.grad_in
+            &self.input,
+            &mut self.grad_in,
+        )
     }
 
     fn visit_params(&self, f: &mut dyn FnMut(&Param)) {

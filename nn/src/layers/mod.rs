@@ -7,6 +7,7 @@ mod gru;
 mod linear;
 mod lstm;
 mod norm;
+mod recurrent;
 
 pub(crate) use activation::sigmoid;
 pub use activation::{Elu, Sigmoid, Tanh};
