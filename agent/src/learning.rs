@@ -307,6 +307,26 @@ pub struct Learner {
 const ADAM_BETAS: (f32, f32) = (0.9, 0.999);
 const ADAM_EPS: f32 = 1e-8;
 
+/// Whether an update computes D (and D_goal) on every next state of a
+/// batch with these `steps` (`[B]`) and actor scores (`[B, N]`), and so reads
+/// every next frame (`Batch::next_obs`). When it does not (no discriminator
+/// in the reward, or `imitation.reward_from_actor_scores` with a finite
+/// score at every step), it reads only each item's bootstrap frame, that of
+/// its last step.
+pub fn scores_next_states(cfg: &Config, steps: &[u32], actor_scores: &[f32]) -> bool {
+    let kind = cfg.imitation.reward;
+    if !uses_discriminator(kind) {
+        return false;
+    }
+    let n = cfg.d4pg.n_step;
+    let actor_scored = !uses_goal_discriminator(kind)
+        && cfg.imitation.reward_from_actor_scores
+        && steps.iter().enumerate().all(|(s, &k)| {
+            (0..k as usize).all(|j| actor_scores.get(s * n + j).is_some_and(|v| v.is_finite()))
+        });
+    !actor_scored
+}
+
 fn check_len(name: &'static str, expected: usize, got: usize) -> Result<(), AgentError> {
     if expected == got {
         Ok(())
@@ -755,12 +775,7 @@ impl Learner {
         //    (each frame's score is the same per-sample computation); or,
         //    with imitation.reward_from_actor_scores, the actors' own scores
         //    when every step of the batch has one.
-        let actor_scored = use_d
-            && !use_goal
-            && cfg.imitation.reward_from_actor_scores
-            && (0..b).all(|s| {
-                (0..batch.steps[s] as usize).all(|k| batch.actor_scores[s * n + k].is_finite())
-            });
+        let actor_scored = use_d && !scores_next_states(cfg, batch.steps, batch.actor_scores);
         if actor_scored {
             buf.d_next[..b * n].copy_from_slice(&batch.actor_scores[..b * n]);
         }

@@ -38,6 +38,15 @@ pub struct BenchReport {
     pub update_ms: f64,
     /// Fastest update.
     pub update_ms_min: f64,
+    /// On oneDNN bf16, the baseline timed in the same run, each of its
+    /// updates right after one of the above: median and fastest update
+    /// with every layer boundary an f32 tensor (`nn::without_staging`: no
+    /// norm writes bf16 straight into the next convolution's input). Null
+    /// elsewhere (nothing is staged there).
+    pub unstaged_update_ms: Option<f64>,
+    pub unstaged_update_ms_min: Option<f64>,
+    /// `unstaged_update_ms / update_ms`.
+    pub staging_speedup: Option<f64>,
     /// Timed updates.
     pub updates: usize,
     /// Critic loss of the last update (a sanity figure).
@@ -147,11 +156,22 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
         "learner bench: profile {}, batch {b}, {}x{} frames, {} threads, warm-up {warm_ms:.1} ms, timing {iters} updates",
         options.profile, config.env.image_size, config.env.image_size, config.learner.threads
     );
+    let baseline = nn::current_backend() == (nn::Backend::OneDnn, nn::Precision::Bf16);
+    if baseline {
+        // The baseline's primitives are made outside the timing too.
+        nn::without_staging(|| learner.update(&batch.as_batch(), &expert, &goal))?;
+    }
     let flops_before = nn::flops();
     let mut times = Vec::with_capacity(iters);
+    let mut unstaged = Vec::with_capacity(iters);
     let mut last = None;
     let mut phases = PhaseTimes::default();
     for _ in 0..iters {
+        if baseline {
+            let t = Instant::now();
+            nn::without_staging(|| learner.update(&batch.as_batch(), &expert, &goal))?;
+            unstaged.push(t.elapsed().as_secs_f64() * 1e3);
+        }
         let t = Instant::now();
         last = Some(learner.update(&batch.as_batch(), &expert, &goal)?);
         times.push(t.elapsed().as_secs_f64() * 1e3);
@@ -168,9 +188,12 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
             *sum += x / iters as f64;
         }
     }
-    let gflop_per_update = (nn::flops() - flops_before) as f64 / iters as f64 / 1e9;
+    let runs = if baseline { 2 * iters } else { iters };
+    let gflop_per_update = (nn::flops() - flops_before) as f64 / runs as f64 / 1e9;
     times.sort_by(f64::total_cmp);
+    unstaged.sort_by(f64::total_cmp);
     let update_ms = times[times.len() / 2];
+    let unstaged_ms = unstaged.get(unstaged.len() / 2).copied();
     let gflops = gflop_per_update / (update_ms / 1e3);
     let (roof_f32, roof_bf16) = match nn::onednn_available() {
         Ok(_) => (
@@ -195,6 +218,9 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
         critic_params,
         update_ms,
         update_ms_min: times[0],
+        unstaged_update_ms: unstaged_ms,
+        unstaged_update_ms_min: unstaged.first().copied(),
+        staging_speedup: unstaged_ms.map(|u| u / update_ms),
         updates: iters,
         last_critic_loss: last.map_or(f32::NAN, |m| m.critic_loss),
         phases,
@@ -218,6 +244,12 @@ pub fn run_bench_with(config: &Config, options: &BenchOptions) -> anyhow::Result
         "learner bench: update {:.1} ms (median of {iters}, min {:.1} ms)",
         report.update_ms, report.update_ms_min
     );
+    if let (Some(u), Some(umin)) = (unstaged_ms, unstaged.first()) {
+        eprintln!(
+            "learner bench: baseline with f32 between all layers (interleaved): {u:.1} ms (min {umin:.1} ms); staging x{:.3}",
+            u / update_ms
+        );
+    }
     eprintln!(
         "learner bench: phases (mean ms): D(s') on next states {:.1}, target {:.1}, expert features {:.1}, policy {:.1}, critic {:.1}, D {:.1}, apply {:.1}",
         phases.next_state_scores_ms,

@@ -322,7 +322,7 @@ impl Trainer {
     pub fn update(&mut self, view: &BatchView<'_>) -> Result<UpdateMetrics, TrainError> {
         let config = self.learner.config();
         batch::check_shape(view, config)?;
-        batch::fill(view, config.d4pg.discount, &mut self.buffers);
+        batch::fill(view, config, &mut self.buffers);
         if let Some(expert) = &self.expert {
             expert.sample(&mut self.rng, &mut self.expert_buf);
             if !self.goal_buf.is_empty() {

@@ -106,6 +106,28 @@ pub(crate) fn sum(x: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + rest.iter().sum::<f32>()
 }
 
+/// `sum(x^2)` in f64, over 16 interleaved partial sums (the order is fixed,
+/// so the result is the same on every run and CPU; one running sum would
+/// wait on each add). Under [`dispatch`] for the wide registers.
+pub(crate) fn sum_sq_f64(x: &[f32]) -> f64 {
+    dispatch(
+        #[inline(always)]
+        || {
+            let mut acc = [0.0f64; 16];
+            let chunks = x.chunks_exact(16);
+            let rest = chunks.remainder();
+            for c in chunks {
+                for i in 0..16 {
+                    let v = f64::from(c[i]);
+                    acc[i] += v * v;
+                }
+            }
+            let tail: f64 = rest.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+            acc.iter().sum::<f64>() + tail
+        },
+    )
+}
+
 /// `sum((x - mean)^2)`.
 #[inline(always)]
 pub(crate) fn sum_sq_dev(x: &[f32], mean: f32) -> f32 {
@@ -194,8 +216,139 @@ pub(crate) fn bytes_to_unit_bf16(src: &[u8], dst: &mut [u16]) {
     });
 }
 
+/// The bf16 bits of `x` as oneDNN's f32-to-bf16 conversion gives them on a
+/// CPU with AVX-512-BF16 (`vcvtneps2bf16`): rounded to nearest even, a
+/// denormal read as a zero of its sign, a NaN kept quiet. Branch-free, so
+/// it vectorises: layers write their output straight into a bf16
+/// primitive's input with it ([`crate::Module::elu_into_bf16`]).
+#[inline(always)]
+pub(crate) fn f32_to_bf16(x: f32) -> u16 {
+    let bits = x.to_bits();
+    let abs = bits & 0x7fff_ffff;
+    let rounded = (bits.wrapping_add(0x7fff + ((bits >> 16) & 1)) >> 16) as u16;
+    let quiet_nan = ((bits >> 16) | 0x0040) as u16;
+    let signed_zero = ((bits >> 16) & 0x8000) as u16;
+    if abs > 0x7f80_0000 {
+        quiet_nan
+    } else if abs < 0x0080_0000 {
+        signed_zero
+    } else {
+        rounded
+    }
+}
+
+/// `dst[i] = f32_to_bf16(src[i])`: on a CPU with AVX-512-BF16 by its
+/// conversion instruction (16 values at a time), else one value at a time.
+///
+/// # Panics
+/// When the slices differ in length.
+pub(crate) fn f32s_to_bf16(src: &[f32], dst: &mut [u16]) {
+    assert_eq!(src.len(), dst.len(), "f32s_to_bf16: slice lengths differ");
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512bf16") {
+        // SAFETY: the CPU has AVX-512F and AVX-512-BF16 (checked above).
+        unsafe { f32s_to_bf16_avx512(src, dst) };
+        return;
+    }
+    for (d, &v) in dst.iter_mut().zip(src) {
+        *d = f32_to_bf16(v);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+fn f32s_to_bf16_avx512(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::{__m256i, _mm256_storeu_si256, _mm512_cvtneps_pbh, _mm512_loadu_ps};
+    let whole = src.len() / 16 * 16;
+    for (s, d) in src[..whole]
+        .chunks_exact(16)
+        .zip(dst[..whole].chunks_exact_mut(16))
+    {
+        // SAFETY: 16 f32 to read and 16 u16 to write, unaligned access.
+        unsafe {
+            let v = _mm512_loadu_ps(s.as_ptr());
+            let b: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
+            _mm256_storeu_si256(d.as_mut_ptr() as *mut __m256i, b);
+        }
+    }
+    for (d, &v) in dst[whole..].iter_mut().zip(&src[whole..]) {
+        *d = f32_to_bf16(v);
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn sum_of_squares_in_f64_matches_the_running_sum() {
+        for len in [0usize, 1, 15, 16, 17, 1000, 4099] {
+            let x: Vec<f32> = (0..len)
+                .map(|i| ((i * 7919) % 1013) as f32 * 0.01 - 5.0)
+                .collect();
+            let want: f64 = x.iter().map(|&v| f64::from(v) * f64::from(v)).sum();
+            let got = super::sum_sq_f64(&x);
+            assert!(
+                (got - want).abs() <= 1e-12 * want.max(1.0),
+                "len {len}: {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn slices_become_bf16_as_one_value_does() {
+        // Special values and random bit patterns, a length with a tail: on
+        // a CPU with AVX-512-BF16 the instruction agrees with f32_to_bf16.
+        let mut bits: Vec<u32> = vec![
+            0x3f80_8000,
+            0x3f81_8000,
+            0x3f80_8001,
+            0x3f80_7fff,
+            0x0000_0001,
+            0x807f_ffff,
+            0x7f7f_ffff,
+            0x7f80_0000,
+            0xff80_0000,
+            0x7f80_0001,
+            0xffff_ffff,
+            0x0080_0000,
+            0x8000_0000,
+            0,
+        ];
+        let mut x = 0x1234_5678u32;
+        for _ in 0..1000 {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            bits.push(x);
+        }
+        let src: Vec<f32> = bits.iter().map(|&b| f32::from_bits(b)).collect();
+        let mut dst = vec![0u16; src.len()];
+        super::f32s_to_bf16(&src, &mut dst);
+        for (i, (&v, &d)) in src.iter().zip(&dst).enumerate() {
+            assert_eq!(d, super::f32_to_bf16(v), "{i}: {:#010x}", v.to_bits());
+        }
+    }
+
+    #[test]
+    fn f32_becomes_bf16_as_the_hardware_converts() {
+        use super::f32_to_bf16 as b;
+        // Ties go to even; halfway and above round up.
+        assert_eq!(b(f32::from_bits(0x3f80_8000)), 0x3f80);
+        assert_eq!(b(f32::from_bits(0x3f81_8000)), 0x3f82);
+        assert_eq!(b(f32::from_bits(0x3f80_8001)), 0x3f81);
+        assert_eq!(b(f32::from_bits(0x3f80_7fff)), 0x3f80);
+        assert_eq!(b(1.0), 0x3f80);
+        assert_eq!(b(-2.0), 0xc000);
+        // Denormals are read as zeros of their sign.
+        assert_eq!(b(f32::from_bits(0x0000_0001)), 0x0000);
+        assert_eq!(b(f32::from_bits(0x807f_ffff)), 0x8000);
+        // The largest finite rounds to infinity; infinities and NaNs stay.
+        assert_eq!(b(f32::MAX), 0x7f80);
+        assert_eq!(b(f32::INFINITY), 0x7f80);
+        assert_eq!(b(f32::NEG_INFINITY), 0xff80);
+        assert_eq!(b(f32::from_bits(0x7f80_0001)), 0x7fc0);
+        assert_eq!(b(f32::from_bits(0xffff_ffff)), 0xffff);
+    }
+
     #[test]
     fn pixels_become_the_nearest_bf16_ties_to_even() {
         let src: Vec<u8> = (0..=255).collect();

@@ -143,6 +143,65 @@ pub trait Module: Send {
         None
     }
 
+    /// `forward_elu` (`train`) or `infer_elu`, its output written as bf16
+    /// bits (rounded to nearest even, as oneDNN converts f32) into `out`, in `input`'s layout, instead of into a tensor of the
+    /// module's own: for a module after the ELU that reads bf16 from a
+    /// buffer it lends ([`Module::staged_input`]). After a training call the
+    /// next `backward` is what it is after `forward_elu`, bit for bit. Only
+    /// called where [`Module::fuses_elu`] is true (the default panics).
+    fn elu_into_bf16(&mut self, input: &Tensor, alpha: f32, out: &mut [u16], train: bool) {
+        let _ = (input, alpha, out, train);
+        panic!("elu_into_bf16: this module fuses no ELU (see Module::fuses_elu)")
+    }
+
+    /// The buffer this module's next `forward` (`train`) or `infer` on an
+    /// NHWC input of `dims` would convert that input into, when it is bf16
+    /// in the input's own layout: the module before it may write its output
+    /// there ([`Module::elu_into_bf16`]) and call [`Module::run_staged`]
+    /// instead, so no f32 tensor is written and converted between the two.
+    /// A oneDNN bf16 convolution lends its primitive's input; None by
+    /// default (and on faer, in f32, or inside [`crate::without_staging`]).
+    fn staged_input(&mut self, dims: &[usize], train: bool) -> Option<&mut [u16]> {
+        let _ = (dims, train);
+        None
+    }
+
+    /// `forward` (`train`) or `infer` of the NHWC input of `dims` written
+    /// into [`Module::staged_input`]'s buffer: the output (and, in
+    /// training, the state for `backward`) that `forward` or `infer` gives
+    /// for that input. Only called right after `staged_input` of the same
+    /// `dims` and `train` returned a buffer (the default panics).
+    fn run_staged(&mut self, dims: &[usize], train: bool) -> &Tensor {
+        let _ = (dims, train);
+        panic!("run_staged: this module lends no input (see Module::staged_input)")
+    }
+
+    /// For the last `forward`: the buffer its `backward` would convert the
+    /// output gradient into, when that is bf16 in the output's layout (NHWC):
+    /// the module after it may write the gradient there
+    /// ([`Module::backward_into_bf16`]) and call [`Module::backward_staged`]
+    /// instead of `backward`. A oneDNN bf16 convolution lends it; None by
+    /// default.
+    fn staged_grad_output(&mut self) -> Option<&mut [u16]> {
+        None
+    }
+
+    /// `backward` of the output gradient written into
+    /// [`Module::staged_grad_output`]'s buffer. Only called right after
+    /// that returned a buffer (the default panics).
+    fn backward_staged(&mut self) -> &Tensor {
+        panic!("backward_staged: this module lends no gradient buffer")
+    }
+
+    /// `backward`, with dL/dinput written as bf16 bits (rounded to nearest
+    /// even) into `out`, in the input's layout, instead of into a tensor of
+    /// the module's own; the parameter gradients accumulate as usual. Only
+    /// called where [`Module::fuses_elu`] is true (the default panics).
+    fn backward_into_bf16(&mut self, grad_output: &Tensor, out: &mut [u16]) {
+        let _ = (grad_output, out);
+        panic!("backward_into_bf16: not an instance norm (see Module::fuses_elu)")
+    }
+
     /// Visits every parameter, in a fixed order.
     fn visit_params(&self, f: &mut dyn FnMut(&Param));
 

@@ -65,17 +65,24 @@ impl Adam {
             let bc2 = 1.0 - (b2 as f64).powi(s.step.min(i32::MAX as u64) as i32);
             let step_size = (lr as f64 / bc1) as f32;
             let inv_sqrt_bc2 = (1.0 / bc2.sqrt()) as f32;
-            for (((w, &g), m), v) in p
-                .value
-                .iter_mut()
-                .zip(&p.grad)
-                .zip(s.m.iter_mut())
-                .zip(s.v.iter_mut())
-            {
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *w -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
-            }
+            // Under the CPU dispatch for wide registers; the same IEEE
+            // operations in the same order, so the same bits.
+            crate::kernels::dispatch(
+                #[inline(always)]
+                || {
+                    for (((w, &g), m), v) in p
+                        .value
+                        .iter_mut()
+                        .zip(&p.grad)
+                        .zip(s.m.iter_mut())
+                        .zip(s.v.iter_mut())
+                    {
+                        *m = b1 * *m + (1.0 - b1) * g;
+                        *v = b2 * *v + (1.0 - b2) * g * g;
+                        *w -= step_size * *m / (v.sqrt() * inv_sqrt_bc2 + eps);
+                    }
+                },
+            )
         });
     }
 
@@ -172,11 +179,7 @@ pub fn global_grad_norm(modules: &[&dyn Module]) -> f32 {
 fn add_squared_grads(module: &dyn Module, sum: &mut f64) {
     module.visit_params(&mut |p| {
         if p.trainable {
-            *sum += p
-                .grad
-                .iter()
-                .map(|&g| f64::from(g) * f64::from(g))
-                .sum::<f64>();
+            *sum += crate::kernels::sum_sq_f64(&p.grad);
         }
     });
 }
@@ -199,9 +202,10 @@ pub fn clip_grad_global_norm_many(modules: &mut [&mut dyn Module], max_norm: f32
         for m in modules.iter_mut() {
             m.visit_params_mut(&mut |p| {
                 if p.trainable {
-                    for g in &mut p.grad {
-                        *g *= scale;
-                    }
+                    crate::kernels::dispatch(
+                        #[inline(always)]
+                        || p.grad.iter_mut().for_each(|g| *g *= scale),
+                    );
                 }
             });
         }

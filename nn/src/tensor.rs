@@ -151,9 +151,11 @@ pub(crate) fn permute(src: &[f32], dst: &mut [f32], n: usize, a: usize, b: usize
         .zip(dst.chunks_exact_mut(a * b))
         .take(n)
     {
-        for i in 0..a {
-            for j in 0..b {
-                d[j * a + i] = s[i * b + j];
+        // Each destination row is a strided column of the source (no index
+        // checks in the loop).
+        for (j, row) in d.chunks_exact_mut(a).enumerate() {
+            for (v, &x) in row.iter_mut().zip(s[j..].iter().step_by(b)) {
+                *v = x;
             }
         }
     }

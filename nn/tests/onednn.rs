@@ -394,3 +394,78 @@ fn kernels_are_named() {
         "{names:?}"
     );
 }
+
+#[test]
+fn norms_writing_bf16_into_the_next_convolution_change_no_bit() {
+    if !have_onednn() {
+        return;
+    }
+    let _threads = lock_threads();
+    set_threads(2);
+    // The pixel encoder of configs/walker-pixels.toml, narrower: each norm
+    // and its ELU before a convolution write bf16 straight into that
+    // convolution's input (the last one before Flatten cannot).
+    let make = || -> Box<dyn Module> {
+        let mut r = ChaCha8Rng::seed_from_u64(31);
+        let mut n0 = InstanceNorm2d::new("n0", 16);
+        n0.weight.value = (0..16).map(|i| 0.5 + 0.1 * i as f32).collect();
+        n0.bias.value = (0..16).map(|i| 0.05 * i as f32 - 0.4).collect();
+        Box::new(Sequential::new(vec![
+            Box::new(Conv2d::new("c0", 9, 16, 2, &mut r).with_input_grad(false)),
+            Box::new(n0),
+            Box::new(Elu::new()),
+            Box::new(Conv2d::new("c1", 16, 32, 2, &mut r)),
+            Box::new(InstanceNorm2d::new("n1", 32)),
+            Box::new(Elu::new()),
+            Box::new(Conv2d::new("c2", 32, 32, 1, &mut r)),
+            Box::new(InstanceNorm2d::new("n2", 32)),
+            Box::new(Elu::new()),
+            Box::new(Flatten::new()),
+            Box::new(Linear::new("fc", 32 * 8 * 8, 8, &mut r)),
+        ]))
+    };
+    for n in [5, infer_chunk() + 3] {
+        let mut r = ChaCha8Rng::seed_from_u64(n as u64 + 100);
+        let bytes: Vec<u8> = (0..n * 32 * 32 * 9).map(|_| r.random()).collect();
+        let px = Pixels::new(&bytes, n, 32, 32, 9);
+        let x = {
+            let mut x = Tensor::default();
+            px.to_tensor(&mut x);
+            x.to_layout(Layout::Nhwc)
+        };
+        let (staged, plain, runs) = with_backend(Backend::OneDnn, Precision::Bf16, || {
+            let before = staged_runs();
+            let (mut a, mut b) = (make(), make());
+            let staged = (pixel_pass(a.as_mut(), px, true), pass(a.as_mut(), &x, 9));
+            let runs = staged_runs() - before;
+            let plain =
+                without_staging(|| (pixel_pass(b.as_mut(), px, true), pass(b.as_mut(), &x, 9)));
+            (staged, plain, runs)
+        })
+        .unwrap();
+        // Per pass (two per model): c1 and c2 read a staged input in the
+        // forward and in each inference chunk, and c0, c1, c2 a staged
+        // output gradient in the backward. Other tests may add to the count.
+        let chunks = if n > infer_chunk() {
+            n.div_ceil(infer_chunk())
+        } else {
+            1
+        };
+        let expected = 2 * (2 + 2 * chunks + 3) as u64;
+        assert!(
+            runs >= expected,
+            "batch {n}: {runs} staged runs, expected {expected}"
+        );
+        for (label, s, p) in [
+            ("pixels", &staged.0, &plain.0),
+            ("tensor", &staged.1, &plain.1),
+        ] {
+            assert_eq!(s.out, p.out, "batch {n}, {label}: forward");
+            assert_eq!(s.inferred, p.inferred, "batch {n}, {label}: infer");
+            assert_eq!(s.grad_in, p.grad_in, "batch {n}, {label}: input gradient");
+            assert_eq!(s.grads, p.grads, "batch {n}, {label}: gradients");
+            assert!(s.grads.iter().any(|&g| g != 0.0), "batch {n}, {label}");
+        }
+    }
+    set_threads(1);
+}

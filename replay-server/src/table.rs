@@ -524,11 +524,16 @@ impl ReplayTable {
         };
         let slot = &mut self.slots[i];
         self.frame_bytes_stored -= slot.frame.capacity() as u64;
+        // A slot's buffer is reused while it fits this frame with at most
+        // an eighth to spare, and replaced by one of exactly this frame's
+        // size otherwise. A buffer that only grew would ratchet up to the
+        // largest frame its slot ever held: while the policy changed, the
+        // 30-minute soak's replay server grew 29.7% after the table filled
+        // (docs/soak/README.md). The stats count this capacity.
+        if !fits_frame(slot.frame.capacity(), n) {
+            slot.frame = Vec::with_capacity(n);
+        }
         slot.frame.clear();
-        // Buffers only grow, and exactly: a slot keeps the size of the
-        // largest frame it has held, so the steady state allocates nothing
-        // (the stats count this capacity, not the frame lengths).
-        slot.frame.reserve_exact(n);
         slot.frame.extend_from_slice(&self.scratch[..n]);
         self.frame_bytes_stored += slot.frame.capacity() as u64;
         self.frames_in_store += 1;
@@ -857,6 +862,12 @@ impl ReplayTable {
         self.sample_into(rng, &mut view)?;
         Ok(header)
     }
+}
+
+/// Whether a frame buffer of `capacity` bytes serves a frame of `len`
+/// bytes: it holds it with at most an eighth to spare.
+fn fits_frame(capacity: usize, len: usize) -> bool {
+    capacity >= len && capacity - len <= len / 8
 }
 
 /// Writes `k` consecutive frames (`frames`, oldest first, each of pixels

@@ -273,6 +273,41 @@ fn interleaved_actors_keep_their_own_chains() {
 }
 
 #[test]
+fn frame_buffers_shrink_when_frames_compress_better() {
+    // Incompressible frames first, then frames of one value: once the ring
+    // has wrapped, the slots hold buffers the size of the new frames, not
+    // of the largest each slot ever held.
+    let capacity = 10;
+    let mut t = ReplayTable::new(cfg(capacity, 3, FrameCodec::Lz4)).unwrap();
+    let mut a = Actor::new(0);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let noisy: Vec<Vec<u8>> = (0..capacity)
+        .map(|_| (0..FB).map(|_| rand::Rng::random::<u8>(&mut rng)).collect())
+        .collect();
+    for (step, f) in noisy.iter().enumerate() {
+        let h = a.header(0, step as u32, 0, 1.0);
+        assert!(matches!(t.insert(&h, f), InsertOutcome::Stored { .. }));
+    }
+    let noisy_bytes = t.frame_bytes_stored();
+    assert!(
+        noisy_bytes >= (capacity * FB) as u64,
+        "noise does not compress"
+    );
+    let flat = vec![7u8; FB];
+    for step in capacity..2 * capacity {
+        let h = a.header(0, step as u32, 0, 1.0);
+        assert!(matches!(t.insert(&h, &flat), InsertOutcome::Stored { .. }));
+    }
+    let flat_len = lz4_flex::block::compress(&flat).len() as u64;
+    assert!(flat_len * 2 < FB as u64, "{flat_len} bytes for a flat frame");
+    let held = t.frame_bytes_stored();
+    assert!(
+        held <= capacity as u64 * (flat_len + flat_len / 8),
+        "{held} bytes held for {capacity} frames of {flat_len} (noise held {noisy_bytes})"
+    );
+}
+
+#[test]
 fn eviction_removes_items_and_keeps_the_rest_consistent() {
     let capacity = 10;
     let mut t = ReplayTable::new(cfg(capacity, 3, FrameCodec::Lz4)).unwrap();

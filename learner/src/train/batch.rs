@@ -4,8 +4,10 @@
 //! (`s_t, s_{t+1} .. s_{t+N}`, see `protocol::replay_to_learner`); the
 //! agent takes `s_t` of every item in one array and the next states in
 //! another. [`fill`] copies the shared-memory sample into preallocated
-//! [`BatchBuffers`] (one memcpy per frame, no allocation) and computes the
-//! bootstrap discount `gamma^k * prod_{i<k} d_i` of every item.
+//! [`BatchBuffers`] (one memcpy per frame, no allocation; of the next
+//! states only the bootstrap frame when the update reads no other,
+//! `agent::learning::scores_next_states`) and computes the bootstrap
+//! discount `gamma^k * prod_{i<k} d_i` of every item.
 
 use super::TrainError;
 use agent::BatchBuffers;
@@ -42,22 +44,17 @@ pub fn check_shape(view: &BatchView<'_>, config: &Config) -> Result<(), TrainErr
     Ok(())
 }
 
-/// Copies `view` into `out` (shaped by `BatchBuffers::zeros` for the same
-/// config; [`check_shape`] first).
-pub fn fill(view: &BatchView<'_>, gamma: f32, out: &mut BatchBuffers) {
+/// Copies `view` into `out` (shaped by `BatchBuffers::zeros` for `config`;
+/// [`check_shape`] first). Of the next states, only each item's bootstrap
+/// frame is copied when the update will read no other
+/// (`agent::learning::scores_next_states`); the other slots keep what they
+/// held.
+pub fn fill(view: &BatchView<'_>, config: &Config, out: &mut BatchBuffers) {
     let l = &view.layout;
     let (b, n, f) = (l.batch_size, l.n_step, l.frame_bytes);
+    let gamma = config.d4pg.discount;
     for item in 0..b {
-        out.obs[item * f..(item + 1) * f].copy_from_slice(view.frame(item, 0));
         let k = (view.steps[item] as usize).clamp(1, n);
-        for j in 0..n {
-            // Past the item's k steps the replay server sends zeros; the
-            // agent ignores those entries, but repeat the bootstrap frame as
-            // its docs suggest.
-            let src = view.frame(item, (j + 1).min(k));
-            let at = (item * n + j) * f;
-            out.next_obs[at..at + f].copy_from_slice(src);
-        }
         let discounts = &view.discounts[item * n..item * n + k];
         let survive: f32 = discounts.iter().product();
         out.bootstrap_discount[item] = gamma.powi(k as i32) * survive;
@@ -71,6 +68,20 @@ pub fn fill(view: &BatchView<'_>, gamma: f32, out: &mut BatchBuffers) {
         .copy_from_slice(&view.dense_rewards[..b * n]);
     out.importance_weights.copy_from_slice(&view.weights[..b]);
     out.actor_scores.copy_from_slice(&view.d_scores[..b * n]);
+    let every_next = agent::learning::scores_next_states(config, &out.steps, &out.actor_scores);
+    for item in 0..b {
+        out.obs[item * f..(item + 1) * f].copy_from_slice(view.frame(item, 0));
+        let k = out.steps[item] as usize;
+        // Past the item's k steps the replay server sends zeros; the agent
+        // ignores those entries, but repeat the bootstrap frame as its docs
+        // suggest.
+        let js = if every_next { 0..n } else { k - 1..k };
+        for j in js {
+            let src = view.frame(item, (j + 1).min(k));
+            let at = (item * n + j) * f;
+            out.next_obs[at..at + f].copy_from_slice(src);
+        }
+    }
 }
 
 #[cfg(test)]
@@ -115,7 +126,8 @@ mod tests {
         let view = BatchView::new(&header, buf.as_bytes()).unwrap();
         check_shape(&view, &config).unwrap();
         let mut out = BatchBuffers::zeros(&config);
-        fill(&view, 0.9, &mut out);
+        config.d4pg.discount = 0.9;
+        fill(&view, &config, &mut out);
         assert!(out.obs[..f].iter().all(|&p| p == 0));
         assert!(out.obs[f..].iter().all(|&p| p == 10));
         let next = |item: usize, j: usize| out.next_obs[(item * 3 + j) * f];
@@ -127,6 +139,17 @@ mod tests {
         assert_eq!(out.steps, vec![3, 2]);
         assert_eq!(out.importance_weights, vec![1.0, 0.5]);
         assert_eq!(out.sparse_rewards[2], 1.0);
+
+        // A reward without D: the update reads each item's bootstrap frame
+        // alone, and only that one is copied.
+        config.imitation.reward = protocol::config::RewardKind::Dense;
+        let mut out = BatchBuffers::zeros(&config);
+        fill(&view, &config, &mut out);
+        let next = |item: usize, j: usize| out.next_obs[(item * 3 + j) * f];
+        assert_eq!([next(0, 0), next(0, 1), next(0, 2)], [0, 0, 3]);
+        assert_eq!([next(1, 0), next(1, 1), next(1, 2)], [0, 12, 0]);
+        assert!(out.obs[f..].iter().all(|&p| p == 10));
+        assert!((out.bootstrap_discount[0] - 0.729).abs() < 1e-6);
     }
 
     #[test]

@@ -121,10 +121,28 @@ impl Module for Sequential {
             .expect("the first module always runs");
         let (head, tail) = modules.split_at_mut(last);
         let mut g = tail[0].backward(grad_output);
-        for (i, m) in head.iter_mut().enumerate().rev() {
-            if ran(i) {
-                g = m.backward(g);
+        let mut before = head.iter_mut().enumerate().rev().peekable();
+        while let Some((i, m)) = before.next() {
+            if !ran(i) {
+                continue;
             }
+            // A norm that ran its ELU: when the module before it lends its
+            // output-gradient buffer in bf16 (a oneDNN bf16 convolution),
+            // the norm writes its input gradient straight there.
+            if !ran(i + 1)
+                && m.fuses_elu()
+                && g.layout == Layout::Nhwc
+                && before
+                    .peek_mut()
+                    .is_some_and(|(j, prev)| ran(*j) && prev.staged_grad_output().is_some())
+            {
+                let (_, prev) = before.next().expect("peeked");
+                let buf = prev.staged_grad_output().expect("peeked");
+                m.backward_into_bf16(g, buf);
+                g = prev.backward_staged();
+                continue;
+            }
+            g = m.backward(g);
         }
         g
     }
@@ -250,6 +268,12 @@ impl Sequential {
                 .expect("not empty");
             match alpha {
                 Some(alpha) if first.fuses_elu() => {
+                    if lends_bf16(&mut tail[1..], x, false) {
+                        let (y, after) = elu_into_next(first, x, alpha, &mut tail[1..], false);
+                        last = Some(y);
+                        rest = after;
+                        continue;
+                    }
                     last = Some(first.infer_elu(x, alpha));
                     rest = &mut tail[1..];
                 }
@@ -351,8 +375,15 @@ fn forward_each<'a>(
         let x = last.unwrap_or(input);
         match tail.first().and_then(|m| m.elu_alpha()) {
             Some(alpha) if first.fuses_elu() => {
-                last = Some(first.forward_elu(x, alpha));
                 fused[i + 1] = true;
+                if lends_bf16(&mut tail[1..], x, true) {
+                    let (y, after) = elu_into_next(first, x, alpha, &mut tail[1..], true);
+                    last = Some(y);
+                    rest = after;
+                    i += 3;
+                    continue;
+                }
+                last = Some(first.forward_elu(x, alpha));
                 rest = &mut tail[1..];
                 i += 2;
             }
@@ -372,6 +403,10 @@ fn infer_each<'a>(mut rest: &'a mut [Box<dyn Module>], mut x: &'a Tensor) -> &'a
     while let Some((first, tail)) = std::mem::take(&mut rest).split_first_mut() {
         match tail.first().and_then(|m| m.elu_alpha()) {
             Some(alpha) if first.fuses_elu() => {
+                if lends_bf16(&mut tail[1..], x, false) {
+                    (x, rest) = elu_into_next(first, x, alpha, &mut tail[1..], false);
+                    continue;
+                }
                 x = first.infer_elu(x, alpha);
                 rest = &mut tail[1..];
             }
@@ -382,6 +417,35 @@ fn infer_each<'a>(mut rest: &'a mut [Box<dyn Module>], mut x: &'a Tensor) -> &'a
         }
     }
     x
+}
+
+/// Whether the first of `after` (the module after a norm's ELU) lends its
+/// input in bf16 for the norm's output `x` ([`Module::staged_input`]; a
+/// oneDNN bf16 convolution), for `forward` (`train`) or `infer`.
+fn lends_bf16(after: &mut [Box<dyn Module>], x: &Tensor, train: bool) -> bool {
+    x.layout == Layout::Nhwc
+        && after
+            .first_mut()
+            .is_some_and(|next| next.staged_input(&x.shape, train).is_some())
+}
+
+/// Where [`lends_bf16`] said yes: the norm (with its ELU fused) writes its
+/// output into the next module's bf16 input and that module runs on it
+/// (`forward` when `train`, else `infer`). Returns that module's output and
+/// the modules after it.
+fn elu_into_next<'a>(
+    norm: &mut Box<dyn Module>,
+    x: &Tensor,
+    alpha: f32,
+    after: &'a mut [Box<dyn Module>],
+    train: bool,
+) -> (&'a Tensor, &'a mut [Box<dyn Module>]) {
+    let (next, rest) = after.split_first_mut().expect("lends_bf16 saw it");
+    let buf = next
+        .staged_input(&x.shape, train)
+        .expect("lends_bf16 said it lends");
+    norm.elu_into_bf16(x, alpha, buf, train);
+    (next.run_staged(&x.shape, train), rest)
 }
 
 /// A residual connection `x + f(x)`; `f` must keep the shape.

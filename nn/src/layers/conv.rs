@@ -209,15 +209,16 @@ impl Conv2d {
         }
     }
 
-    /// The backward pass of a forward that ran on oneDNN.
-    fn backward_dnnl(&mut self, grad_output: &Tensor) {
+    /// The backward pass of a forward that ran on oneDNN (`grad_output`
+    /// None: staged, [`Module::staged_grad_output`]).
+    fn backward_dnnl(&mut self, grad_output: Option<&Tensor>) {
         let plan = self.dnnl_train.as_ref().expect("the forward made it");
         self.scratch.resize_with(1, Scratch::default);
         let s = &mut self.scratch[0];
         s.weight_grad.resize(self.weight.len(), 0.0);
         s.bias_grad.resize(self.bias.len(), 0.0);
         plan.backward(
-            &grad_output.data,
+            grad_output.map(|g| &g.data[..]),
             &self.weight.value,
             &mut self.grad_in.data,
             &mut s.weight_grad,
@@ -256,6 +257,13 @@ impl Conv2d {
             &self.bias.value,
             &mut self.inferred.data,
         );
+    }
+
+    /// The FLOPs and input-gradient buffer of the last forward's backward.
+    fn start_backward(&mut self) {
+        let g = self.geometry;
+        crate::count_flops(self.macs(&g) * if self.input_grad { 2 } else { 1 });
+        self.grad_in.resize(&[g.n, g.c, g.h, g.w]);
     }
 
     /// The input `[n, c, h, w]` of a forward: its geometry, FLOPs and
@@ -397,10 +405,9 @@ impl Module for Conv2d {
             self.weight.name
         );
         let (k, p) = (g.c * 9, g.pixels());
-        crate::count_flops(self.macs(&g) * if self.input_grad { 2 } else { 1 });
-        self.grad_in.resize(&[g.n, g.c, g.h, g.w]);
+        self.start_backward();
         if self.dnnl_forward {
-            self.backward_dnnl(grad_output);
+            self.backward_dnnl(Some(grad_output));
             return &self.grad_in;
         }
         let (_, per) = Self::split(g.n);
@@ -538,6 +545,75 @@ impl Module for Conv2d {
 
     fn infer_per_sample(&self) -> bool {
         true
+    }
+
+    /// On oneDNN in bf16, the primitive's input buffer for `dims`, when it
+    /// is plain NHWC bf16 (the primitives for `dims` are made here if
+    /// they were not).
+    fn staged_input(&mut self, dims: &[usize], train: bool) -> Option<&mut [u16]> {
+        if !crate::onednn::staging() {
+            return None;
+        }
+        let &[n, c, h, w] = dims else {
+            return None;
+        };
+        if c != self.in_ch {
+            return None;
+        }
+        let precision = crate::onednn::Precision::Bf16;
+        let shape = self.dnnl_shape(n, h, w, Layout::Nhwc);
+        if train {
+            if !matches!(&self.dnnl_train, Some(t) if t.shape == shape && t.precision() == precision)
+            {
+                self.dnnl_train = Some(ConvTrain::new(shape, precision, self.input_grad));
+            }
+            self.dnnl_train.as_mut().expect("made above").staged_src()
+        } else {
+            crate::onednn::cached_plan(
+                &mut self.dnnl_infer,
+                |p| p.shape == shape && p.precision() == precision,
+                || ConvInfer::new(shape, precision),
+            )
+            .staged_src()
+        }
+    }
+
+    /// On oneDNN in bf16, after a forward on oneDNN: the buffer both
+    /// backward passes read the output gradient from, when it is plain NHWC
+    /// bf16.
+    fn staged_grad_output(&mut self) -> Option<&mut [u16]> {
+        if !self.dnnl_forward || !crate::onednn::staging() {
+            return None;
+        }
+        self.dnnl_train.as_mut()?.staged_diff_dst()
+    }
+
+    fn backward_staged(&mut self) -> &Tensor {
+        assert!(
+            self.dnnl_forward,
+            "{}: a staged backward follows a oneDNN forward",
+            self.weight.name
+        );
+        self.start_backward();
+        self.backward_dnnl(None);
+        &self.grad_in
+    }
+
+    fn run_staged(&mut self, dims: &[usize], train: bool) -> &Tensor {
+        let &[n, c, h, w] = dims else {
+            panic!(
+                "{}: a staged input is [n, c, h, w], got {dims:?}",
+                self.weight.name
+            );
+        };
+        let precision = crate::onednn::Precision::Bf16;
+        if train {
+            self.start_forward([n, c, h, w]);
+            self.forward_dnnl(Layout::Nhwc, ConvSrc::Staged, precision)
+        } else {
+            self.infer_dnnl([n, c, h, w], Layout::Nhwc, ConvSrc::Staged, precision);
+            &self.inferred
+        }
     }
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {

@@ -43,6 +43,17 @@ pub struct InstanceNorm2d {
     /// The alpha of the ELU the last forward applied after the norm
     /// ([`Module::forward_elu`]); its backward then starts with the ELU's.
     elu: Option<f32>,
+    /// The shape of the last forward's input (and output).
+    forward_shape: Vec<usize>,
+    /// Whether `out` holds the last forward's output; false after
+    /// [`Module::elu_into_bf16`], whose backward recomputes the ELU's
+    /// output from `xhat`.
+    out_kept: bool,
+}
+
+thread_local! {
+    /// One sample's f32 output on its way into bf16 (per thread, reused).
+    static SAMPLE: std::cell::RefCell<Vec<f32>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 impl InstanceNorm2d {
@@ -61,6 +72,8 @@ impl InstanceNorm2d {
             inferred: Tensor::default(),
             layout: Layout::Nchw,
             elu: None,
+            forward_shape: Vec::new(),
+            out_kept: false,
         }
     }
 
@@ -131,7 +144,116 @@ impl InstanceNorm2d {
         (self.xhat, self.rstd, self.out) = (xhat, rstd, out);
         self.layout = input.layout;
         self.elu = elu;
+        self.forward_shape.clone_from(&input.shape);
+        self.out_kept = true;
         &self.out
+    }
+
+    /// The training forward with an ELU of `alpha` on NHWC input, its output
+    /// written as bf16 into `out16` (see [`Module::elu_into_bf16`]): each
+    /// sample goes through the f32 kernel into a sample-sized scratch and is
+    /// converted while it is in the cache, so the output never exists as
+    /// an f32 tensor; `xhat` and `rstd` are kept as by `forward_elu`.
+    fn forward_bf16(&mut self, input: &Tensor, alpha: f32, out16: &mut [u16]) {
+        let (n, c, p) = self.check_nhwc_bf16(input, out16);
+        let (mut xhat, mut rstd) = (
+            std::mem::take(&mut self.xhat),
+            std::mem::take(&mut self.rstd),
+        );
+        xhat.resize(input.len(), 0.0);
+        rstd.resize(n * c, 0.0);
+        let (gammas, betas) = (&self.weight.value[..], &self.bias.value[..]);
+        let len = c * p;
+        let run = |x: &[f32], xhat: &mut [f32], out16: &mut [u16], rstd: &mut [f32]| {
+            SAMPLE.with(|scratch| {
+                let mut scratch = scratch.borrow_mut();
+                scratch.resize(len, 0.0);
+                for (((x, xh), o16), r) in x
+                    .chunks_exact(len)
+                    .zip(xhat.chunks_exact_mut(len))
+                    .zip(out16.chunks_exact_mut(len))
+                    .zip(rstd.chunks_exact_mut(c))
+                {
+                    kernels::dispatch(
+                        #[inline(always)]
+                        || {
+                            instance_forward_nhwc(x, xh, &mut scratch, r, p, gammas, betas, |v| {
+                                kernels::elu(v, alpha)
+                            })
+                        },
+                    );
+                    kernels::f32s_to_bf16(&scratch, o16);
+                }
+            })
+        };
+        let threads = kernels::threads_for(input.len()).min(n.max(1));
+        if threads == 1 {
+            run(&input.data, &mut xhat, out16, &mut rstd);
+        } else {
+            let per = n.div_ceil(threads);
+            input
+                .data
+                .par_chunks(per * len)
+                .zip(xhat.par_chunks_mut(per * len))
+                .zip(out16.par_chunks_mut(per * len))
+                .zip(rstd.par_chunks_mut(per * c))
+                .for_each(|(((x, xh), o), r)| run(x, xh, o, r));
+        }
+        (self.xhat, self.rstd) = (xhat, rstd);
+        self.layout = Layout::Nhwc;
+        self.elu = Some(alpha);
+        self.forward_shape.clone_from(&input.shape);
+        self.out_kept = false;
+    }
+
+    /// `infer_elu` on NHWC input into bf16 `out16`, sample by sample as
+    /// [`InstanceNorm2d::forward_bf16`].
+    fn infer_bf16(&self, input: &Tensor, alpha: f32, out16: &mut [u16]) {
+        let (n, c, p) = self.check_nhwc_bf16(input, out16);
+        let (gammas, betas) = (&self.weight.value[..], &self.bias.value[..]);
+        let len = c * p;
+        let run = |x: &[f32], out16: &mut [u16]| {
+            SAMPLE.with(|scratch| {
+                let mut scratch = scratch.borrow_mut();
+                scratch.resize(len, 0.0);
+                for (x, o16) in x.chunks_exact(len).zip(out16.chunks_exact_mut(len)) {
+                    kernels::dispatch(
+                        #[inline(always)]
+                        || instance_infer_nhwc(x, &mut scratch, p, gammas, betas, Some(alpha)),
+                    );
+                    kernels::f32s_to_bf16(&scratch, o16);
+                }
+            })
+        };
+        let threads = kernels::threads_for(input.len()).min(n.max(1));
+        if threads <= 1 {
+            run(&input.data, out16);
+        } else {
+            let per = n.div_ceil(threads) * len;
+            input
+                .data
+                .par_chunks(per)
+                .zip(out16.par_chunks_mut(per))
+                .for_each(|(x, o)| run(x, o));
+        }
+    }
+
+    /// [`InstanceNorm2d::check_input`] for a bf16 output: NHWC, one bf16 per
+    /// input element.
+    fn check_nhwc_bf16(&self, input: &Tensor, out16: &[u16]) -> (usize, usize, usize) {
+        assert_eq!(
+            input.layout,
+            Layout::Nhwc,
+            "{}: a bf16 output is NHWC",
+            self.weight.name
+        );
+        assert_eq!(
+            out16.len(),
+            input.len(),
+            "{}: bf16 output length",
+            self.weight.name
+        );
+        self.check_input(input)
     }
 
     /// `(samples, channels, pixels per plane)` of an `[N, C, H, W]` input
@@ -455,16 +577,67 @@ fn instance_infer_nhwc(
     }
 }
 
-/// The gradient at the norm's output, into `d`: `g`, or with the ELU of
-/// alpha `a` after the norm (its output `y`), `g * ELU'` as `Elu`'s
-/// backward computes it.
+/// The ELU after the norm, as its backward sees it.
+#[derive(Clone, Copy)]
+enum EluGrad<'a> {
+    /// No ELU.
+    None,
+    /// An ELU of this alpha whose output `y` the forward kept.
+    Output(&'a [f32], f32),
+    /// An ELU of this alpha whose output went elsewhere (as bf16,
+    /// [`Module::elu_into_bf16`]): recomputed from `xhat` as the forward
+    /// computed it, so the gradient is the same bit for bit.
+    Recompute(f32),
+}
+
+impl EluGrad<'_> {
+    /// The same ELU over `range` of the elements.
+    fn slice(self, range: std::ops::Range<usize>) -> Self {
+        match self {
+            EluGrad::Output(y, a) => EluGrad::Output(&y[range], a),
+            other => other,
+        }
+    }
+}
+
+/// `g * ELU'` as `Elu`'s backward computes it from the ELU's output `y`.
 #[inline(always)]
-fn output_grad(g: &[f32], elu: Option<(&[f32], f32)>, d: &mut [f32]) {
+fn elu_grad(g: f32, y: f32, a: f32) -> f32 {
+    g * if y > 0.0 { 1.0 } else { y + a }
+}
+
+/// The gradient at the norm's output, into `d`: `g`, or with an ELU after
+/// the norm, `g * ELU'`. `xhat` holds the normalised input of the same
+/// elements and `gammas`, `betas` the scale and shift of their channels,
+/// cycled (a plane's one channel on NCHW, all channels on NHWC).
+#[inline(always)]
+fn output_grad(
+    g: &[f32],
+    elu: EluGrad<'_>,
+    xhat: &[f32],
+    gammas: &[f32],
+    betas: &[f32],
+    d: &mut [f32],
+) {
     match elu {
-        None => d.copy_from_slice(g),
-        Some((y, a)) => {
+        EluGrad::None => d.copy_from_slice(g),
+        EluGrad::Output(y, a) => {
             for ((d, &g), &y) in d.iter_mut().zip(g).zip(y) {
-                *d = g * if y > 0.0 { 1.0 } else { y + a };
+                *d = elu_grad(g, y, a);
+            }
+        }
+        EluGrad::Recompute(a) => {
+            let c = gammas.len();
+            for ((dpx, gpx), hpx) in d
+                .chunks_exact_mut(c)
+                .zip(g.chunks_exact(c))
+                .zip(xhat.chunks_exact(c))
+            {
+                for ((((d, &g), &h), &gamma), &beta) in
+                    dpx.iter_mut().zip(gpx).zip(hpx).zip(gammas).zip(betas)
+                {
+                    *d = elu_grad(g, kernels::elu(gamma * h + beta, a), a);
+                }
             }
         }
     }
@@ -475,13 +648,15 @@ fn output_grad(g: &[f32], elu: Option<(&[f32], f32)>, d: &mut [f32]) {
 #[allow(clippy::too_many_arguments)]
 fn instance_backward_nhwc(
     g: &[f32],
-    elu: Option<(&[f32], f32)>,
+    elu: EluGrad<'_>,
     xhat: &[f32],
     rstd: &[f32],
     grad_in: &mut [f32],
+    bf16_out: &mut [u16],
     partial: &mut [f32],
     p: usize,
     gammas: &[f32],
+    betas: &[f32],
 ) {
     let c = gammas.len();
     let (wgrad, bgrad) = partial.split_at_mut(c);
@@ -494,7 +669,10 @@ fn instance_backward_nhwc(
         let (d, xs) = (&mut grad_in[s * len..][..len], &xhat[s * len..][..len]);
         output_grad(
             &g[s * len..][..len],
-            elu.map(|(y, a)| (&y[s * len..][..len], a)),
+            elu.slice(s * len..(s + 1) * len),
+            xs,
+            gammas,
+            betas,
             d,
         );
         channel_sums_g_gx(d, xs, c, gsum, gxsum);
@@ -523,6 +701,10 @@ fn instance_backward_nhwc(
                 *d = sc * (*d - s - x * sx);
             }
         }
+        if !bf16_out.is_empty() {
+            // While the sample is in the cache.
+            kernels::f32s_to_bf16(d, &mut bf16_out[s * len..][..len]);
+        }
     }
 }
 
@@ -533,13 +715,14 @@ fn instance_backward_nhwc(
 #[allow(clippy::too_many_arguments)]
 fn instance_backward(
     g: &[f32],
-    elu: Option<(&[f32], f32)>,
+    elu: EluGrad<'_>,
     xhat: &[f32],
     rstd: &[f32],
     grad_in: &mut [f32],
     partial: &mut [f32],
     p: usize,
     gammas: &[f32],
+    betas: &[f32],
 ) {
     let c = gammas.len();
     let (wgrad, bgrad) = partial.split_at_mut(c);
@@ -547,12 +730,15 @@ fn instance_backward(
         let ci = plane % c;
         let range = plane * p..(plane + 1) * p;
         let d = &mut grad_in[range.clone()];
+        let xhat = &xhat[range.clone()];
         output_grad(
             &g[range.clone()],
-            elu.map(|(y, a)| (&y[range.clone()], a)),
+            elu.slice(range),
+            xhat,
+            &gammas[ci..=ci],
+            &betas[ci..=ci],
             d,
         );
-        let xhat = &xhat[range];
         let gsum = kernels::sum(d);
         let gxsum = kernels::dot(d, xhat);
         wgrad[ci] += gxsum;
@@ -561,6 +747,110 @@ fn instance_backward(
         let (mg, mgx) = (gsum / p as f32, gxsum / p as f32);
         for (d, &x) in d.iter_mut().zip(xhat) {
             *d = scale * (*d - mg - x * mgx);
+        }
+    }
+}
+
+impl InstanceNorm2d {
+    /// The backward of the last forward into `grad_in`; with `bf16_out`
+    /// (NHWC only), its values also as bf16 into that, each sample while
+    /// in the cache.
+    fn backward_impl(&mut self, grad_output: &Tensor, mut bf16_out: Option<&mut [u16]>) {
+        assert_eq!(
+            grad_output.shape, self.forward_shape,
+            "{}: grad_output shape",
+            self.weight.name
+        );
+        if let Some(out) = &bf16_out {
+            assert_eq!(
+                self.layout,
+                Layout::Nhwc,
+                "{}: a bf16 input gradient is NHWC",
+                self.weight.name
+            );
+            assert_eq!(
+                out.len(),
+                grad_output.len(),
+                "{}: bf16 input gradient length",
+                self.weight.name
+            );
+        }
+        let c = self.weight.len();
+        let n = grad_output.shape[0];
+        let p = grad_output.shape[2] * grad_output.shape[3];
+        self.grad_in.resize(&grad_output.shape);
+        let threads = kernels::threads_for(grad_output.len()).min(n.max(1));
+        let planes = n.div_ceil(threads) * c;
+        let shares = (n * c).div_ceil(planes.max(1)).max(1);
+        self.partial.clear();
+        self.partial.resize(shares * 2 * c, 0.0);
+        let (gammas, betas) = (&self.weight.value[..], &self.bias.value[..]);
+        let nhwc = self.layout == Layout::Nhwc;
+        let (elu, out_kept) = (self.elu, self.out_kept);
+        self.grad_in.layout = self.layout;
+        // Without a kept output, `y` is `xhat`: a stand-in of the same
+        // length, which the recomputing ELU gradient does not read.
+        let y = if out_kept {
+            &self.out.data[..]
+        } else {
+            &self.xhat[..]
+        };
+        let (xhat, rstd, grad_in, partial) = (
+            &self.xhat[..],
+            &self.rstd[..],
+            &mut self.grad_in.data[..],
+            &mut self.partial[..],
+        );
+        let run = |g: &[f32],
+                   y: &[f32],
+                   xh: &[f32],
+                   r: &[f32],
+                   gi: &mut [f32],
+                   o16: &mut [u16],
+                   part: &mut [f32]| {
+            let elu = match elu {
+                None => EluGrad::None,
+                Some(a) if out_kept => EluGrad::Output(y, a),
+                Some(a) => EluGrad::Recompute(a),
+            };
+            kernels::dispatch(
+                #[inline(always)]
+                || {
+                    if nhwc {
+                        instance_backward_nhwc(g, elu, xh, r, gi, o16, part, p, gammas, betas)
+                    } else {
+                        instance_backward(g, elu, xh, r, gi, part, p, gammas, betas)
+                    }
+                },
+            )
+        };
+        if shares == 1 {
+            let o16 = bf16_out.as_deref_mut().unwrap_or_default();
+            run(&grad_output.data, y, xhat, rstd, grad_in, o16, partial);
+        } else {
+            let len = planes * p;
+            let parts = grad_output
+                .data
+                .par_chunks(len)
+                .zip(y.par_chunks(len))
+                .zip(xhat.par_chunks(len))
+                .zip(rstd.par_chunks(planes))
+                .zip(grad_in.par_chunks_mut(len))
+                .zip(partial.par_chunks_mut(2 * c));
+            match bf16_out {
+                None => parts.for_each(|(((((g, y), xh), r), gi), part)| {
+                    run(g, y, xh, r, gi, &mut [], part)
+                }),
+                Some(out) => parts.zip(out.par_chunks_mut(len)).for_each(
+                    |((((((g, y), xh), r), gi), part), o16)| run(g, y, xh, r, gi, o16, part),
+                ),
+            }
+        }
+        for part in self.partial.chunks_exact(2 * c) {
+            for ci in 0..c {
+                self.weight.grad[ci] += part[ci];
+                self.bias.grad[ci] += part[c + ci];
+            }
         }
     }
 }
@@ -575,65 +865,12 @@ impl Module for InstanceNorm2d {
     }
 
     fn backward(&mut self, grad_output: &Tensor) -> &Tensor {
-        assert_eq!(
-            grad_output.shape, self.out.shape,
-            "{}: grad_output shape",
-            self.weight.name
-        );
-        let c = self.weight.len();
-        let n = grad_output.shape[0];
-        let p = grad_output.shape[2] * grad_output.shape[3];
-        self.grad_in.resize(&grad_output.shape);
-        let threads = kernels::threads_for(grad_output.len()).min(n.max(1));
-        let planes = n.div_ceil(threads) * c;
-        let shares = (n * c).div_ceil(planes.max(1)).max(1);
-        self.partial.clear();
-        self.partial.resize(shares * 2 * c, 0.0);
-        let gammas = &self.weight.value[..];
-        let nhwc = self.layout == Layout::Nhwc;
-        let elu = self.elu;
-        self.grad_in.layout = self.layout;
-        let (xhat, rstd, y, grad_in, partial) = (
-            &self.xhat[..],
-            &self.rstd[..],
-            &self.out.data[..],
-            &mut self.grad_in.data[..],
-            &mut self.partial[..],
-        );
-        let run =
-            |g: &[f32], y: &[f32], xh: &[f32], r: &[f32], gi: &mut [f32], part: &mut [f32]| {
-                let elu = elu.map(|a| (y, a));
-                kernels::dispatch(
-                    #[inline(always)]
-                    || {
-                        if nhwc {
-                            instance_backward_nhwc(g, elu, xh, r, gi, part, p, gammas)
-                        } else {
-                            instance_backward(g, elu, xh, r, gi, part, p, gammas)
-                        }
-                    },
-                )
-            };
-        if shares == 1 {
-            run(&grad_output.data, y, xhat, rstd, grad_in, partial);
-        } else {
-            grad_output
-                .data
-                .par_chunks(planes * p)
-                .zip(y.par_chunks(planes * p))
-                .zip(xhat.par_chunks(planes * p))
-                .zip(rstd.par_chunks(planes))
-                .zip(grad_in.par_chunks_mut(planes * p))
-                .zip(partial.par_chunks_mut(2 * c))
-                .for_each(|(((((g, y), xh), r), gi), part)| run(g, y, xh, r, gi, part));
-        }
-        for part in self.partial.chunks_exact(2 * c) {
-            for ci in 0..c {
-                self.weight.grad[ci] += part[ci];
-                self.bias.grad[ci] += part[c + ci];
-            }
-        }
+        self.backward_impl(grad_output, None);
         &self.grad_in
+    }
+
+    fn backward_into_bf16(&mut self, grad_output: &Tensor, out: &mut [u16]) {
+        self.backward_impl(grad_output, Some(out));
     }
 
     fn infer(&mut self, input: &Tensor) -> &Tensor {
@@ -664,6 +901,14 @@ impl Module for InstanceNorm2d {
         self.infer_batch(input, Some(alpha), &mut out);
         self.inferred = out;
         &self.inferred
+    }
+
+    fn elu_into_bf16(&mut self, input: &Tensor, alpha: f32, out: &mut [u16], train: bool) {
+        if train {
+            self.forward_bf16(input, alpha, out);
+        } else {
+            self.infer_bf16(input, alpha, out);
+        }
     }
 
     fn sample_steps<'a>(&'a self, steps: &mut SampleSteps<'a>) -> bool {

@@ -120,12 +120,14 @@ fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
     prim
 }
 
-/// A convolution's input: f32 in the shape's layout, or 8-bit pixels
-/// (NHWC, read as `x / 255`).
+/// A convolution's input: f32 in the shape's layout, 8-bit pixels (NHWC,
+/// read as `x / 255`), or bf16 already written into the primitive's input
+/// buffer ([`ConvInfer::staged_src`]).
 #[derive(Clone, Copy)]
 pub(crate) enum ConvSrc<'a> {
     F32(&'a [f32]),
     Pixels(&'a [u8]),
+    Staged,
 }
 
 /// Inference: a forward primitive with its input, weight and output stages.
@@ -166,6 +168,22 @@ impl ConvInfer {
         self.precision
     }
 
+    /// The primitive's input buffer, when it is bf16 in plain NHWC (the
+    /// layout pixels are written in, [`PixelWrite::Bf16`]): the layer
+    /// before may write its output there and run with [`ConvSrc::Staged`].
+    pub fn staged_src(&mut self) -> Option<&mut [u16]> {
+        if self.pixel_write != PixelWrite::Bf16 {
+            return None;
+        }
+        let (m, _) = self.src.inner.as_ref()?;
+        // SAFETY: `PixelWrite::Bf16` means the buffer is exactly one bf16
+        // per input element (checked when the plan was made); the plan owns
+        // it, and the slice borrows the plan mutably.
+        Some(unsafe {
+            std::slice::from_raw_parts_mut(m.handle() as *mut u16, self.shape.src_len())
+        })
+    }
+
     /// A closure that runs the primitive alone on library-owned buffers of
     /// its own layouts (for the roof measurement: no conversions).
     pub fn prepared(&self) -> impl Fn() + '_ {
@@ -200,6 +218,15 @@ impl ConvInfer {
                 self.src
                     .load_pixels(p, self.pixel_write, &mut self.pixel_scratch)
             }
+            ConvSrc::Staged => {
+                assert_eq!(
+                    self.pixel_write,
+                    PixelWrite::Bf16,
+                    "a staged input needs a bf16 NHWC primitive input"
+                );
+                super::count_staged();
+                self.src.kept().0
+            }
         };
         let w = self.wei.load(weight.as_ptr());
         self.bias.point(bias.as_ptr());
@@ -230,6 +257,10 @@ pub(crate) struct ConvTrain {
     bw_diff_dst: Option<Stage>,
     diff_weights: Stage,
     diff_bias: Mem,
+    /// Whether the backward passes read the output gradient from one
+    /// buffer of bf16 in plain NHWC, which the layer after may write
+    /// straight into ([`ConvTrain::staged_diff_dst`]).
+    staged_ddst: bool,
 }
 
 impl ConvTrain {
@@ -328,6 +359,16 @@ impl ConvTrain {
             .as_ref()
             .is_some_and(|(prim, ..)| md_equal(&prim.md(ffi::QUERY_DIFF_DST_MD), &bw_ddst_md));
         let bw_diff_dst = (!shares_ddst).then(|| Stage::input(&u_dst, &bw_ddst_md, false));
+        let plain_bf16 = md(&[shape.n, shape.o, ho, wo], ffi::DT_BF16, ffi::TAG_ACDB);
+        // One buffer serves both passes: backward-data's, shared with
+        // backward-weights, or backward-weights' alone.
+        let staged_ddst = match (&data, &bw_diff_dst) {
+            (Some((prim, _, ddst, _)), None) => {
+                ddst.inner.is_some() && md_equal(&prim.md(ffi::QUERY_DIFF_DST_MD), &plain_bf16)
+            }
+            (None, Some(stage)) => stage.inner.is_some() && md_equal(&bw_ddst_md, &plain_bf16),
+            _ => false,
+        };
         let diff_weights = Stage::output(&weights.md(ffi::QUERY_DIFF_WEIGHTS_MD), &u_wei);
         ConvTrain {
             shape,
@@ -339,11 +380,39 @@ impl ConvTrain {
             bw_diff_dst,
             diff_weights,
             diff_bias: Mem::user(&u_bias),
+            staged_ddst,
         }
+    }
+
+    /// The buffer the backward passes read the output gradient from, when
+    /// it is one buffer of bf16 in plain NHWC: the layer after may write
+    /// the gradient there and call [`ConvTrain::backward`] with `None`.
+    pub fn staged_diff_dst(&mut self) -> Option<&mut [u16]> {
+        if !self.staged_ddst {
+            return None;
+        }
+        let stage = match (&self.data, &self.bw_diff_dst) {
+            (Some((_, _, ddst, _)), None) => ddst,
+            (None, Some(stage)) => stage,
+            _ => unreachable!("staged_ddst is set for these two cases only"),
+        };
+        let (m, _) = stage.inner.as_ref()?;
+        let (ho, wo) = self.shape.out();
+        let len = self.shape.n * self.shape.o * ho * wo;
+        // SAFETY: `staged_ddst` means the buffer is plain NHWC bf16 of the
+        // output's shape, one bf16 per element; the plan owns it and the
+        // slice borrows the plan mutably.
+        Some(unsafe { std::slice::from_raw_parts_mut(m.handle() as *mut u16, len) })
     }
 
     pub fn precision(&self) -> Precision {
         self.precision
+    }
+
+    /// See [`ConvInfer::staged_src`]: the forward's input buffer, which
+    /// backward-weights reads too.
+    pub fn staged_src(&mut self) -> Option<&mut [u16]> {
+        self.fwd.staged_src()
     }
 
     /// The forward pass; its converted input is kept for [`ConvTrain::backward`].
@@ -354,18 +423,31 @@ impl ConvTrain {
     /// The backward pass of the last forward: `grad_in` (when backward-data
     /// exists) is overwritten, `weight_grad` and `bias_grad` (scratch of the
     /// parameters' sizes) are overwritten with this call's gradients.
+    /// `grad_out` None: the output gradient is already in
+    /// [`ConvTrain::staged_diff_dst`]'s buffer.
     pub fn backward(
         &self,
-        grad_out: &[f32],
+        grad_out: Option<&[f32]>,
         weight: &[f32],
         grad_in: &mut [f32],
         weight_grad: &mut [f32],
         bias_grad: &mut [f32],
     ) {
+        assert!(
+            grad_out.is_some() || self.staged_ddst,
+            "a staged output gradient needs a staged buffer"
+        );
+        if grad_out.is_none() {
+            super::count_staged();
+        }
+        let load = |stage: &Stage| match grad_out {
+            Some(g) => stage.load(g.as_ptr()),
+            None => stage.kept().0,
+        };
         let mut ddst_mem = None;
         if let Some((prim, wei, ddst, dsrc)) = &self.data {
             let w = wei.load(weight.as_ptr());
-            let dd = ddst.load(grad_out.as_ptr());
+            let dd = load(ddst);
             ddst_mem = Some(dd);
             let ds = dsrc.target(grad_in.as_mut_ptr());
             prim.run(&[
@@ -380,7 +462,7 @@ impl ConvTrain {
             None => self.fwd.src.kept().0,
         };
         let dd = match (&self.bw_diff_dst, ddst_mem) {
-            (Some(stage), _) => stage.load(grad_out.as_ptr()),
+            (Some(stage), _) => load(stage),
             (None, Some(m)) => m,
             (None, None) => unreachable!("backward-weights shares a missing backward-data input"),
         };

@@ -236,6 +236,48 @@ pub fn with_backend<R>(
     Ok(f())
 }
 
+thread_local! {
+    /// Set by [`without_staging`] on this thread.
+    static NO_STAGING: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with every layer boundary an f32 tensor: no layer writes its
+/// output straight into the bf16 input of a oneDNN convolution after it
+/// ([`crate::Module::staged_input`]). The results are the same bit for
+/// bit; tests and `learner bench` compare the two this way.
+pub fn without_staging<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            NO_STAGING.with(|s| s.set(self.0));
+        }
+    }
+    let _restore = Restore(NO_STAGING.with(|s| s.replace(true)));
+    f()
+}
+
+/// Whether a layer may lend its bf16 input to the layer before it: oneDNN
+/// in bf16, outside [`without_staging`], and unless the environment sets
+/// `NN_STAGING=0` (read once).
+pub(crate) fn staging() -> bool {
+    static OFF: OnceLock<bool> = OnceLock::new();
+    active() == Some(Precision::Bf16)
+        && !NO_STAGING.with(|s| s.get())
+        && !*OFF.get_or_init(|| std::env::var("NN_STAGING").is_ok_and(|v| v.trim() == "0"))
+}
+
+static STAGED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Convolutions run so far on an input the layer before wrote in bf16
+/// (see [`crate::Module::staged_input`]), in this process.
+pub fn staged_runs() -> u64 {
+    STAGED.load(Ordering::Relaxed)
+}
+
+fn count_staged() {
+    STAGED.fetch_add(1, Ordering::Relaxed);
+}
+
 /// The backend in use now on this thread.
 pub fn current_backend() -> (Backend, Precision) {
     let code = LOCAL

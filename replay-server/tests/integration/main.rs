@@ -534,7 +534,7 @@ mod counting_alloc {
 static ALLOCATOR: counting_alloc::Counting = counting_alloc::Counting;
 
 #[test]
-fn steady_state_insert_sample_and_update_allocate_nothing() {
+fn steady_state_sampling_allocates_nothing_and_inserts_at_most_their_frame() {
     use protocol::replay_to_learner::AlignedBuffer;
     use rand::SeedableRng;
     use replay_server::bench::FrameSet;
@@ -557,9 +557,12 @@ fn steady_state_insert_sample_and_update_allocate_nothing() {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let mut buf = AlignedBuffer::new(table.batch_header(16, 0).payload_bytes as usize);
     let mut step = 0u64;
-    let mut round = |table: &mut ReplayTable, buf: &mut AlignedBuffer, n: u64| {
+    let mut round = |table: &mut ReplayTable, buf: &mut AlignedBuffer, n: u64, insert: bool| {
         for _ in 0..n {
             for (actor, seq) in seqs.iter_mut().enumerate() {
+                if !insert {
+                    break;
+                }
                 let t = (step % 51) as u32;
                 let mut h = TransitionHeader {
                     episode_id: step / 51,
@@ -592,13 +595,22 @@ fn steady_state_insert_sample_and_update_allocate_nothing() {
             }
         }
     };
-    // Warm up: the ring wraps 40 times, so every slot's frame buffer has
-    // held every frame its position in the cycle gets (buffers only grow).
-    round(&mut table, &mut buf, 6000);
-    let allocations = counting_alloc::count(|| round(&mut table, &mut buf, 500));
+    // Warm up: the ring wraps 40 times.
+    round(&mut table, &mut buf, 6000, true);
+    // Sampling and priority updates allocate nothing.
+    let allocations = counting_alloc::count(|| round(&mut table, &mut buf, 500, false));
     assert_eq!(
         allocations, 0,
-        "the steady state allocated {allocations} times"
+        "sampling and updating allocated {allocations} times"
+    );
+    // An insert allocates at most its frame's buffer: a slot's buffer is
+    // replaced when it is too small or over an eighth too large for the
+    // new frame (so memory follows the frames held, see ReplayTable::store).
+    let inserts = 2 * 500;
+    let allocations = counting_alloc::count(|| round(&mut table, &mut buf, 500, true));
+    assert!(
+        allocations <= inserts,
+        "{inserts} inserts with sampling allocated {allocations} times"
     );
 }
 
