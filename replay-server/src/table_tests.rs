@@ -299,7 +299,10 @@ fn frame_buffers_shrink_when_frames_compress_better() {
         assert!(matches!(t.insert(&h, &flat), InsertOutcome::Stored { .. }));
     }
     let flat_len = lz4_flex::block::compress(&flat).len() as u64;
-    assert!(flat_len * 2 < FB as u64, "{flat_len} bytes for a flat frame");
+    assert!(
+        flat_len * 2 < FB as u64,
+        "{flat_len} bytes for a flat frame"
+    );
     let held = t.frame_bytes_stored();
     assert!(
         held <= capacity as u64 * (flat_len + flat_len / 8),
