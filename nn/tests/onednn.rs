@@ -445,17 +445,15 @@ fn norms_writing_bf16_into_the_next_convolution_change_no_bit() {
         .unwrap();
         // Per pass (two per model): c1 and c2 read a staged input in the
         // forward and in each inference chunk, and c0, c1, c2 a staged
-        // output gradient in the backward. Other tests may add to the count.
+        // output gradient in the backward. Exact: every other test here that
+        // stages holds the thread lock this one holds.
         let chunks = if n > infer_chunk() {
             n.div_ceil(infer_chunk())
         } else {
             1
         };
         let expected = 2 * (2 + 2 * chunks + 3) as u64;
-        assert!(
-            runs >= expected,
-            "batch {n}: {runs} staged runs, expected {expected}"
-        );
+        assert_eq!(runs, expected, "batch {n}: staged runs");
         for (label, s, p) in [
             ("pixels", &staged.0, &plain.0),
             ("tensor", &staged.1, &plain.1),
