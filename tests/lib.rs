@@ -33,7 +33,7 @@ pub fn bin(name: &str) -> PathBuf {
     let path = target_dir().join("release").join(name);
     assert!(
         path.is_file(),
-        "{} is missing: run `cargo build --release -p actor -p learner -p replay-server` \
+        "{} is missing: run `cargo build --release -p actor -p learner -p replay-server -p runtime` \
          (or the whole `cargo test --release --workspace`) first",
         path.display()
     );
@@ -198,12 +198,12 @@ pub fn wait_or_stop(
     panic!("{what} within {limit:?}: {}", text(&out));
 }
 
-/// `learner train --lockstep --steps STEPS --seed SEED --config CONFIG`,
+/// `lockstep --steps STEPS --seed SEED --config CONFIG`,
 /// bounded by two minutes; its one-line JSON report.
 pub fn lockstep(config: &Path, steps: u32, seed: u64) -> Value {
     let out = run_bounded(
-        Command::new(bin("learner"))
-            .args(["train", "--lockstep", "--steps"])
+        Command::new(bin("lockstep"))
+            .args(["--steps"])
             .arg(steps.to_string())
             .arg("--seed")
             .arg(seed.to_string())

@@ -31,30 +31,10 @@
 use crate::ActorError;
 use agent::{ActingNetworks, Learner};
 use protocol::config::{Config, FeatureKind};
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::path::{Path, PathBuf};
 
-/// The blob file of a policy-only checkpoint.
-pub const POLICY_BLOB: &str = "policy.blob";
-/// The manifest of a policy-only checkpoint.
-pub const POLICY_MANIFEST: &str = "policy.json";
-/// [`PolicyManifest::format`] this build writes.
-pub const POLICY_FORMAT: u32 = 1;
-
-/// `policy.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PolicyManifest {
-    /// [`POLICY_FORMAT`].
-    pub format: u32,
-    /// Learner steps of the parameters.
-    pub learner_step: u64,
-    /// [`agent::PARAM_BLOB_VERSION`] of `policy.blob`.
-    pub blob_layout_version: u32,
-    /// The learner checkpoint it was exported from.
-    pub exported_from: PathBuf,
-    /// The config the learner was built from.
-    pub config: Config,
-}
+pub use agent::policy_file::{POLICY_BLOB, POLICY_FORMAT, POLICY_MANIFEST, PolicyManifest};
 
 /// A policy read from a checkpoint.
 #[derive(Debug, Clone)]

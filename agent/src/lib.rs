@@ -10,6 +10,7 @@
 //! - [`learning`]: [`Learner`] and its [`Learner::update`] (the order of one update is documented there).
 //! - [`acting`]: [`ActingNetworks`] for the actor process.
 //! - [`blob`]: the parameter blob layout ([`PARAM_BLOB_VERSION`]).
+//! - [`policy_file`]: the files of a policy-only checkpoint.
 //! - [`checkpoint`]: atomic checkpoints of the whole learner state.
 //! - [`expert`]: sampling expert and goal frames from demonstrations.
 //! - [`frame_stack`]: [`FrameStacker`], the actor's stacked observation
@@ -52,6 +53,7 @@ pub mod expert;
 pub mod frame_stack;
 pub mod learning;
 pub mod networks;
+pub mod policy_file;
 pub mod reward;
 
 pub use acting::ActingNetworks;

@@ -169,16 +169,16 @@ pub fn run(args: &BcArgs) -> Result<BcSummary, BcError> {
         source,
     })?;
     let blob = net.to_blob(args.steps)?;
-    write_file(&args.out.join(actor::policy::POLICY_BLOB), &blob)?;
-    let manifest = actor::policy::PolicyManifest {
-        format: actor::policy::POLICY_FORMAT,
+    write_file(&args.out.join(agent::policy_file::POLICY_BLOB), &blob)?;
+    let manifest = agent::policy_file::PolicyManifest {
+        format: agent::policy_file::POLICY_FORMAT,
         learner_step: args.steps,
         blob_layout_version: agent::PARAM_BLOB_VERSION,
         exported_from: args.config.clone(),
         config: config.clone(),
     };
     write_file(
-        &args.out.join(actor::policy::POLICY_MANIFEST),
+        &args.out.join(agent::policy_file::POLICY_MANIFEST),
         &serde_json::to_vec_pretty(&manifest).expect("manifest serialises"),
     )?;
     let copy = args.out.join("config.toml");

@@ -6,8 +6,6 @@
 //!   (batches from the replay server, updates, priorities, parameter
 //!   broadcast, checkpoints, metrics), plus the small tools the launch
 //!   scripts call (`config-get`, `config-set`, `cleanup`, `summarize`, `status`).
-//! - [`lockstep`]: `learner train --lockstep`: actor, replay and learner in
-//!   one process, in a fixed order, reproducible from a seed.
 //! - [`bc`]: `learner bc`, behaviour cloning on the demonstrations' frames
 //!   and actions (the baseline), written as a policy-only checkpoint.
 
@@ -15,5 +13,4 @@ pub mod bc;
 pub mod bench;
 pub mod cpc;
 mod demo_windows;
-pub mod lockstep;
 pub mod train;

@@ -30,7 +30,7 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
-    /// Train: the learner process of a run, or --lockstep in one process.
+    /// Train: the learner process of a run (the `lockstep` binary runs it beside an actor and the replay server in one process).
     Train(learner::train::TrainArgs),
     /// Print values of a validated config, one per line (for scripts).
     ConfigGet(learner::train::tools::ConfigGetArgs),

@@ -25,8 +25,8 @@
 //! - SIGTERM / SIGINT: finish the current update, checkpoint, write the
 //!   `--stats` file, exit 0.
 //!
-//! `--lockstep` runs actor, replay and learner in this one process instead
-//! (see [`crate::lockstep`]).
+//! The `lockstep` binary (crate `runtime`) runs the same
+//! [`LearnerProcess`] beside an actor and the replay server in one process.
 
 pub mod batch;
 pub mod status;
@@ -52,11 +52,10 @@ pub struct TrainArgs {
     /// Run config (TOML).
     #[arg(long)]
     pub config: PathBuf,
-    /// Run id: prefixes every shared-memory service of the run (not used
-    /// with --lockstep).
-    #[arg(long, required_unless_present = "lockstep")]
-    pub run_id: Option<String>,
-    /// Metrics, checkpoints (default runs/<run-id>, or runs/lockstep-<seed>).
+    /// Run id: prefixes every shared-memory service of the run.
+    #[arg(long)]
+    pub run_id: String,
+    /// Metrics, checkpoints (default runs/<run-id>).
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
     /// Final counters (JSON), also rewritten every few seconds.
@@ -65,19 +64,6 @@ pub struct TrainArgs {
     /// Stop after this many learner steps (overrides learner.max_steps).
     #[arg(long)]
     pub max_steps: Option<u64>,
-    /// Actor, replay and learner in this process, in a fixed order.
-    #[arg(long)]
-    pub lockstep: bool,
-    /// Seed of the lockstep run (default run.seed).
-    #[arg(long, requires = "lockstep")]
-    pub seed: Option<u64>,
-    /// Learner steps of the lockstep run.
-    #[arg(long, requires = "lockstep", default_value_t = 20)]
-    pub steps: u64,
-    /// Lockstep: environment steps between learner steps (default
-    /// replay.samples_per_insert / d4pg.batch_size inverted, at least 1).
-    #[arg(long, requires = "lockstep")]
-    pub env_steps_per_update: Option<u64>,
 }
 
 /// Errors of the learner process.
@@ -125,10 +111,6 @@ pub enum TrainError {
         expected: usize,
         got: usize,
     },
-    #[error("lockstep: {0}")]
-    Lockstep(String),
-    #[error("environment: {0}")]
-    Sim(#[from] sim::SimError),
 }
 
 pub(crate) fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
@@ -640,15 +622,7 @@ pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
     if let Some(s) = args.max_steps {
         config.learner.max_steps = s;
     }
-    if args.lockstep {
-        let report = crate::lockstep::run(&config, args)?;
-        println!(
-            "{}",
-            serde_json::to_string(&report).expect("report serialises")
-        );
-        return Ok(());
-    }
-    let run_id = RunId::new(args.run_id.as_deref().unwrap_or_default())?;
+    let run_id = RunId::new(&args.run_id)?;
     let run_dir = args
         .run_dir
         .clone()

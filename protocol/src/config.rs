@@ -395,6 +395,11 @@ pub struct ReplayConfig {
     pub samples_per_insert_tolerance: f32,
     /// Frame compression in the store: "lz4" or "none".
     pub frame_codec: FrameCodec,
+    /// MiB of the arena that holds the compressed frames, fixed for the
+    /// run; when full, the oldest frames go before `capacity` is reached.
+    /// 0 (the default): 1.5 times what `capacity` frames of the first
+    /// 1,024's mean compressed size take (replay-server/src/table.rs).
+    pub frame_store_mb: f64,
 }
 
 /// How the replay server keeps frames in memory (`replay.frame_codec`).
@@ -418,6 +423,7 @@ impl Default for ReplayConfig {
             samples_per_insert: 8.0,
             samples_per_insert_tolerance: 2_000.0,
             frame_codec: FrameCodec::Lz4,
+            frame_store_mb: 0.0,
         }
     }
 }
@@ -726,6 +732,20 @@ impl Config {
                 "must be positive",
             ));
         }
+        // Two frames at the worst case of the replay server's LZ4 buffer
+        // (lz4_flex's bound: 1.1 n + 20 bytes).
+        let n = self.observation_len() as f64;
+        let two_frames_mb = 2.0 * (1.1 * n + 20.0) / (1024.0 * 1024.0);
+        if !(r.frame_store_mb.is_finite()
+            && (r.frame_store_mb == 0.0 || r.frame_store_mb >= two_frames_mb))
+        {
+            return Err(invalid(
+                "replay.frame_store_mb",
+                r.frame_store_mb.to_string(),
+                "must be 0 (sized from the first frames) or hold at least two frames \
+                 at their largest compressed size",
+            ));
+        }
         // The rate limiter's condition that inserting and sampling never
         // block each other (replay-server/src/rate_limiter.rs).
         let needed = (d.batch_size as f64 + spi) / 2.0;
@@ -778,6 +798,9 @@ mod tests {
                 "[d4pg]\nbatch_size = 256\n[replay]\nsamples_per_insert_tolerance = 100.0\n",
                 "replay.samples_per_insert_tolerance",
             ),
+            // 0.01 MiB is under two 64x64 frames at LZ4's worst case.
+            ("[replay]\nframe_store_mb = 0.01\n", "replay.frame_store_mb"),
+            ("[replay]\nframe_store_mb = -1.0\n", "replay.frame_store_mb"),
         ] {
             let err = Config::from_toml_str(toml, Path::new("late.toml"))
                 .expect_err(toml)
@@ -799,7 +822,7 @@ mod tests {
         );
         // The edges that are allowed: a clip norm of 0 is "off" for both.
         let c = Config::from_toml_str(
-            "[d4pg]\ncritic_clip_norm = 0.0\nn_step = 255\n[imitation]\ndiscriminator_clip_norm = 0.0\n",
+            "[d4pg]\ncritic_clip_norm = 0.0\nn_step = 255\n[imitation]\ndiscriminator_clip_norm = 0.0\n[replay]\nframe_store_mb = 0.1\n",
             Path::new("ok.toml"),
         );
         assert!(c.is_ok(), "{c:?}");

@@ -329,7 +329,7 @@ impl<'a> BatchViewMut<'a> {
 }
 
 /// A heap buffer with the payload's alignment, for a batch that does not
-/// go through shared memory (the single-process lockstep mode, tests).
+/// go through shared memory (tests, benches).
 #[derive(Debug, Clone, Default)]
 pub struct AlignedBuffer {
     words: Vec<u64>,

@@ -10,7 +10,7 @@
 //!   `sample_batch` without a transport: the bench and the table's tests).
 //! - [`server`]: the process: `ReplayProcess::poll` is one round of its
 //!   loop (the binary's `run::<ipc::Service>(config, run_id, options)`,
-//!   and the learner's lockstep mode on `local::Service`).
+//!   and the `lockstep` binary of crate `runtime` on `local::Service`).
 //! - [`bench`]: `replay-server bench`.
 
 pub mod bench;

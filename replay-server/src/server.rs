@@ -403,8 +403,9 @@ impl Progress {
 
 /// The replay server over its link: [`ReplayProcess::poll`] is one round of
 /// the process loop, the same in the `replay-server` binary ([`run`]) and
-/// in the learner's lockstep mode (which polls it between the actor's
-/// steps and the learner's updates, on iceoryx2's process-local service).
+/// in the `lockstep` binary (crate `runtime`, which polls it between the
+/// actor's steps and the learner's updates, on iceoryx2's process-local
+/// service).
 pub struct ReplayProcess<S: Service> {
     pub server: ReplayServer,
     link: ReplayLink<S>,

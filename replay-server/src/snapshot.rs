@@ -120,7 +120,7 @@ fn counters_list(c: &TableCounters) -> [u64; 15] {
         c.priority_updates,
         c.priority_updates_stale,
         c.actor_incarnations,
-        0, // reserved
+        c.frames_evicted_for_bytes, // 0 in snapshots from before the frame arena
     ]
 }
 
@@ -140,6 +140,7 @@ fn counters_from(v: [u64; 15]) -> TableCounters {
         priority_updates: v[11],
         priority_updates_stale: v[12],
         actor_incarnations: v[13],
+        frames_evicted_for_bytes: v[14],
     }
 }
 
@@ -207,8 +208,8 @@ impl ReplayTable {
                 o.f32(v)?;
             }
             o.u32(m.flags)?;
-            o.u32(slot.frame.len() as u32)?;
-            o.0.write_all(&slot.frame)?;
+            o.u32(slot.len)?;
+            o.0.write_all(&self.arena[slot.off..slot.off + slot.len as usize])?;
         }
         o.0.write_all(END)?;
         o.0.flush()
@@ -297,7 +298,15 @@ impl ReplayTable {
             )));
         }
         let max_frame = table.scratch.len();
+        // Frames go into the arena in slot order; `newest_end` is where the
+        // slots of the ring's current lap (below `next_generation %
+        // capacity`) end, the older lap's start.
+        let newest_run = (table.next_generation % slots as u64) as usize;
+        let mut newest_end = None;
         for idx in 0..slots {
+            if idx == newest_run {
+                newest_end = Some(table.arena.len());
+            }
             let generation = i.u64()?;
             if generation == NONE {
                 continue;
@@ -329,9 +338,10 @@ impl ReplayTable {
                     "slot {idx} holds a frame of {len} bytes (at most {max_frame})"
                 )));
             }
-            let mut frame = vec![0; len];
-            i.0.read_exact(&mut frame)?;
-            table.frame_bytes_stored += frame.capacity() as u64;
+            let off = table.arena.len();
+            table.arena.resize(off + len, 0);
+            i.0.read_exact(&mut table.arena[off..])?;
+            table.frame_bytes_stored += len as u64;
             table.frames_in_store += 1;
             if item_steps > 0 {
                 if !(priority.is_finite() && priority > 0.0) {
@@ -347,13 +357,44 @@ impl ReplayTable {
                 prev,
                 item_steps,
                 meta,
-                frame,
+                off,
+                len: len as u32,
             };
         }
         let end: [u8; 4] = i.bytes()?;
         if &end != END {
             return Err(SnapshotError::Corrupt("no end marker".into()));
         }
+        table.order_arena(newest_end.unwrap_or(table.arena.len()));
         Ok(table)
+    }
+
+    /// After a restore: rotates the arena (written in slot order) so that
+    /// its frames lie in insertion order, the older lap's (from `split`)
+    /// first, and sizes it as [`ReplayTable::new`] would.
+    fn order_arena(&mut self, split: usize) {
+        let total = self.arena.len();
+        self.arena.rotate_left(split);
+        let cap = self.config.capacity as u64;
+        for slot in &mut self.slots {
+            if slot.generation == NONE {
+                continue;
+            }
+            if slot.generation >= self.next_generation - self.next_generation % cap {
+                slot.off += total - split;
+            } else {
+                slot.off -= split;
+            }
+        }
+        self.write_pos = total;
+        self.tail = self.next_generation.saturating_sub(cap);
+        if self.config.arena_bytes > 0 {
+            self.arena_limit = self.config.arena_bytes.max(total);
+            self.arena.reserve_exact(self.arena_limit - total);
+        } else if self.frames_in_store as usize
+            >= super::CALIBRATION_FRAMES.min(self.config.capacity)
+        {
+            self.size_arena();
+        }
     }
 }

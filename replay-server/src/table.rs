@@ -22,6 +22,21 @@
 //! whose start slot is overwritten before its sequence completes (a very
 //! slow actor on a small table) is abandoned and counted.
 //!
+//! The compressed frames live in one *arena* of fixed size, written as a
+//! ring in insertion order (so the oldest frame is always the next one the
+//! write position reaches). Its size is `replay.frame_store_mb`, or, when
+//! that is 0, [`ARENA_SLACK`] times the mean compressed size of the first
+//! [`CALIBRATION_FRAMES`] frames (or of the first `capacity`, if fewer)
+//! times `capacity`; until then the arena grows as frames arrive, and
+//! after it never reallocates. When a frame does not fit before the
+//! oldest frame's bytes, the oldest frames are evicted early, exactly as
+//! the slot ring evicts them (counted in `frames_evicted_for_bytes`): the
+//! table then holds fewer than `capacity` frames. So the table's memory is
+//! flat once the arena has been written around once, whatever the frames
+//! compress to; per-slot buffers, which followed the frames' sizes, made
+//! the replay server's RSS follow the data (+5.7% in a 15-minute soak as
+//! the policy's frames compressed 12% worse, docs/soak/README.md).
+//!
 //! Discounts and truncation: the per-step discount is stored as the actor
 //! sent it: 0 at a terminal state and at an early termination by
 //! `D(s') < beta` (no bootstrap), 1 otherwise, including the step limit
@@ -50,6 +65,10 @@ use serde::Serialize;
 use std::collections::{HashMap, VecDeque};
 
 const NONE: u64 = u64::MAX;
+/// Frames whose mean compressed size sizes the arena (see the module docs).
+pub const CALIBRATION_FRAMES: usize = 1024;
+/// The arena's room over `capacity` frames of the calibration's mean size.
+pub const ARENA_SLACK: f64 = 1.5;
 /// Added to a learner priority before the exponent, so no item starves.
 pub const PRIORITY_EPSILON: f64 = 1e-6;
 
@@ -87,6 +106,9 @@ pub struct TableConfig {
     pub frame_channels: u32,
     /// Stored frames per batch observation (`env.frame_stack`; 1: none).
     pub frame_stack: usize,
+    /// Bytes of the frame arena (`replay.frame_store_mb`); 0: sized from
+    /// the first frames (see the module docs).
+    pub arena_bytes: usize,
 }
 
 impl TableConfig {
@@ -114,6 +136,7 @@ impl TableConfig {
             frame_height,
             frame_channels,
             frame_stack: config.frame_stack(),
+            arena_bytes: (r.frame_store_mb * 1024.0 * 1024.0) as usize,
         })
     }
 
@@ -166,6 +189,9 @@ pub struct TableCounters {
     pub priority_updates: u64,
     pub priority_updates_stale: u64,
     pub actor_incarnations: u64,
+    /// Frames evicted before the slot ring reached them, to make room in
+    /// the frame arena (included in `frames_evicted`).
+    pub frames_evicted_for_bytes: u64,
 }
 
 /// Per-actor view for the stats file.
@@ -200,7 +226,9 @@ struct Slot {
     /// Steps of the item starting here once complete (0: no item).
     item_steps: u8,
     meta: StepMeta,
-    frame: Vec<u8>,
+    /// The compressed frame: `arena[off..off + len]`.
+    off: usize,
+    len: u32,
 }
 
 #[derive(Debug, Default)]
@@ -236,6 +264,14 @@ pub struct ReplayTable {
     scratch: Vec<u8>,
     /// LZ4's hash table, reused (`compress_into` allocates one per call).
     lz4_table: lz4_flex::block::CompressTable,
+    /// The compressed frames (see the module docs): `arena.len()` is how
+    /// far it has been written, `arena_limit` its fixed size (0 while the
+    /// first frames size it).
+    arena: Vec<u8>,
+    arena_limit: usize,
+    write_pos: usize,
+    /// The oldest generation that may still hold bytes of the arena.
+    tail: u64,
     frame_bytes_stored: u64,
     frames_in_store: u64,
     picks: Vec<(usize, f64)>,
@@ -290,10 +326,18 @@ impl ReplayTable {
                 prev: NONE,
                 item_steps: 0,
                 meta: empty_meta,
-                frame: Vec::new(),
+                off: 0,
+                len: 0,
             })
             .collect();
         let scratch = vec![0; lz4_flex::block::get_maximum_output_size(config.frame_bytes())];
+        if config.arena_bytes > 0 && config.arena_bytes < 2 * scratch.len() {
+            return Err(TableError::Invalid {
+                field: "replay.frame_store_mb",
+                value: format!("{} bytes", config.arena_bytes),
+                reason: "must hold at least two frames at their largest compressed size",
+            });
+        }
         Ok(Self {
             tree: SumTree::new(config.capacity),
             slots,
@@ -308,6 +352,10 @@ impl ReplayTable {
             } else {
                 lz4_flex::block::CompressTable::small()
             },
+            arena: Vec::with_capacity(config.arena_bytes),
+            arena_limit: config.arena_bytes,
+            write_pos: 0,
+            tail: 0,
             frame_bytes_stored: 0,
             frames_in_store: 0,
             picks: Vec::new(),
@@ -359,12 +407,17 @@ impl ReplayTable {
     pub fn action_dim(&self) -> usize {
         self.action_dim
     }
-    /// Bytes held by compressed frames (allocated capacity).
+    /// Bytes of the compressed frames held.
     pub fn frame_bytes_stored(&self) -> u64 {
         self.frame_bytes_stored
     }
-    /// Bytes per stored transition: frame buffers plus slot metadata and the
-    /// sum-tree leaf, over the frames held.
+    /// The frame arena's fixed size in bytes (0 while its first frames
+    /// size it).
+    pub fn arena_bytes(&self) -> usize {
+        self.arena_limit
+    }
+    /// Bytes per stored transition: compressed frames plus slot metadata and
+    /// the sum-tree leaf, over the frames held.
     pub fn bytes_per_stored_transition(&self) -> f64 {
         if self.frames_in_store == 0 {
             return 0.0;
@@ -502,13 +555,7 @@ impl ReplayTable {
         self.next_generation += 1;
         let i = (generation % self.config.capacity as u64) as usize;
         if self.slots[i].generation != NONE {
-            self.counters.frames_evicted += 1;
-            self.frames_in_store -= 1;
-            if self.slots[i].item_steps > 0 {
-                self.tree.set(i, 0.0);
-                self.counters.items_evicted += 1;
-            }
-            self.evict_stacks_over(i);
+            self.evict(i);
         }
         let n = match self.config.codec {
             FrameCodec::Lz4 => lz4_flex::block::compress_into_with_table(
@@ -522,21 +569,19 @@ impl ReplayTable {
                 frame.len()
             }
         };
-        let slot = &mut self.slots[i];
-        self.frame_bytes_stored -= slot.frame.capacity() as u64;
-        // A slot's buffer is reused while it fits this frame with at most
-        // an eighth to spare, and replaced by one of exactly this frame's
-        // size otherwise. A buffer that only grew would ratchet up to the
-        // largest frame its slot ever held: while the policy changed, the
-        // 30-minute soak's replay server grew 29.7% after the table filled
-        // (docs/soak/README.md). The stats count this capacity.
-        if !fits_frame(slot.frame.capacity(), n) {
-            slot.frame = Vec::with_capacity(n);
+        let off = self.make_room(n);
+        let end = off + n;
+        if end > self.arena.len() {
+            // The arena's first lap (or its first frames, before it is sized).
+            self.arena.resize(end, 0);
         }
-        slot.frame.clear();
-        slot.frame.extend_from_slice(&self.scratch[..n]);
-        self.frame_bytes_stored += slot.frame.capacity() as u64;
+        self.arena[off..end].copy_from_slice(&self.scratch[..n]);
+        self.write_pos = end;
+        self.frame_bytes_stored += n as u64;
         self.frames_in_store += 1;
+        let slot = &mut self.slots[i];
+        slot.off = off;
+        slot.len = n as u32;
         slot.generation = generation;
         slot.next = NONE;
         slot.prev = NONE;
@@ -549,7 +594,87 @@ impl ReplayTable {
             d_score: header.d_score,
             flags: header.flags,
         };
+        if self.arena_limit == 0
+            && self.frames_in_store as usize >= CALIBRATION_FRAMES.min(self.config.capacity)
+        {
+            self.size_arena();
+        }
         generation
+    }
+
+    /// Fixes the arena's size from the frames held so far (see the module
+    /// docs); the one reallocation of its lifetime.
+    fn size_arena(&mut self) {
+        let mean = self.frame_bytes_stored as f64 / self.frames_in_store.max(1) as f64;
+        let wanted = (mean * ARENA_SLACK * self.config.capacity as f64).ceil() as usize;
+        self.arena_limit = wanted
+            .max(self.arena.len() + self.scratch.len())
+            .max(2 * self.scratch.len());
+        self.arena
+            .reserve_exact(self.arena_limit - self.arena.len());
+        tracing::info!(
+            arena_bytes = self.arena_limit,
+            mean_frame_bytes = mean,
+            "replay frame arena sized"
+        );
+    }
+
+    /// Where the next frame of `n` bytes goes: at the write position, or at
+    /// the arena's start when it does not fit before its end, after
+    /// evicting the (oldest) frames whose bytes it would overwrite.
+    fn make_room(&mut self, n: usize) -> usize {
+        if self.arena_limit == 0 {
+            return self.write_pos;
+        }
+        let mut at = self.write_pos;
+        if at + n > self.arena_limit {
+            // The frames between here and the end are the oldest; then the
+            // ring starts over.
+            self.evict_bytes(at, usize::MAX);
+            at = 0;
+        }
+        self.evict_bytes(at, at + n);
+        at
+    }
+
+    /// Evicts, oldest first, the frames whose bytes meet `from..to`; stops
+    /// at the first live frame that does not (the frames after it in
+    /// insertion order lie after it in the ring).
+    /// (Called while the newest generation, `next_generation - 1`, is
+    /// being stored: the walk stops before it.)
+    fn evict_bytes(&mut self, from: usize, to: usize) {
+        while self.tail + 1 < self.next_generation {
+            let g = self.tail;
+            if !self.resident(g) {
+                self.tail += 1;
+                continue;
+            }
+            let i = (g % self.config.capacity as u64) as usize;
+            let (off, len) = (self.slots[i].off, self.slots[i].len as usize);
+            if off >= to || off + len <= from {
+                break;
+            }
+            self.evict(i);
+            self.counters.frames_evicted_for_bytes += 1;
+            self.tail += 1;
+        }
+    }
+
+    /// Removes the frame of slot `i` and the items that read it: its own
+    /// and, with frame stacking, those whose history reaches back to it.
+    fn evict(&mut self, i: usize) {
+        self.counters.frames_evicted += 1;
+        self.frames_in_store -= 1;
+        self.frame_bytes_stored -= u64::from(self.slots[i].len);
+        if self.slots[i].item_steps > 0 {
+            self.tree.set(i, 0.0);
+            self.counters.items_evicted += 1;
+        }
+        self.evict_stacks_over(i);
+        let slot = &mut self.slots[i];
+        slot.generation = NONE;
+        slot.item_steps = 0;
+        slot.len = 0;
     }
 
     /// With frame stacking, evicts the items of the `frame_stack - 1`
@@ -824,7 +949,8 @@ impl ReplayTable {
     }
 
     fn decode(&self, i: usize, out: &mut [u8]) -> Result<(), TableError> {
-        let frame = &self.slots[i].frame;
+        let slot = &self.slots[i];
+        let frame = &self.arena[slot.off..slot.off + slot.len as usize];
         match self.config.codec {
             FrameCodec::Lz4 => {
                 let n = lz4_flex::block::decompress_into(frame, out).map_err(|e| {
@@ -845,7 +971,7 @@ impl ReplayTable {
         Ok(())
     }
 
-    /// Convenience for a batch outside shared memory (the lockstep mode and
+    /// Convenience for a batch outside shared memory (the bench and
     /// tests): sizes `buf`, samples into it and returns the header to read
     /// it with `BatchView::new(&header, buf.as_bytes())`.
     pub fn sample_batch<R: Rng>(
@@ -862,12 +988,6 @@ impl ReplayTable {
         self.sample_into(rng, &mut view)?;
         Ok(header)
     }
-}
-
-/// Whether a frame buffer of `capacity` bytes serves a frame of `len`
-/// bytes: it holds it with at most an eighth to spare.
-fn fits_frame(capacity: usize, len: usize) -> bool {
-    capacity >= len && capacity - len <= len / 8
 }
 
 /// Writes `k` consecutive frames (`frames`, oldest first, each of pixels
@@ -888,7 +1008,8 @@ pub fn stack_frames(frames: &[u8], k: usize, channels: usize, out: &mut [u8]) {
 
 /// Stamps `actor_id`, `incarnation` and consecutive `sequence` numbers on
 /// headers, as `protocol::transport::ActorLink` does, for code that feeds a
-/// [`ReplayTable`] directly (the lockstep mode, tests).
+/// [`ReplayTable`] directly, without a link: the table's tests and `replay-server
+/// bench`. No run takes this path: lockstep goes through the links too.
 #[derive(Debug, Clone)]
 pub struct Sequencer {
     pub actor_id: u32,

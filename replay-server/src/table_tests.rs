@@ -19,6 +19,7 @@ fn cfg(capacity: usize, n_step: usize, codec: FrameCodec) -> TableConfig {
         frame_height: SIDE,
         frame_channels: 3,
         frame_stack: 1,
+        arena_bytes: 0,
     }
 }
 
@@ -272,42 +273,179 @@ fn interleaved_actors_keep_their_own_chains() {
     }
 }
 
+/// Frame of step `t` (of actor 0's episode 0) as [`frame`] marks it, the
+/// rest noise drawn from `t` (LZ4 cannot shrink it).
+fn noisy_frame(t: u32) -> Vec<u8> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(u64::from(t));
+    let mut f: Vec<u8> = (0..FB).map(|_| rand::Rng::random::<u8>(&mut rng)).collect();
+    f[0] = 0;
+    f[1] = 0;
+    f[2] = t as u8;
+    f
+}
+
+/// Checks every item of a batch of [`noisy_frame`]s of one endless
+/// episode: 3 steps, each frame the one inserted. Returns the items' start
+/// steps.
+fn check_noisy(view: &BatchView<'_>) -> Vec<u32> {
+    let make = noisy_frame;
+    (0..view.header.batch_size as usize)
+        .map(|b| {
+            let t0 = u32::from(view.frame(b, 0)[2]);
+            assert_eq!(view.frame(b, 0), make(t0).as_slice(), "s_t of step {t0}");
+            assert_eq!(view.steps[b], 3);
+            for j in 0..3 {
+                let tj = t0 + 1 + j as u32;
+                assert_eq!(view.frame(b, j + 1), make(tj).as_slice(), "s_(t+{})", j + 1);
+            }
+            t0
+        })
+        .collect()
+}
+
+/// Inserts steps `steps` of episode `ep` of actor `a` (no episode end).
+fn insert_steps(
+    t: &mut ReplayTable,
+    a: &mut Actor,
+    ep: u64,
+    steps: std::ops::Range<u32>,
+    make: &mut dyn FnMut(u32) -> Vec<u8>,
+) {
+    for step in steps {
+        let h = a.header(ep, step, 0, 1.0);
+        assert!(matches!(
+            t.insert(&h, &make(step)),
+            InsertOutcome::Stored { .. }
+        ));
+    }
+}
+
+/// A frame arena smaller than `capacity` frames evicts the oldest frames
+/// early: the table holds what fits, the newest, with items that are
+/// still exactly what was inserted, consistent counters, and an arena that
+/// never grows. A snapshot of it restores the same batches.
 #[test]
-fn frame_buffers_shrink_when_frames_compress_better() {
-    // Incompressible frames first, then frames of one value: once the ring
-    // has wrapped, the slots hold buffers the size of the new frames, not
-    // of the largest each slot ever held.
-    let capacity = 10;
+fn a_full_arena_evicts_the_oldest_frames_first() {
+    let noisy_len = lz4_flex::block::compress(&noisy_frame(0)).len();
+    let arena_bytes = (12 * noisy_len).max(2 * lz4_flex::block::get_maximum_output_size(FB));
+    let fits = arena_bytes / noisy_len;
+    let mut c = cfg(100, 3, FrameCodec::Lz4);
+    c.arena_bytes = arena_bytes;
+    let mut t = ReplayTable::new(c.clone()).unwrap();
+    let mut a = Actor::new(0);
+    insert_steps(&mut t, &mut a, 0, 0..60, &mut noisy_frame);
+    let frames = t.frames() as usize;
+    assert!(
+        frames <= fits && frames + 2 >= fits,
+        "{frames} frames held, about {fits} fit"
+    );
+    let counters = t.counters();
+    assert_eq!(counters.frames_evicted, 60 - frames as u64);
+    assert_eq!(
+        counters.frames_evicted_for_bytes, counters.frames_evicted,
+        "the slot ring (100) never wrapped: every eviction was for bytes"
+    );
+    assert!(t.frame_bytes_stored() as usize <= arena_bytes);
+    assert_eq!(t.arena_bytes(), arena_bytes);
+    assert!(t.arena.capacity() >= arena_bytes && t.arena.len() <= arena_bytes);
+    // Items of the frames held: the newest steps, complete ones only.
+    assert_eq!(t.items(), frames - 3);
+    assert_eq!(
+        counters.items_inserted,
+        counters.items_evicted + t.items() as u64
+    );
+    let (h, buf) = sample(&mut t, 64, 1);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let starts = check_noisy(&v);
+    let oldest = 60 - frames as u32;
+    assert!(starts.iter().all(|&t0| t0 >= oldest), "{starts:?}");
+
+    let mut bytes = Vec::new();
+    t.write_snapshot(&mut bytes).unwrap();
+    let mut r = ReplayTable::read_snapshot(c, bytes.as_slice()).unwrap();
+    assert_eq!(r.counters(), t.counters());
+    assert_eq!((r.frames(), r.items()), (t.frames(), t.items()));
+    assert_eq!(r.arena_bytes(), arena_bytes);
+    for seed in 0..3 {
+        let (ht, bt) = sample(&mut t, 16, seed);
+        let (hr, br) = sample(&mut r, 16, seed);
+        assert_eq!(ht, hr);
+        assert_eq!(bt.as_bytes(), br.as_bytes(), "batch of seed {seed}");
+    }
+    // The restored table goes on evicting oldest first.
+    insert_steps(&mut r, &mut a, 0, 60..90, &mut noisy_frame);
+    let (h, buf) = sample(&mut r, 64, 2);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    let oldest = 90 - r.frames() as u32;
+    let starts = check_noisy(&v);
+    assert!(starts.iter().all(|&t0| t0 >= oldest), "{starts:?}");
+    assert_eq!(r.arena_bytes(), arena_bytes);
+}
+
+/// With `arena_bytes = 0` the arena is sized once, from the first
+/// `capacity` frames here (fewer than CALIBRATION_FRAMES), and then never
+/// reallocates: frames that compress better need no new memory, frames
+/// that compress worse are held as far as the arena goes.
+#[test]
+fn the_arena_is_sized_once_from_the_first_frames() {
+    let capacity = 20;
     let mut t = ReplayTable::new(cfg(capacity, 3, FrameCodec::Lz4)).unwrap();
     let mut a = Actor::new(0);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-    let noisy: Vec<Vec<u8>> = (0..capacity)
-        .map(|_| (0..FB).map(|_| rand::Rng::random::<u8>(&mut rng)).collect())
-        .collect();
-    for (step, f) in noisy.iter().enumerate() {
-        let h = a.header(0, step as u32, 0, 1.0);
-        assert!(matches!(t.insert(&h, f), InsertOutcome::Stored { .. }));
+    // Marked as `frame` marks them, the rest zero: a few bytes in LZ4.
+    let flat = |step: u32| {
+        let mut f = vec![0u8; FB];
+        f[2] = step as u8;
+        f
+    };
+    insert_steps(&mut t, &mut a, 0, 0..capacity as u32 - 1, &mut |s| flat(s));
+    assert_eq!(
+        t.arena_bytes(),
+        0,
+        "sized only once `capacity` frames arrived"
+    );
+    insert_steps(
+        &mut t,
+        &mut a,
+        0,
+        capacity as u32 - 1..capacity as u32,
+        &mut |s| flat(s),
+    );
+    let sized = t.arena_bytes();
+    let mean = t.frame_bytes_stored() as f64 / capacity as f64;
+    assert!(
+        sized as f64 >= ARENA_SLACK * mean * capacity as f64,
+        "{sized} for {mean}"
+    );
+    let (arena_ptr, arena_cap) = (t.arena.as_ptr(), t.arena.capacity());
+
+    // The same kind of frames: all `capacity` held, nothing evicted early.
+    insert_steps(&mut t, &mut a, 0, 20..120, &mut |s| flat(s));
+    assert_eq!(t.frames(), capacity as u64);
+    assert_eq!(t.counters().frames_evicted_for_bytes, 0);
+    // Noise: several times larger, so the arena holds fewer frames.
+    insert_steps(&mut t, &mut a, 0, 120..220, &mut noisy_frame);
+    assert!(t.frames() < capacity as u64, "{} frames", t.frames());
+    assert!(t.counters().frames_evicted_for_bytes > 0);
+    assert!(t.frame_bytes_stored() as usize <= sized);
+    let (h, buf) = sample(&mut t, 32, 4);
+    let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+    assert!(check_noisy(&v).iter().all(|&t0| t0 >= 120));
+    assert_eq!(
+        (t.arena.as_ptr(), t.arena.capacity()),
+        (arena_ptr, arena_cap)
+    );
+    assert_eq!(t.arena_bytes(), sized);
+}
+
+/// A `frame_store_mb` too small for two frames is refused, naming the key.
+#[test]
+fn an_arena_too_small_for_two_frames_is_refused() {
+    let mut c = cfg(10, 3, FrameCodec::Lz4);
+    c.arena_bytes = FB;
+    match ReplayTable::new(c) {
+        Err(TableError::Invalid { field, .. }) => assert_eq!(field, "replay.frame_store_mb"),
+        other => panic!("expected an error, got {:?}", other.err()),
     }
-    let noisy_bytes = t.frame_bytes_stored();
-    assert!(
-        noisy_bytes >= (capacity * FB) as u64,
-        "noise does not compress"
-    );
-    let flat = vec![7u8; FB];
-    for step in capacity..2 * capacity {
-        let h = a.header(0, step as u32, 0, 1.0);
-        assert!(matches!(t.insert(&h, &flat), InsertOutcome::Stored { .. }));
-    }
-    let flat_len = lz4_flex::block::compress(&flat).len() as u64;
-    assert!(
-        flat_len * 2 < FB as u64,
-        "{flat_len} bytes for a flat frame"
-    );
-    let held = t.frame_bytes_stored();
-    assert!(
-        held <= capacity as u64 * (flat_len + flat_len / 8),
-        "{held} bytes held for {capacity} frames of {flat_len} (noise held {noisy_bytes})"
-    );
 }
 
 #[test]

@@ -85,8 +85,8 @@ fn a_missing_demonstrations_file_is_named() {
         "{line}"
     );
     let out = run_bounded(
-        Command::new(bin("learner"))
-            .args(["train", "--lockstep", "--steps", "1", "--config"])
+        Command::new(bin("lockstep"))
+            .args(["--steps", "1", "--config"])
             .arg(&config),
         Duration::from_secs(60),
     );

@@ -145,8 +145,8 @@ fn a_missing_cpc_checkpoint_is_refused_naming_key_and_directory() {
     let missing = f.dir.join("no-such-cpc");
     let config = cpc_config(&missing, "smoke-cpc-missing.toml");
     let o = run_bounded(
-        Command::new(bin("learner"))
-            .args(["train", "--lockstep", "--steps", "2", "--config"])
+        Command::new(bin("lockstep"))
+            .args(["--steps", "2", "--config"])
             .arg(&config),
         Duration::from_secs(60),
     );

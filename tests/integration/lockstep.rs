@@ -1,4 +1,4 @@
-//! `learner train --lockstep`: one process, fixed order, seeded.
+//! `lockstep`: one process, fixed order, seeded.
 
 use serde_json::Value;
 use system_tests::*;

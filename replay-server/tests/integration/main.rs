@@ -534,7 +534,7 @@ mod counting_alloc {
 static ALLOCATOR: counting_alloc::Counting = counting_alloc::Counting;
 
 #[test]
-fn steady_state_sampling_allocates_nothing_and_inserts_at_most_their_frame() {
+fn steady_state_sampling_and_inserting_allocate_nothing() {
     use protocol::replay_to_learner::AlignedBuffer;
     use rand::SeedableRng;
     use replay_server::bench::FrameSet;
@@ -551,6 +551,7 @@ fn steady_state_sampling_allocates_nothing_and_inserts_at_most_their_frame() {
         frame_height: size,
         frame_channels: 3,
         frame_stack: 1,
+        arena_bytes: 0,
     })
     .unwrap();
     let mut seqs = [Sequencer::new(0, 1), Sequencer::new(1, 2)];
@@ -603,15 +604,16 @@ fn steady_state_sampling_allocates_nothing_and_inserts_at_most_their_frame() {
         allocations, 0,
         "sampling and updating allocated {allocations} times"
     );
-    // An insert allocates at most its frame's buffer: a slot's buffer is
-    // replaced when it is too small or over an eighth too large for the
-    // new frame (so memory follows the frames held, see ReplayTable::store).
-    let inserts = 2 * 500;
+    // Inserting allocates nothing either: the frames go into the table's
+    // arena, sized once (ReplayTable::store), whatever they compress to.
+    let arena = table.arena_bytes();
+    assert!(arena > 0, "the arena is sized after the first 300 frames");
     let allocations = counting_alloc::count(|| round(&mut table, &mut buf, 500, true));
-    assert!(
-        allocations <= inserts,
-        "{inserts} inserts with sampling allocated {allocations} times"
+    assert_eq!(
+        allocations, 0,
+        "1,000 inserts with sampling allocated {allocations} times"
     );
+    assert_eq!(table.arena_bytes(), arena);
 }
 
 #[test]

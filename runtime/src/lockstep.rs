@@ -1,4 +1,4 @@
-//! `learner train --lockstep --seed S --steps N`: actor, replay server and
+//! `lockstep --config F --seed S --steps N`: actor, replay server and
 //! learner in one process, in a fixed order, for reproducible tests and
 //! debugging.
 //!
@@ -26,15 +26,72 @@
 //! config give the same losses, step for step. The report (one JSON line on
 //! stdout) lists them, with the replay server's counters.
 
-use crate::train::{LearnerFiles, LearnerProcess, TrainArgs, TrainError};
 use actor::run::{Actor, Episode, RunError, ShmSink};
 use iceoryx2::prelude::local;
+use learner::train::{LearnerFiles, LearnerProcess, TrainError};
 use protocol::Config;
 use protocol::transport::RunId;
-use replay_server::{ReplayProcess, ServerOptions};
+use replay_server::{ReplayProcess, ServerError, ServerOptions};
 use serde::Serialize;
 use std::path::PathBuf;
 use std::time::Duration;
+
+/// Arguments of `lockstep`.
+#[derive(Debug, Clone, clap::Parser)]
+#[command(
+    name = "lockstep",
+    about = "Actor, replay server and learner in one process, in a fixed order"
+)]
+pub struct LockstepArgs {
+    /// Run config (TOML).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Seed of the run (default run.seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Learner steps.
+    #[arg(long, default_value_t = 20)]
+    pub steps: u64,
+    /// Where the learner's metrics.jsonl goes (none when omitted).
+    #[arg(long)]
+    pub run_dir: Option<PathBuf>,
+    /// Environment steps between learner steps (default
+    /// d4pg.batch_size / replay.samples_per_insert, at least 1).
+    #[arg(long)]
+    pub env_steps_per_update: Option<u64>,
+}
+
+/// Errors of a lockstep run, by the process they come from.
+#[derive(Debug, thiserror::Error)]
+pub enum LockstepError {
+    #[error(transparent)]
+    Config(#[from] protocol::ConfigError),
+    #[error(transparent)]
+    Transport(#[from] protocol::transport::TransportError),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("learner")]
+    Learner(#[from] TrainError),
+    #[error("replay server")]
+    Replay(#[from] ServerError),
+    #[error("actor")]
+    Actor(#[from] RunError),
+    #[error(
+        "no batch after {0} more environment steps: the rate limiter \
+         (replay.samples_per_insert, replay.samples_per_insert_tolerance) never admitted one"
+    )]
+    Stuck(u64),
+}
+
+/// `lockstep`: reads the config and runs.
+pub fn run_from_args(args: &LockstepArgs) -> Result<LockstepReport, LockstepError> {
+    let config = Config::from_file(&args.config)?;
+    run(&config, args)
+}
 
 /// Environment steps the lockstep actor may take waiting for one batch
 /// before the run is declared stuck (the rate limiter never admitting one).
@@ -69,23 +126,26 @@ pub struct LockstepReport {
 }
 
 /// Runs `args.steps` learner steps in lockstep.
-pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainError> {
+pub fn run(config: &Config, args: &LockstepArgs) -> Result<LockstepReport, LockstepError> {
     let mut config = config.clone();
     let seed = args.seed.unwrap_or(config.run.seed);
     config.run.seed = seed;
     let run_dir: Option<PathBuf> = args.run_dir.clone();
     if let Some(d) = &run_dir {
-        std::fs::create_dir_all(d).map_err(crate::train::io_err(d))?;
+        std::fs::create_dir_all(d).map_err(|source| LockstepError::Io {
+            path: d.clone(),
+            source,
+        })?;
     }
-    let expert = crate::train::expert_frames_for(&config)?;
-    let backend = agent::select_backend(&config, config.learner.threads)?;
+    let expert = learner::train::expert_frames_for(&config)?;
+    let backend =
+        agent::select_backend(&config, config.learner.threads).map_err(TrainError::from)?;
     tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
     let run_id = RunId::new(&format!("lockstep-{}-{seed}", std::process::id()))?;
     // The replay server first: it subscribes before the learner asks for
     // batches and the actor publishes.
     let mut replay =
-        ReplayProcess::<local::Service>::open(&config, &run_id, &ServerOptions::default())
-            .map_err(|e| TrainError::Lockstep(format!("replay server: {e}")))?;
+        ReplayProcess::<local::Service>::open(&config, &run_id, &ServerOptions::default())?;
     let files = LearnerFiles {
         checkpoint_dir: None,
         metrics: run_dir.as_ref().map(|d| d.join("metrics.jsonl")),
@@ -93,9 +153,8 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     };
     let mut learner = LearnerProcess::<local::Service>::open(&config, expert, &run_id, files)?;
     let geometry = config.observation_geometry();
-    let sink = ShmSink::<local::Service>::open_with_incarnation(&run_id, 0, geometry, 1)
-        .map_err(actor_err)?;
-    let mut actor = Actor::new(config.clone(), sink, 0, false).map_err(actor_err)?;
+    let sink = ShmSink::<local::Service>::open_with_incarnation(&run_id, 0, geometry, 1)?;
+    let mut actor = Actor::new(config.clone(), sink, 0, false)?;
 
     let b = config.d4pg.batch_size;
     let per_update = args.env_steps_per_update.unwrap_or_else(|| {
@@ -129,7 +188,7 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     // One environment step, then one round of the replay server.
     let mut act = |actor: &mut Actor<ShmSink<local::Service>>,
                    replay: &mut ReplayProcess<local::Service>|
-     -> Result<(), TrainError> {
+     -> Result<(), LockstepError> {
         let ep = match &mut episode {
             Some(ep) if !ep.done => ep,
             slot => {
@@ -137,10 +196,8 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
                 slot.insert(actor.begin_episode(seed))
             }
         };
-        actor.step(ep, episode_steps).map_err(actor_err)?;
-        replay
-            .poll()
-            .map_err(|e| TrainError::Lockstep(format!("replay server: {e}")))?;
+        actor.step(ep, episode_steps)?;
+        replay.poll()?;
         Ok(())
     };
     while replay.server.table.items() < fill_to {
@@ -156,19 +213,14 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
                 break m;
             }
             if extra >= MAX_STEPS_FOR_ONE_BATCH {
-                return Err(TrainError::Lockstep(format!(
-                    "no batch after {extra} more environment steps: the rate limiter \
-                     (replay.samples_per_insert, replay.samples_per_insert_tolerance) never admitted one"
-                )));
+                return Err(LockstepError::Stuck(extra));
             }
             act(&mut actor, &mut replay)?;
             extra += 1;
         };
         // The priorities and the credit reach the server at its next poll
         // (the next round's first step).
-        if learner.trainer.learner.step().is_multiple_of(publish_every)
-            && actor.pull_params().map_err(actor_err)?
-        {
+        if learner.trainer.learner.step().is_multiple_of(publish_every) && actor.pull_params()? {
             report.param_versions_applied += 1;
         }
         report.critic_loss.push(m.critic_loss);
@@ -179,9 +231,7 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     let stats = learner.finish(Ok(()))?;
     let s = actor.stats();
     drop(actor);
-    let replay_stats = replay
-        .finish()
-        .map_err(|e| TrainError::Lockstep(format!("replay server: {e}")))?;
+    let replay_stats = replay.finish()?;
     report.learner_steps = stats.learner_steps;
     report.env_steps = s.env_steps;
     report.episodes = s.episodes;
@@ -193,8 +243,4 @@ pub fn run(config: &Config, args: &TrainArgs) -> Result<LockstepReport, TrainErr
     report.rate_limiter_samples = replay_stats.rate_limiter.samples;
     report.seconds = stats.uptime_s;
     Ok(report)
-}
-
-fn actor_err(e: RunError) -> TrainError {
-    TrainError::Lockstep(format!("actor: {e}"))
 }
