@@ -204,6 +204,23 @@ class Runner:
             msg = r.stderr.strip().removeprefix("learner: error: ")
             raise ExperimentError(f"{self.exp['file']}: arm `{arm['name']}`: {msg}")
 
+    def same_config(self, old: Path, fresh: Path) -> bool:
+        """Whether `old` (a run's config.toml, perhaps written by an older build) says what `fresh` says:
+        `old` read and written again by this build's `learner config-set` (keys this build added take
+        their defaults) is the same text."""
+        again = old.with_name(".config.again.toml")
+        r = subprocess.run(
+            [str(self.bin / "learner"), "config-set", "--config", str(old), "--out", str(again)],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+        )
+        same = r.returncode == 0 and again.read_text() == fresh.read_text()
+        again.unlink(missing_ok=True)
+        if same:
+            log(f"  {old}: written again by this build (only keys it adds, at their defaults, differ)")
+        return same
+
     def config_get(self, config: Path, *keys: str) -> list[str]:
         r = subprocess.run(
             [str(self.bin / "learner"), "config-get", "--config", str(config), *keys],
@@ -254,6 +271,9 @@ class Runner:
             if status != 0:
                 return status
         self.write_results()
+        if self.publish_to is not None:
+            # Also when every run had finished before (a re-publish).
+            self.publish(self.publish_to)
         if self.stop:
             log("interrupted: start the same command again to resume")
             return 130
@@ -265,7 +285,7 @@ class Runner:
         config = d / "config.toml"
         fresh = d / ".config.new.toml"
         self.run_config(arm, seed, fresh)
-        if config.exists() and config.read_text() != fresh.read_text():
+        if config.exists() and config.read_text() != fresh.read_text() and not self.same_config(config, fresh):
             fresh.unlink()
             raise ExperimentError(
                 f"{d}: its config.toml differs from what {self.exp['file']} now gives for arm "

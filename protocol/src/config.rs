@@ -397,7 +397,7 @@ pub struct ReplayConfig {
     pub frame_codec: FrameCodec,
     /// MiB of the arena that holds the compressed frames, fixed for the
     /// run; when full, the oldest frames go before `capacity` is reached.
-    /// 0 (the default): 1.5 times what `capacity` frames of the first
+    /// 0 (the default): 1.25 times what `capacity` frames of the first
     /// 1,024's mean compressed size take (replay-server/src/table.rs).
     pub frame_store_mb: f64,
 }

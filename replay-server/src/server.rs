@@ -88,6 +88,10 @@ pub struct FinalStats {
     pub transitions_dropped: u64,
     pub dropped_by_reason: BTreeMap<&'static str, u64>,
     pub bytes_per_stored_transition: f64,
+    /// The frame arena's fixed size (0 while its first frames size it) and
+    /// the frames evicted early to make room in it (see `table.rs`).
+    pub frame_arena_bytes: u64,
+    pub frames_evicted_for_bytes: u64,
     pub rate_limiter: RateLimiter,
     pub per_actor: BTreeMap<u32, StreamCounters>,
 }
@@ -303,6 +307,8 @@ impl ReplayServer {
             transitions_dropped: dropped_by_reason.values().sum(),
             dropped_by_reason,
             bytes_per_stored_transition: self.table.bytes_per_stored_transition(),
+            frame_arena_bytes: self.table.arena_bytes() as u64,
+            frames_evicted_for_bytes: self.table.counters().frames_evicted_for_bytes,
             rate_limiter: self.limiter.clone(),
             per_actor: self.table.stream_counters().collect(),
         }
@@ -570,6 +576,7 @@ impl<S: Service> ReplayProcess<S> {
                 sample_blocked_ms = s.sample_blocked_ms,
                 credits = s.credits_outstanding,
                 bytes_per_transition = server.table.bytes_per_stored_transition() as u64,
+                evicted_for_bytes = server.table.counters().frames_evicted_for_bytes,
                 "replay stats"
             );
             if let Some(path) = &options.stats_path {

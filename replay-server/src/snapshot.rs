@@ -302,6 +302,7 @@ impl ReplayTable {
         // slots of the ring's current lap (below `next_generation %
         // capacity`) end, the older lap's start.
         let newest_run = (table.next_generation % slots as u64) as usize;
+        table.arena.clear();
         let mut newest_end = None;
         for idx in 0..slots {
             if idx == newest_run {
@@ -390,7 +391,7 @@ impl ReplayTable {
         self.tail = self.next_generation.saturating_sub(cap);
         if self.config.arena_bytes > 0 {
             self.arena_limit = self.config.arena_bytes.max(total);
-            self.arena.reserve_exact(self.arena_limit - total);
+            self.arena.resize(self.arena_limit, 0);
         } else if self.frames_in_store as usize
             >= super::CALIBRATION_FRAMES.min(self.config.capacity)
         {

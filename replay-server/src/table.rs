@@ -28,7 +28,8 @@
 //! that is 0, [`ARENA_SLACK`] times the mean compressed size of the first
 //! [`CALIBRATION_FRAMES`] frames (or of the first `capacity`, if fewer)
 //! times `capacity`; until then the arena grows as frames arrive, and
-//! after it never reallocates. When a frame does not fit before the
+//! after it never reallocates; it is written through once when sized, so
+//! its pages are resident from then on. When a frame does not fit before the
 //! oldest frame's bytes, the oldest frames are evicted early, exactly as
 //! the slot ring evicts them (counted in `frames_evicted_for_bytes`): the
 //! table then holds fewer than `capacity` frames. So the table's memory is
@@ -68,7 +69,7 @@ const NONE: u64 = u64::MAX;
 /// Frames whose mean compressed size sizes the arena (see the module docs).
 pub const CALIBRATION_FRAMES: usize = 1024;
 /// The arena's room over `capacity` frames of the calibration's mean size.
-pub const ARENA_SLACK: f64 = 1.5;
+pub const ARENA_SLACK: f64 = 1.25;
 /// Added to a learner priority before the exponent, so no item starves.
 pub const PRIORITY_EPSILON: f64 = 1e-6;
 
@@ -352,7 +353,9 @@ impl ReplayTable {
             } else {
                 lz4_flex::block::CompressTable::small()
             },
-            arena: Vec::with_capacity(config.arena_bytes),
+            // Written (so resident) at once: the table's memory is fixed from
+            // the start.
+            arena: vec![1; config.arena_bytes],
             arena_limit: config.arena_bytes,
             write_pos: 0,
             tail: 0,
@@ -610,8 +613,11 @@ impl ReplayTable {
         self.arena_limit = wanted
             .max(self.arena.len() + self.scratch.len())
             .max(2 * self.scratch.len());
+        // All of it written now, so that the process's memory does not grow
+        // again while the ring's first lap reaches pages not yet touched.
         self.arena
             .reserve_exact(self.arena_limit - self.arena.len());
+        self.arena.resize(self.arena_limit, 0);
         tracing::info!(
             arena_bytes = self.arena_limit,
             mean_frame_bytes = mean,
