@@ -39,6 +39,12 @@ python3 -c "import sys; sys.exit(0 if float(sys.argv[1]) < float(sys.argv[2]) el
     { echo "soak.sh: --warmup-minutes ($warmup) must be less than --minutes ($minutes)" >&2; exit 2; }
 [ -f "$config" ] || { echo "soak.sh: config file $config not found" >&2; exit 2; }
 out=${out:-runs/soak-$$}
+# A run directory left by an earlier soak would resume from its checkpoint
+# and replay snapshot (local.sh does that): a soak starts from nothing.
+if [ -e "$out/run" ]; then
+    echo "soak.sh: $out already holds a run ($out/run): choose another --out or remove it" >&2
+    exit 2
+fi
 mkdir -p "$out" || exit 2
 out=$(cd "$out" && pwd)
 if [ -z "$build" ]; then
