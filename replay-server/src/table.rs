@@ -265,9 +265,10 @@ pub struct ReplayTable {
     scratch: Vec<u8>,
     /// LZ4's hash table, reused (`compress_into` allocates one per call).
     lz4_table: lz4_flex::block::CompressTable,
-    /// The compressed frames (see the module docs): `arena.len()` is how
-    /// far it has been written, `arena_limit` its fixed size (0 while the
-    /// first frames size it).
+    /// The compressed frames (see the module docs). While the first frames
+    /// size it (`arena_limit` 0) it grows with them; from then on its
+    /// length is `arena_limit`, its fixed size, and `write_pos` walks it
+    /// as a ring.
     arena: Vec<u8>,
     arena_limit: usize,
     write_pos: usize,
