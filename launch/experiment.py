@@ -193,28 +193,26 @@ class Runner:
     def run_config(self, arm: dict, seed: int, out: Path) -> None:
         """`learner config-set` of the base with the experiment's, the arm's and the seed's overrides."""
         assignments = self.exp["overrides"] + arm["overrides"] + [f"run.seed={seed}"]
-        r = subprocess.run(
-            [str(self.bin / "learner"), "config-set", "--config", str(REPO / self.exp["base"]), "--out", str(out)]
-            + assignments,
+        r = self.config_set(REPO / self.exp["base"], out, assignments)
+        if r.returncode != 0:
+            msg = r.stderr.strip().removeprefix("learner: error: ")
+            raise ExperimentError(f"{self.exp['file']}: arm `{arm['name']}`: {msg}")
+
+    def config_set(self, config: Path, out: Path, assignments: list[str]) -> subprocess.CompletedProcess:
+        """`learner config-set --config CONFIG --out OUT ASSIGNMENTS...`, its output captured."""
+        return subprocess.run(
+            [str(self.bin / "learner"), "config-set", "--config", str(config), "--out", str(out), *assignments],
             capture_output=True,
             text=True,
             cwd=REPO,
         )
-        if r.returncode != 0:
-            msg = r.stderr.strip().removeprefix("learner: error: ")
-            raise ExperimentError(f"{self.exp['file']}: arm `{arm['name']}`: {msg}")
 
     def same_config(self, old: Path, fresh: Path) -> bool:
         """Whether `old` (a run's config.toml, perhaps written by an older build) says what `fresh` says:
         `old` read and written again by this build's `learner config-set` (keys this build added take
         their defaults) is the same text."""
         again = old.with_name(".config.again.toml")
-        r = subprocess.run(
-            [str(self.bin / "learner"), "config-set", "--config", str(old), "--out", str(again)],
-            capture_output=True,
-            text=True,
-            cwd=REPO,
-        )
+        r = self.config_set(old, again, [])
         same = r.returncode == 0 and again.read_text() == fresh.read_text()
         again.unlink(missing_ok=True)
         if same:
