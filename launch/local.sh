@@ -189,6 +189,17 @@ stopping=0
 exit_status=0
 start_ns=$(date +%s%N)
 exits_log="$run_dir/exits.jsonl"
+# A sitting's counters are its own: the files a previous sitting in this
+# RUN_DIR left (per-process stats, exits, its summary) move to
+# RUN_DIR/sittings/<start time>/, so that a sitting with fewer actors or
+# without the previous one's restarts does not count them again.
+shopt -s nullglob
+previous=("$run_dir"/*.stats.json "$run_dir"/exit[s].jsonl "$run_dir"/summar[y].json)
+shopt -u nullglob
+if [ "${#previous[@]}" -gt 0 ]; then
+    sitting_dir="$run_dir/sittings/$(date -u +%Y%m%dT%H%M%S.%NZ)"
+    mkdir -p "$sitting_dir" && mv "${previous[@]}" "$sitting_dir"/
+fi
 : >"$exits_log"
 
 # record_exit NAME STATUS PHASE: one line of exits.jsonl for a reaped

@@ -151,14 +151,15 @@ fn a_second_run_in_the_same_directory_resumes_from_the_checkpoint() {
     let dir = f.dir.join(&id);
     let config = f.config.to_string_lossy().into_owned();
     // The second run also restores the replay table the first saved, so it
-    // samples at once: enough updates that the actor pulls parameters.
-    for steps in ["10", "60"] {
+    // samples at once: enough updates that the actor pulls parameters. It
+    // has one actor fewer: the first sitting's files must not count again.
+    for (steps, actors) in [("10", "2"), ("60", "1")] {
         let out = run_local(
             &[
                 "--config",
                 &config,
                 "--actors",
-                "1",
+                actors,
                 "--run-id",
                 &id,
                 "--run-dir",
@@ -187,4 +188,19 @@ fn a_second_run_in_the_same_directory_resumes_from_the_checkpoint() {
         field(&s["param_version_applied_per_actor"], "0") >= 10,
         "{s}"
     );
+    assert_eq!(field(&s, "actors"), 1, "{s}");
+    // The first sitting's counters moved aside, kept.
+    let sittings: Vec<_> = std::fs::read_dir(dir.join("sittings"))
+        .expect("sittings/")
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(sittings.len(), 1, "{sittings:?}");
+    for file in [
+        "actor-1.r0.stats.json",
+        "learner.stats.json",
+        "summary.json",
+    ] {
+        assert!(sittings[0].join(file).is_file(), "{file} in {sittings:?}");
+    }
+    assert!(!dir.join("actor-1.r0.stats.json").exists());
 }
