@@ -192,7 +192,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, ActorError> {
     let steps = config.eval.episode_steps;
     let mut actor = Actor::new(
         crate::policy::policy_config(&config),
-        NullSink::new(config.observation_len()),
+        NullSink::new(config.transition_payload_len()),
         0,
         true,
     )?;

@@ -255,8 +255,9 @@ pub struct EvalEpisode {
 /// by [`Sink::send`] with its header (the sink stamps the fields it owns:
 /// actor id, incarnation, sequence, protocol version).
 pub trait Sink {
-    /// Starts a transition; returns the observation buffer
-    /// (`Config::observation_len` bytes: a frame, or a state vector).
+    /// Starts a transition; returns its payload buffer
+    /// (`Config::transition_payload_len` bytes: a frame or a state vector,
+    /// then the conditioning vector if the run has one).
     fn begin(&mut self) -> Result<&mut [u8], RunError>;
     /// Sends the transition begun last.
     fn send(&mut self, header: TransitionHeader) -> Result<Delivery, RunError>;
@@ -286,13 +287,23 @@ pub struct ShmSink<S: Service> {
 impl<S: Service> ShmSink<S> {
     /// Opens the actor's side of run `run_id` for observations of
     /// `(width, height, channels)` bytes (`Config::observation_geometry`).
+    /// Each transition carries `condition_len` f32 after the frame
+    /// (`Config::condition_len`).
     pub fn open(
         run_id: &RunId,
         actor_id: u32,
         geometry: (u32, u32, u32),
+        condition_len: u32,
     ) -> Result<Self, RunError> {
         Ok(Self {
-            link: ActorLink::open(run_id, actor_id, geometry, INSERT_TIMEOUT)?,
+            link: ActorLink::open_conditioned(
+                run_id,
+                actor_id,
+                geometry,
+                condition_len,
+                INSERT_TIMEOUT,
+                None,
+            )?,
             loan: None,
             private_frame: None,
         })
@@ -304,15 +315,17 @@ impl<S: Service> ShmSink<S> {
         run_id: &RunId,
         actor_id: u32,
         geometry: (u32, u32, u32),
+        condition_len: u32,
         incarnation: u64,
     ) -> Result<Self, RunError> {
         Ok(Self {
-            link: ActorLink::open_with_incarnation(
+            link: ActorLink::open_conditioned(
                 run_id,
                 actor_id,
                 geometry,
+                condition_len,
                 INSERT_TIMEOUT,
-                incarnation,
+                Some(incarnation),
             )?,
             loan: None,
             private_frame: None,
@@ -326,9 +339,10 @@ impl<S: Service> ShmSink<S> {
         run_id: &RunId,
         actor_id: u32,
         geometry: (u32, u32, u32),
+        condition_len: u32,
     ) -> Result<Self, RunError> {
-        let mut sink = Self::open(run_id, actor_id, geometry)?;
-        let len = (geometry.0 * geometry.1 * geometry.2) as usize;
+        let mut sink = Self::open(run_id, actor_id, geometry, condition_len)?;
+        let len = (geometry.0 * geometry.1 * geometry.2) as usize + 4 * condition_len as usize;
         sink.private_frame = Some(vec![0; len]);
         Ok(sink)
     }
@@ -553,6 +567,10 @@ pub struct Actor<K: Sink> {
     /// The policy's and D's input: the last `env.frame_stack` frames of the
     /// episode (one frame travels to the replay server per step).
     stacker: agent::FrameStacker,
+    /// `imitation.cpc_condition_k > 0`: `W_k c_t` of each observation,
+    /// sent with it and given to the policy (with or without parameters
+    /// from the learner: the CPC model is frozen).
+    conditioner: Option<agent::cpc::CpcConditioner>,
     stats: ActorStats,
     stats_file: Option<StatsFile>,
     started: Instant,
@@ -568,10 +586,11 @@ impl<S: Service> Actor<ShmSink<S>> {
         eval: bool,
     ) -> Result<Self, RunError> {
         let geometry = config.observation_geometry();
+        let condition_len = config.condition_len() as u32;
         let sink = if eval {
-            ShmSink::open_receive_only(run_id, actor_id, geometry)?
+            ShmSink::open_receive_only(run_id, actor_id, geometry, condition_len)?
         } else {
-            ShmSink::open(run_id, actor_id, geometry)?
+            ShmSink::open(run_id, actor_id, geometry, condition_len)?
         };
         Self::new(config, sink, actor_id, eval)
     }
@@ -625,6 +644,7 @@ impl<K: Sink> Actor<K> {
             state: (config.env.observation == Observation::State)
                 .then(|| vec![0.0; protocol::config::state_dim(config.env.task)]),
             stacker: agent::FrameStacker::new(&config),
+            conditioner: agent::cpc::CpcConditioner::from_config(&config)?,
             stats: ActorStats {
                 actor_id,
                 eval,
@@ -754,9 +774,13 @@ impl<K: Sink> Actor<K> {
     /// Resets the environment for a new episode (nothing is sent yet).
     pub fn begin_episode(&mut self, seed: u64) -> Episode {
         self.env.reset(seed);
-        // A recurrent policy (behaviour cloning) starts from a zero state.
+        // A recurrent policy (behaviour cloning) starts from a zero state,
+        // and so does the conditioning's CPC context.
         if let Some(p) = &mut self.policy {
             p.begin_episode();
+        }
+        if let Some(c) = &mut self.conditioner {
+            c.begin_episode();
         }
         let id = self.stats.episodes;
         self.stats.episodes += 1;
@@ -784,6 +808,8 @@ impl<K: Sink> Actor<K> {
             self.action_dim,
         );
         let (width, height, channels) = self.config.observation_geometry();
+        let frame_bytes = self.config.observation_len();
+        let condition_len = self.config.condition_len() as u32;
         let Self {
             env,
             sink,
@@ -792,18 +818,29 @@ impl<K: Sink> Actor<K> {
             noise,
             state,
             stacker,
+            conditioner,
             stats,
             stats_file,
             started,
             ..
         } = self;
-        let frame = sink.begin()?;
+        let payload = sink.begin()?;
+        // The frame, then (with imitation.cpc_condition_k) its conditioning
+        // vector, in the same transition.
+        let (frame, condition_out) = payload.split_at_mut(frame_bytes);
         match state {
             None => env.render(frame)?,
             Some(state) => {
                 env.state(state);
                 agent::networks::state_to_bytes(state, frame);
             }
+        }
+        let condition: &[f32] = match conditioner {
+            Some(c) => c.step(frame)?,
+            None => &[],
+        };
+        for (dst, v) in condition_out.chunks_exact_mut(4).zip(condition) {
+            dst.copy_from_slice(&v.to_le_bytes());
         }
         let obs = if t == 0 {
             stacker.reset(frame)?
@@ -840,6 +877,7 @@ impl<K: Sink> Actor<K> {
                 rng,
                 noise,
                 obs,
+                condition,
                 &mut next_action[..action_dim],
             )?;
         }
@@ -857,6 +895,7 @@ impl<K: Sink> Actor<K> {
             frame_width: width,
             frame_height: height,
             frame_channels: channels,
+            condition_len,
             ..TransitionHeader::default()
         };
         // The record is written before the send and counts it as delivered,
@@ -1014,11 +1053,12 @@ fn choose_action(
     rng: &mut ChaCha8Rng,
     noise: Option<&Normal<f32>>,
     frame: &[u8],
+    condition: &[f32],
     out: &mut [f32],
 ) -> Result<(), RunError> {
     match policy {
         Some(p) => {
-            let pi = p.act(frame)?;
+            let pi = p.act_with(frame, condition)?;
             for (o, &m) in out.iter_mut().zip(pi) {
                 let n = noise.map_or(0.0, |d| d.sample(rng));
                 *o = (m + n).clamp(-1.0, 1.0);
@@ -1273,7 +1313,7 @@ pub fn transport_overhead(
     let result = (|| {
         let mut off = Actor::new(
             config.clone(),
-            NullSink::new(config.observation_len()),
+            NullSink::new(config.transition_payload_len()),
             0,
             false,
         )?;
@@ -1501,7 +1541,7 @@ mod tests {
         let config = smoke_config();
         let mut actor = Actor::new(
             config.clone(),
-            NullSink::new(config.observation_len()),
+            NullSink::new(config.transition_payload_len()),
             0,
             false,
         )

@@ -76,6 +76,10 @@ pub struct ActingNetworks {
     disc_net: Option<Box<dyn Module>>,
     obs: ObsSpec,
     frame: Tensor,
+    /// `[features ++ condition]` for a conditioned policy.
+    head_in: Tensor,
+    /// f32 of conditioning the policy takes (`Config::condition_len`).
+    condition_len: usize,
     action: Vec<f32>,
     param_version: u64,
     /// A behaviour-cloning policy ([`crate::bc`]) instead of the D4PG
@@ -99,6 +103,8 @@ impl ActingNetworks {
                 disc_net: None,
                 obs: ObsSpec::from_config(config),
                 frame: Tensor::default(),
+                head_in: Tensor::default(),
+                condition_len: 0,
                 action: vec![0.0; net.action_dim()],
                 param_version,
                 bc: Some(Box::new(net)),
@@ -152,9 +158,10 @@ impl ActingNetworks {
         let a = action_dim(config.env.task);
         let im = &config.imitation;
         let encoder = networks::torso("encoder", net, obs, &mut rng);
+        let condition_len = config.condition_len();
         let policy = networks::mlp(
             "policy",
-            net.feature_dim,
+            net.feature_dim + condition_len,
             &net.head_hidden,
             a,
             true,
@@ -174,6 +181,8 @@ impl ActingNetworks {
             disc_net,
             obs,
             frame: Tensor::zeros(obs.shape(1)),
+            head_in: Tensor::zeros([1, net.feature_dim + condition_len]),
+            condition_len,
             action: vec![0.0; a],
             param_version: 0,
             bc: None,
@@ -236,14 +245,37 @@ impl ActingNetworks {
     /// frame `[S, S, 3]` without stacking), or a state vector's bytes (see
     /// [`ObsSpec`]).
     pub fn act(&mut self, frame: &[u8]) -> Result<&[f32], AgentError> {
+        self.act_with(frame, &[])
+    }
+
+    /// As [`Self::act`] for a policy conditioned on `condition`
+    /// (`imitation.cpc_condition_k > 0`: [`crate::cpc::CpcConditioner`]'s
+    /// `W_k c_t` for this observation, `Config::condition_len` values;
+    /// empty for any other policy).
+    pub fn act_with(&mut self, frame: &[u8], condition: &[f32]) -> Result<&[f32], AgentError> {
         self.check_frame(frame)?;
+        if condition.len() != self.condition_len {
+            return Err(AgentError::LengthMismatch {
+                name: "condition",
+                expected: self.condition_len,
+                got: condition.len(),
+            });
+        }
         if let Some(bc) = &mut self.bc {
             let a = bc.act(frame)?;
             self.action.copy_from_slice(a);
             return Ok(&self.action);
         }
         let feats = self.obs.infer(&mut self.encoder, frame, 1, &mut self.frame);
-        let action = self.policy.infer(feats);
+        let input = if self.condition_len > 0 {
+            let f = feats.data.len();
+            self.head_in.data[..f].copy_from_slice(&feats.data);
+            self.head_in.data[f..].copy_from_slice(condition);
+            &self.head_in
+        } else {
+            feats
+        };
+        let action = self.policy.infer(input);
         self.action.copy_from_slice(&action.data);
         Ok(&self.action)
     }

@@ -16,8 +16,9 @@
 //! `cpc.encoder.*`, `cpc.gru.*` and `cpc.w{k}.*`.
 //!
 //! [`CpcFeatures`] is D's view through the frozen encoder of a checkpoint
-//! (`imitation.features = "cpc"`, `imitation.cpc_checkpoint`). Still to
-//! come (issue 11): Figure 5's matrices and k-step conditioning.
+//! (`imitation.features = "cpc"`, `imitation.cpc_checkpoint`).
+//! [`CpcConditioner`] is the k-step prediction conditioning of the paper's
+//! Figure 5c (`imitation.cpc_condition_k`): `W_k c_t` along an episode.
 
 use crate::AgentError;
 use crate::networks;
@@ -521,6 +522,126 @@ impl crate::FeatureExtractor for CpcFeatures {
     }
 }
 
+/// k-step prediction conditioning (`imitation.cpc_condition_k = k`, the
+/// paper's Figure 5c): along an episode, the frozen CPC model of
+/// `imitation.cpc_checkpoint` embeds each newest frame (`z_t`), its GRU
+/// carries the context `c_t` from the episode's first frame on (a zero
+/// state at the reset frame, as each training window starts), and `W_k c_t`
+/// (`imitation.cpc_dim` values), CPC's prediction of the latent `k` steps
+/// ahead, goes to the policy and the critic beside the torso's features.
+/// The actor computes it (it holds the history) and sends it with each
+/// observation. DEVIATION (the paper is silent): training windows are
+/// `--seq-len` frames long, an episode's context runs over all of its steps.
+pub struct CpcConditioner {
+    encoder: Sequential,
+    gru: Gru,
+    map: Linear,
+    size: usize,
+    h: Vec<f32>,
+    gi: Vec<f32>,
+    gh: Vec<f32>,
+    scratch: Tensor,
+    context: Tensor,
+    out: Vec<f32>,
+}
+
+impl CpcConditioner {
+    /// The conditioner of `config`, or `None` when
+    /// `imitation.cpc_condition_k` is 0. The checkpoint must have been
+    /// trained on the run's frame size with `imitation.cpc_dim` latents and
+    /// at least `k` prediction steps (errors name the key and the
+    /// directory).
+    pub fn from_config(config: &protocol::config::Config) -> Result<Option<Self>, AgentError> {
+        let im = &config.imitation;
+        let k = im.cpc_condition_k;
+        if k == 0 {
+            return Ok(None);
+        }
+        let dir = &im.cpc_checkpoint;
+        let bad = |reason: String| AgentError::CpcCheckpoint {
+            path: dir.clone(),
+            reason,
+        };
+        if dir.as_os_str().is_empty() {
+            return Err(bad(
+                "imitation.cpc_condition_k > 0 needs imitation.cpc_checkpoint".into(),
+            ));
+        }
+        let (cpc, manifest) = Cpc::load(dir).map_err(|e| bad(e.to_string()))?;
+        if manifest.image_size != config.env.image_size {
+            return Err(bad(format!(
+                "trained on {0}x{0} frames, env.image_size is {1}",
+                manifest.image_size, config.env.image_size
+            )));
+        }
+        if manifest.dim != im.cpc_dim {
+            return Err(bad(format!(
+                "its latents are {} wide, imitation.cpc_dim is {}",
+                manifest.dim, im.cpc_dim
+            )));
+        }
+        if k > manifest.steps {
+            return Err(bad(format!(
+                "imitation.cpc_condition_k = {k}, but it predicts at most {} steps ahead",
+                manifest.steps
+            )));
+        }
+        let Cpc {
+            mut encoder,
+            gru,
+            maps,
+            ..
+        } = cpc;
+        encoder.set_trainable(false);
+        let map = maps.into_iter().nth(k - 1).expect("k <= steps");
+        let d = manifest.dim;
+        Ok(Some(Self {
+            encoder,
+            gru,
+            map,
+            size: config.env.image_size as usize,
+            h: vec![0.0; d],
+            gi: Vec::new(),
+            gh: Vec::new(),
+            scratch: Tensor::default(),
+            context: Tensor::zeros([1, d]),
+            out: vec![0.0; d],
+        }))
+    }
+
+    /// Values of the conditioning vector (`imitation.cpc_dim`).
+    pub fn dim(&self) -> usize {
+        self.out.len()
+    }
+
+    /// Starts an episode: a zero context.
+    pub fn begin_episode(&mut self) {
+        self.h.fill(0.0);
+    }
+
+    /// Takes the episode's next frame (one RGB frame `[S, S, 3]`, the
+    /// newest of the observation) and returns `W_k c_t` for it.
+    pub fn step(&mut self, frame: &[u8]) -> Result<&[f32], AgentError> {
+        let s = self.size;
+        if frame.len() != s * s * 3 {
+            return Err(AgentError::LengthMismatch {
+                name: "cpc conditioning frame",
+                expected: s * s * 3,
+                got: frame.len(),
+            });
+        }
+        let z = self
+            .encoder
+            .infer_pixels(Pixels::new(frame, 1, s, s, 3), &mut self.scratch);
+        self.gru
+            .step(&z.data, 1, &mut self.h, &mut self.gi, &mut self.gh);
+        self.context.data.copy_from_slice(&self.h);
+        let p = self.map.infer(&self.context);
+        self.out.copy_from_slice(&p.data);
+        Ok(&self.out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -556,6 +677,75 @@ mod tests {
             feature_dim: 16,
             ..NetworkConfig::default()
         }
+    }
+
+    /// The conditioner's `W_k c_t` along an episode is what the trained
+    /// model computes over the same frames as one window (its GRU run
+    /// step by step from a zero state), and starts over at a new episode;
+    /// checkpoints that do not fit the run are refused, naming the key.
+    #[test]
+    fn the_conditioner_predicts_what_the_model_does_along_an_episode() {
+        let settings = CpcSettings {
+            dim: 8,
+            steps: 3,
+            lr: 1e-2,
+        };
+        let mut cpc = Cpc::new(&small(), 16, settings, 5).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(6);
+        for _ in 0..3 {
+            cpc.fit(&moving_dot(6, 4, &mut rng), 6, 4, true).unwrap();
+        }
+        let dir = tempfile::tempdir().unwrap();
+        cpc.save(dir.path(), 3).unwrap();
+        let mut config = protocol::config::Config::default();
+        config.env.image_size = 16;
+        config.imitation.cpc_checkpoint = dir.path().to_path_buf();
+        config.imitation.cpc_dim = 8;
+        config.imitation.cpc_condition_k = 2;
+        let mut cond = CpcConditioner::from_config(&config)
+            .unwrap()
+            .expect("k = 2");
+        assert_eq!(cond.dim(), 8);
+
+        let t = 5;
+        let frames = moving_dot(t, 1, &mut rng);
+        let fb = 16 * 16 * 3;
+        let mut z = cpc.embed(&frames, t).clone();
+        z.reshape(&[t, 1, 8]);
+        let c = cpc.gru.infer(&z).clone();
+        let want = cpc.maps[1]
+            .infer(&Tensor::from_vec([t, 8], c.data.clone()))
+            .clone();
+        for episode in 0..2 {
+            cond.begin_episode();
+            for step in 0..t {
+                let got = cond.step(&frames[step * fb..(step + 1) * fb]).unwrap();
+                let w = &want.data[step * 8..(step + 1) * 8];
+                for (g, w) in got.iter().zip(w) {
+                    assert!(
+                        (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                        "episode {episode}, step {step}: {got:?} against {w:?}"
+                    );
+                }
+            }
+        }
+        assert!(cond.step(&frames[..fb - 1]).is_err(), "a short frame");
+
+        config.imitation.cpc_condition_k = 4;
+        let err = CpcConditioner::from_config(&config)
+            .err()
+            .expect("k > steps")
+            .to_string();
+        assert!(err.contains("imitation.cpc_condition_k"), "{err}");
+        config.imitation.cpc_condition_k = 1;
+        config.imitation.cpc_dim = 128;
+        let err = CpcConditioner::from_config(&config)
+            .err()
+            .expect("dim")
+            .to_string();
+        assert!(err.contains("imitation.cpc_dim"), "{err}");
+        config.imitation.cpc_condition_k = 0;
+        assert!(CpcConditioner::from_config(&config).unwrap().is_none());
     }
 
     #[test]

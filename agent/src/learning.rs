@@ -106,6 +106,11 @@ pub struct Batch<'a> {
     /// where it computed none: `[B, N]`. Read only with
     /// `imitation.reward_from_actor_scores`.
     pub actor_scores: &'a [f32],
+    /// The conditioning vectors the actors sent with `s_t` (`j = 0`) and
+    /// `s_{t+j}` (`j = 1..=N`): `[B, N + 1, C]` with `C` =
+    /// `Config::condition_len` (`imitation.cpc_condition_k`); empty
+    /// without conditioning. Entries past a sequence's `steps` are ignored.
+    pub conditions: &'a [f32],
 }
 
 /// An owned batch, for tests, benchmarks and the lockstep mode.
@@ -120,6 +125,7 @@ pub struct BatchBuffers {
     pub bootstrap_discount: Vec<f32>,
     pub importance_weights: Vec<f32>,
     pub actor_scores: Vec<f32>,
+    pub conditions: Vec<f32>,
 }
 
 impl BatchBuffers {
@@ -138,6 +144,7 @@ impl BatchBuffers {
             bootstrap_discount: vec![config.d4pg.discount.powi(n as i32); b],
             importance_weights: vec![1.0; b],
             actor_scores: vec![f32::NAN; b * n],
+            conditions: vec![0.0; b * (n + 1) * config.condition_len()],
         }
     }
 
@@ -153,6 +160,7 @@ impl BatchBuffers {
             bootstrap_discount: &self.bootstrap_discount,
             importance_weights: &self.importance_weights,
             actor_scores: &self.actor_scores,
+            conditions: &self.conditions,
         }
     }
 }
@@ -243,6 +251,9 @@ struct Buffers {
     gather: Vec<u8>,
     obs: Tensor,
     features: Tensor,
+    /// The heads' input `[features ++ condition]` with conditioning (unused
+    /// without: the heads read `features`).
+    head_in: Tensor,
     critic_in: Tensor,
     target: Tensor,
     logit_grad: Tensor,
@@ -357,6 +368,29 @@ fn concat_rows(a: &[f32], fa: usize, b: &[f32], fb: usize, out: &mut Tensor) {
     }
 }
 
+/// `[features ++ condition]` row by row into `out` (`[B, F + C]`): the
+/// heads' input with conditioning. Sample `s` takes the vector of its
+/// observation `j(s)` (0 = `s_t`, `k` = `s_{t+k}`) from `conditions`
+/// (`[B, N + 1, C]`, see [`Batch::conditions`]).
+fn with_conditions<'t>(
+    features: &Tensor,
+    conditions: &[f32],
+    c: usize,
+    n: usize,
+    j: impl Fn(usize) -> usize,
+    out: &'t mut Tensor,
+) -> &'t Tensor {
+    let f = features.shape[1];
+    let rows = features.shape[0];
+    out.resize(&[rows, f + c]);
+    for (s, dst) in out.data.chunks_exact_mut(f + c).enumerate() {
+        dst[..f].copy_from_slice(&features.data[s * f..(s + 1) * f]);
+        let at = (s * (n + 1) + j(s)) * c;
+        dst[f..].copy_from_slice(&conditions[at..at + c]);
+    }
+    out
+}
+
 /// Most frames of next states scored in one pass of step 1: every step of
 /// the paper's batch (256 x 5) in one (the layers between the frames and
 /// the features hold a few samples at a time, so only the frames
@@ -447,20 +481,23 @@ impl Learner {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(config.run.seed);
         let a = action_dim(config.env.task);
         let f = net.feature_dim;
+        // The heads' input: the torso's features, then the conditioning
+        // vector (imitation.cpc_condition_k; none by default).
+        let h = f + config.condition_len();
         let encoder = networks::torso("encoder", net, obs, &mut rng);
-        let critic = networks::mlp("critic", f + a, &net.head_hidden, d.atoms, false, &mut rng);
-        let policy = networks::mlp("policy", f, &net.head_hidden, a, true, &mut rng);
+        let critic = networks::mlp("critic", h + a, &net.head_hidden, d.atoms, false, &mut rng);
+        let policy = networks::mlp("policy", h, &net.head_hidden, a, true, &mut rng);
         let mut target_encoder = networks::torso("target_encoder", net, obs, &mut rng);
         let mut target_critic = networks::mlp(
             "target_critic",
-            f + a,
+            h + a,
             &net.head_hidden,
             d.atoms,
             false,
             &mut rng,
         );
         let mut target_policy =
-            networks::mlp("target_policy", f, &net.head_hidden, a, true, &mut rng);
+            networks::mlp("target_policy", h, &net.head_hidden, a, true, &mut rng);
         copy_params(&encoder, &mut target_encoder);
         copy_params(&critic, &mut target_critic);
         copy_params(&policy, &mut target_policy);
@@ -523,7 +560,8 @@ impl Learner {
             gather: vec![0; next_state_steps_per_pass(b, n) * b * frame],
             obs: Tensor::zeros(obs.shape(b)),
             features: Tensor::zeros([b, f]),
-            critic_in: Tensor::zeros([b, f + a]),
+            head_in: Tensor::zeros([b, h]),
+            critic_in: Tensor::zeros([b, h + a]),
             target: Tensor::zeros([b, d.atoms]),
             logit_grad: Tensor::zeros([b, d.atoms]),
             probs: vec![0.0; d.atoms],
@@ -689,6 +727,11 @@ impl Learner {
             batch.importance_weights.len(),
         )?;
         check_len("batch.actor_scores", b * n, batch.actor_scores.len())?;
+        check_len(
+            "batch.conditions",
+            b * (n + 1) * self.config.condition_len(),
+            batch.conditions.len(),
+        )?;
         check_len("expert_frames", b * frame, expert.len())?;
         if uses_goal_discriminator(self.config.imitation.reward) {
             check_len("goal_frames", b * frame, goal.len())?;
@@ -748,6 +791,9 @@ impl Learner {
         let frame = frame_len(cfg);
         let obs = self.obs;
         let f = cfg.network.feature_dim;
+        let c = cfg.condition_len();
+        // Width of the heads' input: features, then the conditioning vector.
+        let h = f + c;
         let a = self.action_dim;
         let atoms = cfg.d4pg.atoms;
         let step = self.step;
@@ -873,10 +919,22 @@ impl Learner {
             None => &buf.gather[..b * frame],
         };
         let target_feats = obs.infer(&mut self.target_encoder, bootstrap, b, &mut buf.frames);
-        let target_actions = self.target_policy.infer(target_feats);
+        let target_in = if c > 0 {
+            with_conditions(
+                target_feats,
+                batch.conditions,
+                c,
+                n,
+                |s| batch.steps[s] as usize,
+                &mut buf.head_in,
+            )
+        } else {
+            target_feats
+        };
+        let target_actions = self.target_policy.infer(target_in);
         concat_rows(
-            &target_feats.data,
-            f,
+            &target_in.data,
+            h,
             &target_actions.data,
             a,
             &mut buf.critic_in,
@@ -935,10 +993,22 @@ impl Learner {
         // 3. The torso on s_t (kept for its backward), then the policy loss.
         buf.features
             .copy_from(obs.forward(&mut self.encoder, obs_bytes, b, &mut buf.obs));
-        let policy_actions = self.policy.forward(&buf.features);
+        let head_in = if c > 0 {
+            with_conditions(
+                &buf.features,
+                batch.conditions,
+                c,
+                n,
+                |_| 0,
+                &mut buf.head_in,
+            )
+        } else {
+            &buf.features
+        };
+        let policy_actions = self.policy.forward(head_in);
         concat_rows(
-            &buf.features.data,
-            f,
+            &head_in.data,
+            h,
             &policy_actions.data,
             a,
             &mut buf.critic_in,
@@ -961,7 +1031,7 @@ impl Learner {
         buf.act_grad.resize(&[b, a]);
         for s in 0..b {
             buf.act_grad.data[s * a..(s + 1) * a]
-                .copy_from_slice(&d_input.data[s * (f + a) + f..(s + 1) * (f + a)]);
+                .copy_from_slice(&d_input.data[s * (h + a) + h..(s + 1) * (h + a)]);
         }
         self.policy.backward(&buf.act_grad);
         zero_grad(&mut self.critic);
@@ -990,7 +1060,8 @@ impl Learner {
         phases.discriminator_ms = lap(&mut clock);
 
         // 4. The critic loss and its backward into the torso.
-        concat_rows(&buf.features.data, f, batch.actions, a, &mut buf.critic_in);
+        let head_in = if c > 0 { &buf.head_in } else { &buf.features };
+        concat_rows(&head_in.data, h, batch.actions, a, &mut buf.critic_in);
         let logits = self.critic.forward(&buf.critic_in);
         nn::softmax_cross_entropy(logits, &buf.target, &mut buf.logit_grad, &mut buf.row_loss);
         let mut critic_sum = 0.0f64;
@@ -1007,7 +1078,7 @@ impl Learner {
         buf.feat_grad.resize(&[b, f]);
         for s in 0..b {
             buf.feat_grad.data[s * f..(s + 1) * f]
-                .copy_from_slice(&d_input.data[s * (f + a)..s * (f + a) + f]);
+                .copy_from_slice(&d_input.data[s * (h + a)..s * (h + a) + f]);
         }
         if value_feats && grad_to_torso {
             for (g, d) in buf.feat_grad.data.iter_mut().zip(&buf.d_agent_grad.data) {
@@ -1223,8 +1294,17 @@ impl Learner {
     }
 
     /// The deterministic policy `pi(s)` for `B` observations (`[B, S, S, 3k]`),
-    /// written into `out` (`[B, A]`).
+    /// written into `out` (`[B, A]`). Not for a conditioned policy
+    /// (`imitation.cpc_condition_k > 0`), which acts through
+    /// [`crate::ActingNetworks::act_with`].
     pub fn policy_actions(&mut self, frames: &[u8], out: &mut [f32]) -> Result<(), AgentError> {
+        if self.config.condition_len() > 0 {
+            return Err(AgentError::Config {
+                field: "imitation.cpc_condition_k",
+                value: self.config.imitation.cpc_condition_k.to_string(),
+                reason: "Learner::policy_actions takes no conditioning vectors",
+            });
+        }
         let b = self.config.d4pg.batch_size;
         check_len("frames", b * frame_len(&self.config), frames.len())?;
         check_len("out", b * self.action_dim, out.len())?;

@@ -650,6 +650,7 @@ fn update_matches_pytorch() {
         bootstrap_discount: floats("batch.bootstrap_discount"),
         importance_weights: floats("batch.importance_weights"),
         actor_scores: vec![f32::NAN; c.d4pg.batch_size * c.d4pg.n_step],
+        conditions: Vec::new(),
     };
     let m = learner
         .gradients(&batch.as_batch(), &bytes("expert"), &[])
@@ -901,4 +902,82 @@ fn actor_scores_replace_the_recomputed_reward_only_when_all_are_there() {
         .unwrap()
         .mean_imitation_reward;
     assert_eq!(fallback, recomputed);
+}
+
+/// k-step conditioning (`imitation.cpc_condition_k`): the heads read the
+/// vector of `s_t` and of each item's bootstrap state from the batch (and
+/// nothing past an item's steps); the critic gradient still matches finite
+/// differences; the acting policy takes the same vector.
+#[test]
+fn conditioned_heads_read_the_vectors_of_s_t_and_the_bootstrap_state() {
+    let mut c = tiny_config();
+    c.imitation.reward = RewardKind::Sparse;
+    c.imitation.cpc_condition_k = 2;
+    c.imitation.cpc_dim = 3;
+    // The learner reads no checkpoint: it uses what the batch carries.
+    c.imitation.cpc_checkpoint = "unused".into();
+    let (b, n, cl) = (c.d4pg.batch_size, c.d4pg.n_step, 3);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(90);
+    let mut batch = random_batch(&c, 91);
+    assert_eq!(batch.conditions.len(), b * (n + 1) * cl);
+    batch
+        .conditions
+        .iter_mut()
+        .for_each(|x| *x = rng.random_range(-1.0..1.0));
+    let expert = random_frames(&c, 92);
+    let metrics = |batch: &BatchBuffers| {
+        let mut learner = Learner::new(&c).unwrap();
+        learner.gradients(&batch.as_batch(), &expert, &[]).unwrap()
+    };
+    let base = metrics(&batch);
+    // Item 2 has 1 step: its entries j = 2, 3 are padding.
+    let mut padded = batch.clone();
+    for j in 2..=n {
+        let at = (2 * (n + 1) + j) * cl;
+        padded.conditions[at..at + cl].fill(9.0);
+    }
+    let same = metrics(&padded);
+    assert_eq!(
+        (same.critic_loss, same.policy_loss),
+        (base.critic_loss, base.policy_loss)
+    );
+    // Its bootstrap state's vector (j = 1) moves the target, so the critic
+    // loss, not the policy loss.
+    let mut bootstrap = batch.clone();
+    let at = (2 * (n + 1) + 1) * cl;
+    bootstrap.conditions[at..at + cl].fill(5.0);
+    let moved = metrics(&bootstrap);
+    assert_ne!(moved.critic_loss, base.critic_loss);
+    assert_eq!(moved.policy_loss, base.policy_loss);
+    // s_t's vector moves both.
+    let mut now = batch.clone();
+    now.conditions[..cl].fill(5.0);
+    let moved = metrics(&now);
+    assert_ne!(moved.critic_loss, base.critic_loss);
+    assert_ne!(moved.policy_loss, base.policy_loss);
+
+    let mut learner = Learner::new(&c).unwrap();
+    for prefix in ["critic.", "encoder."] {
+        check_gradients(&mut learner, &batch, &expert, &[], prefix, |m| {
+            m.critic_loss
+        });
+    }
+    let mut short = batch.clone();
+    short.conditions.pop();
+    let err = learner
+        .gradients(&short.as_batch(), &expert, &[])
+        .err()
+        .unwrap();
+    assert!(err.to_string().contains("batch.conditions"), "{err}");
+
+    learner.update(&batch.as_batch(), &expert, &[]).unwrap();
+    let mut blob = vec![0u8; learner.blob_len()];
+    learner.write_blob(&mut blob).unwrap();
+    let mut acting = ActingNetworks::from_blob(&blob, &c).unwrap();
+    let frame = &random_frames(&c, 93)[..frame_len(&c)];
+    let a0 = acting.act_with(frame, &[0.0, 0.0, 0.0]).unwrap().to_vec();
+    let a1 = acting.act_with(frame, &[1.0, -1.0, 0.5]).unwrap().to_vec();
+    assert_ne!(a0, a1, "the action depends on the condition");
+    let err = acting.act(frame).err().unwrap();
+    assert!(err.to_string().contains("condition"), "{err}");
 }

@@ -1,7 +1,8 @@
 //! Actor → replay server: one message per environment time step.
 //!
 //! A message is a *time step* in the dm_env sense: the observation `s_t`
-//! (the frame, in the `[u8]` slice payload) together with the action
+//! (the frame, in the `[u8]` slice payload, followed by its conditioning
+//! vector when `imitation.cpc_condition_k > 0`) together with the action
 //! `a_{t-1}`, the rewards `r_{t-1}` and the discount `d_{t-1}` that led to
 //! it (all in the [`TransitionHeader`] user header). The first message of an
 //! episode (`step == 0`, flag [`flags::FIRST`]) carries the reset frame and no
@@ -46,7 +47,8 @@ pub mod flags {
 
 /// The user header of an actor → replay message. The frame itself is the
 /// message's `[u8]` slice payload (`height * width * channels` bytes, RGB,
-/// row 0 at the top), written by the renderer straight into the loan.
+/// row 0 at the top), written by the renderer straight into the loan, then
+/// `condition_len` f32 of conditioning.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("vima::TransitionHeader")]
 #[repr(C)]
@@ -88,8 +90,11 @@ pub struct TransitionHeader {
     pub frame_width: u32,
     pub frame_height: u32,
     pub frame_channels: u32,
-    /// Keeps the struct free of implicit padding.
-    pub reserved: u32,
+    /// f32 values of the conditioning vector after the frame in the
+    /// payload (`imitation.cpc_condition_k`'s `W_k c_t`, little-endian; 0
+    /// without conditioning): the payload is `frame_bytes() +
+    /// condition_bytes()` long.
+    pub condition_len: u32,
 }
 
 impl Default for TransitionHeader {
@@ -112,7 +117,7 @@ impl Default for TransitionHeader {
             frame_width: 0,
             frame_height: 0,
             frame_channels: 3,
-            reserved: 0,
+            condition_len: 0,
         }
     }
 }
@@ -129,6 +134,15 @@ impl TransitionHeader {
     /// Payload length the header announces.
     pub fn frame_bytes(&self) -> usize {
         self.frame_width as usize * self.frame_height as usize * self.frame_channels as usize
+    }
+    /// Bytes of the conditioning vector after the frame.
+    pub fn condition_bytes(&self) -> usize {
+        4 * self.condition_len as usize
+    }
+    /// Payload length the header announces: the frame, then the
+    /// conditioning vector.
+    pub fn payload_bytes(&self) -> usize {
+        self.frame_bytes() + self.condition_bytes()
     }
     /// The used part of the action.
     pub fn action(&self) -> &[f32] {

@@ -197,6 +197,22 @@ impl Config {
         self.frame_stack() * self.observation_len()
     }
 
+    /// f32 values of the conditioning vector sent with each observation:
+    /// `imitation.cpc_dim` with `imitation.cpc_condition_k > 0`, else 0.
+    pub fn condition_len(&self) -> usize {
+        if self.imitation.cpc_condition_k > 0 {
+            self.imitation.cpc_dim
+        } else {
+            0
+        }
+    }
+
+    /// Bytes of one actor -> replay payload: the observation, then the
+    /// conditioning vector ([`Config::condition_len`] little-endian f32).
+    pub fn transition_payload_len(&self) -> usize {
+        self.observation_len() + 4 * self.condition_len()
+    }
+
     /// `(width, height, channels)` of a stacked observation (their product
     /// is [`Config::stacked_observation_len`]): `(S, S, 3k)`, the geometry
     /// of a frame in a replay batch.
@@ -354,6 +370,21 @@ pub struct ImitationConfig {
     /// encoder gives D its features with `features = "cpc"` (learner and
     /// actors); empty otherwise.
     pub cpc_checkpoint: PathBuf,
+    /// With `cpc_condition_k > 0`: the width of the CPC checkpoint's
+    /// latent `z` and context `c` (the paper's 128), checked against the
+    /// checkpoint where the conditioning loads it. Stated here because the
+    /// replay server and the transport, which read no checkpoint, size the
+    /// conditioning vector from it. (D's CPC features take the
+    /// checkpoint's width as it is.)
+    pub cpc_dim: usize,
+    /// k-step prediction conditioning (the paper's Figure 5c; 0 = off):
+    /// the policy and the critic also take `W_k c_t`, CPC's prediction of
+    /// the expert's latent `k` steps ahead from the episode so far
+    /// (`cpc_dim` values). The actor computes it (it holds the history),
+    /// sends it with each observation, and the learner uses what it
+    /// receives. Needs `cpc_checkpoint` (any `features`) and frames; `k` is
+    /// at most the checkpoint's prediction steps.
+    pub cpc_condition_k: usize,
 }
 
 impl Default for ImitationConfig {
@@ -373,6 +404,8 @@ impl Default for ImitationConfig {
             goal_fraction_m: 3,
             max_demo_episodes: 0,
             cpc_checkpoint: PathBuf::new(),
+            cpc_dim: 128,
+            cpc_condition_k: 0,
         }
     }
 }
@@ -713,6 +746,29 @@ impl Config {
                 "features = \"cpc\" needs the directory `learner cpc --out` wrote",
             ));
         }
+        if i.cpc_condition_k > 0 {
+            if i.cpc_checkpoint.as_os_str().is_empty() {
+                return Err(invalid(
+                    "imitation.cpc_checkpoint",
+                    "\"\"".into(),
+                    "cpc_condition_k > 0 needs the directory `learner cpc --out` wrote",
+                ));
+            }
+            if self.env.observation != Observation::Pixels {
+                return Err(invalid(
+                    "imitation.cpc_condition_k",
+                    i.cpc_condition_k.to_string(),
+                    "CPC predicts from frames: needs env.observation = \"pixels\"",
+                ));
+            }
+        }
+        if i.cpc_dim == 0 {
+            return Err(invalid(
+                "imitation.cpc_dim",
+                "0".into(),
+                "must be at least 1",
+            ));
+        }
         if i.goal_fraction_m == 0 {
             return Err(invalid(
                 "imitation.goal_fraction_m",
@@ -790,6 +846,15 @@ mod tests {
                 "[network]\nconvs_per_block = 4\n",
                 "network.convs_per_block",
             ),
+            (
+                "[imitation]\ncpc_condition_k = 2\n",
+                "imitation.cpc_checkpoint",
+            ),
+            (
+                "[env]\nobservation = \"state\"\n[imitation]\nreward = \"dense\"\ncpc_condition_k = 2\ncpc_checkpoint = \"cpc\"\n",
+                "imitation.cpc_condition_k",
+            ),
+            ("[imitation]\ncpc_dim = 0\n", "imitation.cpc_dim"),
             (
                 "[replay]\nsamples_per_insert = 0.0\n",
                 "replay.samples_per_insert",

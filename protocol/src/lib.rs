@@ -77,4 +77,4 @@ pub use config::{Config, ConfigError};
 
 /// Version of every payload type and service setting in this crate. Bump it
 /// on any change a process of the old version would misread.
-pub const PROTOCOL_VERSION: u32 = 2;
+pub const PROTOCOL_VERSION: u32 = 3;

@@ -17,6 +17,7 @@
 //! | `dense_rewards` | f32 | B x N | likewise for the dense reward |
 //! | `discounts` | f32 | B x N | per-step discount `d_{t+j}` (0 at a terminal), 0 after `k` |
 //! | `d_scores` | f32 | B x N | actor-side `D(s_{t+j+1})` (NaN if none), 0 after `k` |
+//! | `conditions` | f32 | B x (N+1) x C | the conditioning vectors of `s_t .. s_{t+k}` (`C` = `condition_len`, 0 without `imitation.cpc_condition_k`), zero after `k` |
 //! | `frames` | u8 | B x (N+1) x F | `s_t, s_{t+1} .. s_{t+k}` (HWC RGB), zero after `k` |
 //!
 //! The N-step target of item `b` is
@@ -43,7 +44,8 @@ pub struct BatchHeader {
     pub frame_width: u32,
     pub frame_height: u32,
     pub frame_channels: u32,
-    pub reserved: u32,
+    /// f32 values of each observation's conditioning vector (0: none).
+    pub condition_len: u32,
     /// Items in the table when the batch was drawn.
     pub replay_size: u64,
     /// Items inserted so far (for sample-age statistics).
@@ -63,7 +65,7 @@ impl Default for BatchHeader {
             frame_width: 0,
             frame_height: 0,
             frame_channels: 3,
-            reserved: 0,
+            condition_len: 0,
             replay_size: 0,
             inserts: 0,
             payload_bytes: 0,
@@ -78,11 +80,12 @@ impl BatchHeader {
     }
     /// The payload layout this header describes.
     pub fn layout(&self) -> BatchLayout {
-        BatchLayout::new(
+        BatchLayout::with_conditions(
             self.batch_size as usize,
             self.n_step as usize,
             self.action_dim as usize,
             self.frame_bytes(),
+            self.condition_len as usize,
         )
     }
 }
@@ -109,6 +112,8 @@ pub struct BatchLayout {
     pub n_step: usize,
     pub action_dim: usize,
     pub frame_bytes: usize,
+    /// f32 values per observation's conditioning vector.
+    pub condition_len: usize,
     pub keys: usize,
     pub weights: usize,
     pub steps: usize,
@@ -118,6 +123,7 @@ pub struct BatchLayout {
     pub dense_rewards: usize,
     pub discounts: usize,
     pub d_scores: usize,
+    pub conditions: usize,
     pub frames: usize,
     pub total_bytes: usize,
 }
@@ -129,8 +135,21 @@ fn align_up(x: usize) -> usize {
 }
 
 impl BatchLayout {
-    /// The layout for `batch_size` items of up to `n_step` steps.
+    /// The layout for `batch_size` items of up to `n_step` steps, without
+    /// conditioning vectors.
     pub fn new(batch_size: usize, n_step: usize, action_dim: usize, frame_bytes: usize) -> Self {
+        Self::with_conditions(batch_size, n_step, action_dim, frame_bytes, 0)
+    }
+
+    /// As [`BatchLayout::new`], with `condition_len` f32 of conditioning
+    /// per observation.
+    pub fn with_conditions(
+        batch_size: usize,
+        n_step: usize,
+        action_dim: usize,
+        frame_bytes: usize,
+        condition_len: usize,
+    ) -> Self {
         let b = batch_size;
         let mut at = 0usize;
         let mut region = |bytes: usize| {
@@ -147,12 +166,14 @@ impl BatchLayout {
         let dense_rewards = region(4 * b * n_step);
         let discounts = region(4 * b * n_step);
         let d_scores = region(4 * b * n_step);
+        let conditions = region(4 * b * (n_step + 1) * condition_len);
         let frames = region(b * (n_step + 1) * frame_bytes);
         Self {
             batch_size,
             n_step,
             action_dim,
             frame_bytes,
+            condition_len,
             keys,
             weights,
             steps,
@@ -162,6 +183,7 @@ impl BatchLayout {
             dense_rewards,
             discounts,
             d_scores,
+            conditions,
             frames,
             total_bytes: at,
         }
@@ -224,6 +246,8 @@ pub struct BatchView<'a> {
     pub dense_rewards: &'a [f32],
     pub discounts: &'a [f32],
     pub d_scores: &'a [f32],
+    /// `B x (n_step + 1) x condition_len` (empty without conditioning).
+    pub conditions: &'a [f32],
     /// `B x (n_step + 1) x frame_bytes`.
     pub frames: &'a [u8],
 }
@@ -258,6 +282,12 @@ impl<'a> BatchView<'a> {
             dense_rewards: cast(bytes, "dense_rewards", l.dense_rewards, b * n)?,
             discounts: cast(bytes, "discounts", l.discounts, b * n)?,
             d_scores: cast(bytes, "d_scores", l.d_scores, b * n)?,
+            conditions: cast(
+                bytes,
+                "conditions",
+                l.conditions,
+                b * (n + 1) * l.condition_len,
+            )?,
             frames: &bytes[l.frames..l.frames + b * (n + 1) * l.frame_bytes],
         })
     }
@@ -282,6 +312,7 @@ pub struct BatchViewMut<'a> {
     pub dense_rewards: &'a mut [f32],
     pub discounts: &'a mut [f32],
     pub d_scores: &'a mut [f32],
+    pub conditions: &'a mut [f32],
     pub frames: &'a mut [u8],
 }
 
@@ -298,6 +329,7 @@ impl<'a> BatchViewMut<'a> {
         let l = layout;
         let (b, n) = (l.batch_size, l.n_step);
         let (head, frames) = bytes.split_at_mut(l.frames);
+        let (head, conditions) = head.split_at_mut(l.conditions);
         let (head, d_scores) = head.split_at_mut(l.d_scores);
         let (head, discounts) = head.split_at_mut(l.discounts);
         let (head, dense) = head.split_at_mut(l.dense_rewards);
@@ -317,6 +349,7 @@ impl<'a> BatchViewMut<'a> {
             dense_rewards: cast_mut(dense, "dense_rewards", 0, b * n)?,
             discounts: cast_mut(discounts, "discounts", 0, b * n)?,
             d_scores: cast_mut(d_scores, "d_scores", 0, b * n)?,
+            conditions: cast_mut(conditions, "conditions", 0, b * (n + 1) * l.condition_len)?,
             frames: &mut frames[..b * (n + 1) * l.frame_bytes],
         })
     }
@@ -401,6 +434,38 @@ mod tests {
         assert!(v.frame(2, 2).iter().all(|&p| p == 9));
         assert!(v.frame(2, 1).iter().all(|&p| p == 0));
         assert_eq!(v.frames.len(), 3 * 3 * 12);
+        assert!(v.conditions.is_empty());
+    }
+
+    #[test]
+    fn conditions_sit_between_the_scores_and_the_frames() {
+        let l = BatchLayout::with_conditions(3, 2, 9, 12, 5);
+        assert!(l.conditions >= l.d_scores + 4 * 3 * 2);
+        assert!(l.frames >= l.conditions + 4 * 3 * 3 * 5);
+        let mut buf = AlignedBuffer::new(l.total_bytes);
+        {
+            let mut v = BatchViewMut::new(l, buf.as_bytes_mut()).unwrap();
+            v.d_scores.fill(4.0);
+            for (i, c) in v.conditions.iter_mut().enumerate() {
+                *c = i as f32;
+            }
+            v.frame_mut(0, 0).fill(9);
+        }
+        let h = BatchHeader {
+            batch_size: 3,
+            n_step: 2,
+            action_dim: 9,
+            frame_width: 2,
+            frame_height: 2,
+            condition_len: 5,
+            ..Default::default()
+        };
+        let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+        assert_eq!(v.layout, l);
+        assert_eq!(v.conditions.len(), 3 * 3 * 5);
+        assert!(v.conditions.iter().enumerate().all(|(i, &c)| c == i as f32));
+        assert!(v.d_scores.iter().all(|&d| d == 4.0));
+        assert!(v.frame(0, 0).iter().all(|&p| p == 9));
     }
 
     #[test]

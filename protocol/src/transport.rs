@@ -728,8 +728,9 @@ impl<S: Service> TransitionLoan<S> {
     pub fn header_mut(&mut self) -> &mut TransitionHeader {
         self.sample.user_header_mut()
     }
-    /// The frame bytes in shared memory (`width * height * 3`). Write every
-    /// byte: the memory holds an older frame.
+    /// The payload in shared memory: the frame bytes (`width * height *
+    /// channels`), then the conditioning vector's (`4 * condition_len`) when
+    /// the link has one. Write every byte: the memory holds an older one.
     pub fn frame_mut(&mut self) -> &mut [u8] {
         shm_bytes(self.sample.payload_mut())
     }
@@ -768,6 +769,8 @@ pub struct ActorLink<S: Service> {
     incarnation: u64,
     next_sequence: u64,
     frame: (u32, u32, u32),
+    /// f32 values of conditioning after each frame.
+    condition_len: u32,
     counters: ActorLinkCounters,
     gave_up: Arc<AtomicU64>,
     termination: Termination,
@@ -801,7 +804,29 @@ impl<S: Service> ActorLink<S> {
         insert_timeout: Duration,
         version: u32,
     ) -> Result<Self, TransportError> {
-        Self::open_with(run_id, actor_id, geometry, insert_timeout, version, None)
+        Self::open_with(run_id, actor_id, geometry, 0, insert_timeout, version, None)
+    }
+
+    /// As [`ActorLink::open`] for transitions that carry `condition_len`
+    /// f32 of conditioning after the frame (`Config::condition_len`), with
+    /// a fixed `incarnation` when given (see [`ActorLink::open_with_incarnation`]).
+    pub fn open_conditioned(
+        run_id: &RunId,
+        actor_id: u32,
+        geometry: (u32, u32, u32),
+        condition_len: u32,
+        insert_timeout: Duration,
+        incarnation: Option<u64>,
+    ) -> Result<Self, TransportError> {
+        Self::open_with(
+            run_id,
+            actor_id,
+            geometry,
+            condition_len,
+            insert_timeout,
+            PROTOCOL_VERSION,
+            incarnation,
+        )
     }
 
     /// As [`ActorLink::open`] with a fixed `incarnation` instead of one
@@ -819,6 +844,7 @@ impl<S: Service> ActorLink<S> {
             run_id,
             actor_id,
             geometry,
+            0,
             insert_timeout,
             PROTOCOL_VERSION,
             Some(incarnation),
@@ -829,6 +855,7 @@ impl<S: Service> ActorLink<S> {
         run_id: &RunId,
         actor_id: u32,
         geometry: (u32, u32, u32),
+        condition_len: u32,
         insert_timeout: Duration,
         version: u32,
         incarnation: Option<u64>,
@@ -837,13 +864,14 @@ impl<S: Service> ActorLink<S> {
         let t = open_transitions(&node, run_id, version)?;
         let p = open_params(&node, run_id)?;
         let w = open_event(&node, run_id, Channel::ReplayWake)?;
-        let frame_bytes = (geometry.0 * geometry.1 * geometry.2) as usize;
+        let payload_bytes =
+            (geometry.0 * geometry.1 * geometry.2) as usize + 4 * condition_len as usize;
         let gave_up = Arc::new(AtomicU64::new(0));
         let gave_up_in_handler = gave_up.clone();
         let transitions = t
             .factory
             .publisher_builder()
-            .initial_max_slice_len(frame_bytes)
+            .initial_max_slice_len(payload_bytes)
             .allocation_strategy(AllocationStrategy::Static)
             .max_loaned_samples(2)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
@@ -892,6 +920,7 @@ impl<S: Service> ActorLink<S> {
             incarnation,
             next_sequence: 0,
             frame: geometry,
+            condition_len,
             counters: ActorLinkCounters::default(),
             gave_up,
             termination: Termination::default(),
@@ -902,7 +931,8 @@ impl<S: Service> ActorLink<S> {
 
     /// Loans a transition in shared memory.
     pub fn loan(&mut self) -> Result<TransitionLoan<S>, TransportError> {
-        let len = (self.frame.0 * self.frame.1 * self.frame.2) as usize;
+        let len =
+            (self.frame.0 * self.frame.1 * self.frame.2) as usize + 4 * self.condition_len as usize;
         let mut sample =
             self.transitions
                 .loan_slice_uninit(len)
@@ -916,6 +946,7 @@ impl<S: Service> ActorLink<S> {
             frame_width: self.frame.0,
             frame_height: self.frame.1,
             frame_channels: self.frame.2,
+            condition_len: self.condition_len,
             ..TransitionHeader::default()
         };
         Ok(TransitionLoan { sample })

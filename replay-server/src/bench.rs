@@ -195,6 +195,7 @@ fn table_with(size: u32, capacity: usize, n_step: usize, codec: FrameCodec) -> R
         frame_channels: 3,
         frame_stack: 1,
         arena_bytes: 0,
+        condition_len: 0,
     })
     .expect("valid table")
 }

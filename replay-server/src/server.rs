@@ -458,11 +458,12 @@ impl<S: Service> ReplayProcess<S> {
             _ => {}
         }
         let frame_bytes = server.table.config().stacked_frame_bytes();
-        let max_batch = protocol::replay_to_learner::BatchLayout::new(
+        let max_batch = protocol::replay_to_learner::BatchLayout::with_conditions(
             server.batch_size,
             config.d4pg.n_step,
             protocol::actor_to_replay::ACTION_CAPACITY,
             frame_bytes,
+            config.condition_len(),
         )
         .total_bytes;
         let link = ReplayLink::<S>::open(run_id, max_batch)?;

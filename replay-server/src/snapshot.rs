@@ -7,8 +7,10 @@
 //! the table's settings (checked against the run's on restore), its
 //! counters, every actor stream (so an item still waiting for its N-th
 //! step completes when that step arrives), then every slot with its
-//! links, its item's priority (the sum tree's leaf) and its frame as stored
-//! (compressed; written and read back without recompressing).
+//! links, its item's priority (the sum tree's leaf), its conditioning
+//! vector when the table has one, and its frame as stored (compressed;
+//! written and read back without recompressing). A table without
+//! conditioning writes exactly the format of before conditioning existed.
 
 use super::{
     NONE, ReplayTable, Slot, StepMeta, Stream, StreamCounters, TableConfig, TableCounters,
@@ -89,10 +91,14 @@ impl<R: Read> In<R> {
     }
 }
 
+/// The name of the setting a table with conditioning vectors adds.
+const CONDITION_SETTING: &str =
+    "conditioning values per frame (imitation.cpc_dim with cpc_condition_k > 0)";
+
 /// The settings a snapshot must share with the table it is restored into,
-/// by name, as text (for the error).
-fn settings(c: &TableConfig) -> [(&'static str, String); 8] {
-    [
+/// by name, as text (for the error): 8, and a ninth with conditioning.
+fn settings(c: &TableConfig) -> Vec<(&'static str, String)> {
+    let mut s = vec![
         ("replay.capacity", c.capacity.to_string()),
         ("d4pg.n_step", c.n_step.to_string()),
         ("replay.priority_exponent", c.priority_exponent.to_string()),
@@ -101,7 +107,11 @@ fn settings(c: &TableConfig) -> [(&'static str, String); 8] {
         ("frame height", c.frame_height.to_string()),
         ("frame channels", c.frame_channels.to_string()),
         ("env.frame_stack", c.frame_stack.to_string()),
-    ]
+    ];
+    if c.condition_len > 0 {
+        s.push((CONDITION_SETTING, c.condition_len.to_string()));
+    }
+    s
 }
 
 fn counters_list(c: &TableCounters) -> [u64; 15] {
@@ -208,6 +218,10 @@ impl ReplayTable {
                 o.f32(v)?;
             }
             o.u32(m.flags)?;
+            let c = self.config.condition_len;
+            for &v in &self.conditions[i * c..(i + 1) * c] {
+                o.f32(v)?;
+            }
             o.u32(slot.len)?;
             o.0.write_all(&self.arena[slot.off..slot.off + slot.len as usize])?;
         }
@@ -227,6 +241,13 @@ impl ReplayTable {
         }
         let ours = settings(&table.config);
         let n = i.u64()? as usize;
+        if n != ours.len() && n.abs_diff(ours.len()) == 1 && n.min(ours.len()) == 8 {
+            return Err(SnapshotError::Mismatch {
+                field: CONDITION_SETTING,
+                snapshot: if n > 8 { "a vector" } else { "none" }.into(),
+                config: table.config.condition_len.to_string(),
+            });
+        }
         if n != ours.len() {
             return Err(SnapshotError::Corrupt(format!(
                 "{n} settings, expected {}",
@@ -333,6 +354,10 @@ impl ReplayTable {
                 d_score: i.f32()?,
                 flags: i.u32()?,
             };
+            let c = table.config.condition_len;
+            for k in 0..c {
+                table.conditions[idx * c + k] = i.f32()?;
+            }
             let len = i.u32()? as usize;
             if len > max_frame {
                 return Err(SnapshotError::Corrupt(format!(

@@ -56,6 +56,13 @@
 //! go anyway), and an item whose history is gone before it completes is
 //! abandoned. With `k = 1` none of this applies and batches are the
 //! stored frames.
+//!
+//! Conditioning vectors (`imitation.cpc_condition_k > 0`): each message's
+//! `condition_len` f32 after its frame are kept uncompressed beside the
+//! slot's metadata (`capacity x condition_len` f32, allocated up front),
+//! and a batch carries those of `s_t .. s_{t+k}` in its `conditions`
+//! region: the vector of the newest frame of each stack, as the actor
+//! computed it when that frame was its newest.
 
 use crate::sum_tree::SumTree;
 use protocol::PROTOCOL_VERSION;
@@ -110,6 +117,9 @@ pub struct TableConfig {
     /// Bytes of the frame arena (`replay.frame_store_mb`); 0: sized from
     /// the first frames (see the module docs).
     pub arena_bytes: usize,
+    /// f32 of conditioning after each frame (`Config::condition_len`; 0:
+    /// none).
+    pub condition_len: usize,
 }
 
 impl TableConfig {
@@ -138,6 +148,7 @@ impl TableConfig {
             frame_channels,
             frame_stack: config.frame_stack(),
             arena_bytes: (r.frame_store_mb * 1024.0 * 1024.0) as usize,
+            condition_len: config.condition_len(),
         })
     }
 
@@ -284,6 +295,9 @@ pub struct ReplayTable {
     /// One item's decoded frames before they are stacked (`frame_stack > 1`).
     stack_scratch: Vec<u8>,
     decode_threads: usize,
+    /// Each slot's conditioning vector, `capacity x condition_len` (see
+    /// the module docs).
+    conditions: Vec<f32>,
 }
 
 const NO_FRAME: u32 = u32::MAX;
@@ -366,6 +380,7 @@ impl ReplayTable {
             frame_sources: Vec::new(),
             stack_scratch: Vec::new(),
             decode_threads: 1,
+            conditions: vec![0.0; config.capacity * config.condition_len],
             config,
         })
     }
@@ -440,7 +455,9 @@ impl ReplayTable {
                 == generation
     }
 
-    /// Stores one received message (see `protocol::actor_to_replay`).
+    /// Stores one received message (see `protocol::actor_to_replay`):
+    /// `frame` is its whole payload, the frame and then its conditioning
+    /// vector, if the table has one.
     pub fn insert(&mut self, header: &TransitionHeader, frame: &[u8]) -> InsertOutcome {
         self.counters.received += 1;
         if header.protocol_version != PROTOCOL_VERSION {
@@ -458,7 +475,8 @@ impl ReplayTable {
             self.config.frame_channels,
         );
         if geometry != ours
-            || frame.len() != self.config.frame_bytes()
+            || header.condition_len as usize != self.config.condition_len
+            || frame.len() != self.config.frame_bytes() + 4 * self.config.condition_len
             || header.action_dim as usize > ACTION_CAPACITY
         {
             self.counters.dropped_malformed += 1;
@@ -553,13 +571,22 @@ impl ReplayTable {
         InsertOutcome::Stored { items: completed }
     }
 
-    /// Writes the frame and metadata into the next ring slot, evicting.
-    fn store(&mut self, header: &TransitionHeader, frame: &[u8]) -> u64 {
+    /// Writes the frame, its conditioning and metadata into the next ring
+    /// slot, evicting.
+    fn store(&mut self, header: &TransitionHeader, payload: &[u8]) -> u64 {
         let generation = self.next_generation;
         self.next_generation += 1;
         let i = (generation % self.config.capacity as u64) as usize;
         if self.slots[i].generation != NONE {
             self.evict(i);
+        }
+        let (frame, condition) = payload.split_at(self.config.frame_bytes());
+        let c = self.config.condition_len;
+        for (dst, src) in self.conditions[i * c..(i + 1) * c]
+            .iter_mut()
+            .zip(condition.chunks_exact(4))
+        {
+            *dst = f32::from_le_bytes([src[0], src[1], src[2], src[3]]);
         }
         let n = match self.config.codec {
             FrameCodec::Lz4 => lz4_flex::block::compress_into_with_table(
@@ -753,11 +780,12 @@ impl ReplayTable {
     /// The layout of a batch of `batch_size` from this table (frames of
     /// [`TableConfig::stacked_frame_bytes`]).
     pub fn layout(&self, batch_size: usize) -> BatchLayout {
-        BatchLayout::new(
+        BatchLayout::with_conditions(
             batch_size,
             self.config.n_step,
             self.action_dim,
             self.config.stacked_frame_bytes(),
+            self.config.condition_len,
         )
     }
 
@@ -773,7 +801,7 @@ impl ReplayTable {
             frame_width: self.config.frame_width,
             frame_height: self.config.frame_height,
             frame_channels: self.config.frame_channels * self.config.frame_stack as u32,
-            reserved: 0,
+            condition_len: self.config.condition_len as u32,
             replay_size: self.items() as u64,
             inserts: self.counters.items_inserted,
             payload_bytes: layout.total_bytes as u64,
@@ -795,15 +823,18 @@ impl ReplayTable {
         if out.layout.n_step != n_step
             || out.layout.frame_bytes != self.config.stacked_frame_bytes()
             || out.layout.action_dim != self.action_dim
+            || out.layout.condition_len != self.config.condition_len
         {
             return Err(TableError::Layout(format!(
-                "n_step {} / frame_bytes {} / action_dim {} vs table {} / {} / {}",
+                "n_step {} / frame_bytes {} / action_dim {} / condition_len {} vs table {} / {} / {} / {}",
                 out.layout.n_step,
                 out.layout.frame_bytes,
                 out.layout.action_dim,
+                out.layout.condition_len,
                 n_step,
                 self.config.stacked_frame_bytes(),
-                self.action_dim
+                self.action_dim,
+                self.config.condition_len,
             )));
         }
         let total = self.tree.total();
@@ -824,6 +855,7 @@ impl ReplayTable {
             picks.push((i, w));
         }
         let ad = self.action_dim;
+        let c = self.config.condition_len;
         let per_item = n_step + 1;
         let history = self.config.frame_stack - 1;
         let window = history + per_item;
@@ -840,6 +872,10 @@ impl ReplayTable {
             // frame repeats.
             let item_sources = &mut sources[k * window..(k + 1) * window];
             item_sources[history] = i as u32;
+            if c > 0 {
+                let at = k * per_item * c;
+                out.conditions[at..at + c].copy_from_slice(&self.conditions[i * c..(i + 1) * c]);
+            }
             let mut earliest = i;
             for h in (0..history).rev() {
                 let prev = self.slots[earliest].prev;
@@ -867,11 +903,20 @@ impl ReplayTable {
                     last_flags = s.meta.flags;
                     sources[k * window + history + j + 1] = si as u32;
                     cur = s.next;
+                    if c > 0 {
+                        let at = (k * per_item + j + 1) * c;
+                        out.conditions[at..at + c]
+                            .copy_from_slice(&self.conditions[si * c..(si + 1) * c]);
+                    }
                 } else {
                     out.sparse_rewards[r] = 0.0;
                     out.dense_rewards[r] = 0.0;
                     out.discounts[r] = 0.0;
                     out.d_scores[r] = 0.0;
+                    if c > 0 {
+                        let at = (k * per_item + j + 1) * c;
+                        out.conditions[at..at + c].fill(0.0);
+                    }
                 }
             }
             out.last_flags[k] = last_flags;

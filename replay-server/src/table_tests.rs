@@ -20,6 +20,7 @@ fn cfg(capacity: usize, n_step: usize, codec: FrameCodec) -> TableConfig {
         frame_channels: 3,
         frame_stack: 1,
         arena_bytes: 0,
+        condition_len: 0,
     }
 }
 
@@ -934,5 +935,86 @@ fn a_snapshot_round_trip_restores_the_same_table() {
             ReplayTable::read_snapshot(c, &b"not a snapshot at all"[..]),
             Err(SnapshotError::Magic(_))
         ));
+    }
+}
+
+/// The payload of a conditioned message: the frame, then `[t, 100 + ep]`
+/// as little-endian f32.
+fn conditioned(actor: u32, ep: u64, t: u32) -> Vec<u8> {
+    let mut p = frame(actor, ep, t);
+    for v in [t as f32, 100.0 + ep as f32] {
+        p.extend_from_slice(&v.to_le_bytes());
+    }
+    p
+}
+
+/// Conditioning vectors (`imitation.cpc_condition_k`): each stored step's
+/// vector reaches the batch beside its frame, `s_t .. s_{t+k}` (zero after
+/// `k`), with frame stacking too; a message without one, or of another
+/// length, is dropped as malformed; a snapshot keeps them, and is refused
+/// by a table without conditioning, naming the setting.
+#[test]
+fn conditioning_vectors_travel_with_their_frames() {
+    let mut c = stacked_cfg(60, 3, 2);
+    c.condition_len = 2;
+    let mut t = ReplayTable::new(c.clone()).unwrap();
+    let mut a = Actor::new(3);
+    let len = 7;
+    for ep in [5u64, 6] {
+        for step in 0..=len {
+            let last = step == len;
+            let mut h = a.header(ep, step, if last { flags::LAST } else { 0 }, 1.0);
+            h.condition_len = 2;
+            assert!(matches!(
+                t.insert(&h, &conditioned(3, ep, step)),
+                InsertOutcome::Stored { .. }
+            ));
+        }
+    }
+    // A frame without its vector, and a header announcing another length.
+    let mut h = a.header(9, 0, 0, 1.0);
+    assert_eq!(
+        t.insert(&h, &frame(3, 9, 0)),
+        InsertOutcome::Dropped(DropReason::Malformed)
+    );
+    h = a.header(9, 0, 0, 1.0);
+    h.condition_len = 3;
+    assert_eq!(
+        t.insert(&h, &conditioned(3, 9, 0)),
+        InsertOutcome::Dropped(DropReason::Malformed)
+    );
+
+    let check = |t: &mut ReplayTable| {
+        let (h, buf) = sample(t, 14, 1);
+        assert_eq!(h.condition_len, 2);
+        let v = BatchView::new(&h, buf.as_bytes()).unwrap();
+        let n = 3;
+        let mut seen = 0;
+        for (b, (ep, t0)) in check_stacks(&v, 2).into_iter().enumerate() {
+            for j in 0..=n {
+                let got = &v.conditions[(b * (n + 1) + j) * 2..(b * (n + 1) + j + 1) * 2];
+                if j <= v.steps[b] as usize {
+                    assert_eq!(got, &[(t0 as usize + j) as f32, 100.0 + ep as f32]);
+                    seen += 1;
+                } else {
+                    assert_eq!(got, &[0.0, 0.0], "padding after the item's steps");
+                }
+            }
+        }
+        assert!(seen > 14, "s_t and at least one next state per item");
+        buf
+    };
+    let before = check(&mut t);
+    let mut bytes = Vec::new();
+    t.write_snapshot(&mut bytes).unwrap();
+    let mut r = ReplayTable::read_snapshot(c.clone(), bytes.as_slice()).unwrap();
+    assert_eq!(check(&mut r).as_bytes(), before.as_bytes());
+    let mut plain = c;
+    plain.condition_len = 0;
+    match ReplayTable::read_snapshot(plain, bytes.as_slice()) {
+        Err(SnapshotError::Mismatch { field, .. }) => {
+            assert!(field.contains("cpc_condition_k"), "{field}")
+        }
+        other => panic!("expected a conditioning mismatch, got {:?}", other.err()),
     }
 }

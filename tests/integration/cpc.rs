@@ -137,6 +137,54 @@ fn cpc_trains_on_the_demonstrations_and_writes_a_checkpoint() {
             .all(|v| v.as_f64().is_some_and(f64::is_finite)),
         "{run}"
     );
+
+    // k-step prediction conditioning (Figure 5c): the actor sends W_2 c_t
+    // with every frame, the replay server stores and batches it, the
+    // learner's heads take it. A transition of the wrong length would be
+    // dropped as malformed and no batch would come: 6 updates mean every
+    // process agreed on the payload.
+    let f = fixture();
+    let conditioned = write_config(
+        &f.dir,
+        "smoke-cpc-condition.toml",
+        &[
+            ("run.demos", &quote(&f.demos)),
+            ("imitation.cpc_checkpoint", &quote(&out)),
+            ("imitation.cpc_dim", "16"),
+            ("imitation.cpc_condition_k", "2"),
+        ],
+    );
+    let run = system_tests::lockstep(&conditioned, 6, 3);
+    assert_eq!(run["learner_steps"], 6, "{run}");
+    for key in ["critic_loss", "policy_loss"] {
+        let losses = run[key].as_array().expect("per step");
+        assert!(
+            losses
+                .iter()
+                .all(|v| v.as_f64().is_some_and(f64::is_finite)),
+            "{key}: {run}"
+        );
+    }
+    // The checkpoint's width must be the config's.
+    let wrong = write_config(
+        &f.dir,
+        "smoke-cpc-condition-dim.toml",
+        &[
+            ("run.demos", &quote(&f.demos)),
+            ("imitation.cpc_checkpoint", &quote(&out)),
+            ("imitation.cpc_dim", "32"),
+            ("imitation.cpc_condition_k", "2"),
+        ],
+    );
+    let o = run_bounded(
+        Command::new(bin("lockstep"))
+            .args(["--steps", "2", "--config"])
+            .arg(&wrong),
+        Duration::from_secs(60),
+    );
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("imitation.cpc_dim"), "{err}");
 }
 
 #[test]

@@ -31,6 +31,7 @@ pub fn check_shape(view: &BatchView<'_>, config: &Config) -> Result<(), TrainErr
             config.stacked_observation_len(),
             l.frame_bytes,
         ),
+        ("condition_len", config.condition_len(), l.condition_len),
     ];
     for (field, expected, got) in checks {
         if expected != got {
@@ -68,6 +69,8 @@ pub fn fill(view: &BatchView<'_>, config: &Config, out: &mut BatchBuffers) {
         .copy_from_slice(&view.dense_rewards[..b * n]);
     out.importance_weights.copy_from_slice(&view.weights[..b]);
     out.actor_scores.copy_from_slice(&view.d_scores[..b * n]);
+    out.conditions
+        .copy_from_slice(&view.conditions[..b * (n + 1) * l.condition_len]);
     let every_next = agent::learning::scores_next_states(config, &out.steps, &out.actor_scores);
     for item in 0..b {
         out.obs[item * f..(item + 1) * f].copy_from_slice(view.frame(item, 0));

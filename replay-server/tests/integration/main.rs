@@ -552,6 +552,7 @@ fn steady_state_sampling_and_inserting_allocate_nothing() {
         frame_channels: 3,
         frame_stack: 1,
         arena_bytes: 0,
+        condition_len: 0,
     })
     .unwrap();
     let mut seqs = [Sequencer::new(0, 1), Sequencer::new(1, 2)];
