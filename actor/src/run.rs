@@ -285,24 +285,27 @@ pub struct ShmSink<S: Service> {
 }
 
 impl<S: Service> ShmSink<S> {
-    /// Opens the actor's side of run `run_id` for observations of
-    /// `(width, height, channels)` bytes (`Config::observation_geometry`).
-    /// Each transition carries `condition_len` f32 after the frame
-    /// (`Config::condition_len`).
-    pub fn open(
+    /// Opens the actor's side of run `run_id` for `config`'s transitions:
+    /// observations of `Config::observation_geometry`, each followed by
+    /// `Config::condition_len` f32 of conditioning.
+    pub fn open(run_id: &RunId, actor_id: u32, config: &Config) -> Result<Self, RunError> {
+        Self::open_link(run_id, actor_id, config, None)
+    }
+
+    fn open_link(
         run_id: &RunId,
         actor_id: u32,
-        geometry: (u32, u32, u32),
-        condition_len: u32,
+        config: &Config,
+        incarnation: Option<u64>,
     ) -> Result<Self, RunError> {
         Ok(Self {
             link: ActorLink::open_conditioned(
                 run_id,
                 actor_id,
-                geometry,
-                condition_len,
+                config.observation_geometry(),
+                config.condition_len() as u32,
                 INSERT_TIMEOUT,
-                None,
+                incarnation,
             )?,
             loan: None,
             private_frame: None,
@@ -314,22 +317,10 @@ impl<S: Service> ShmSink<S> {
     pub fn open_with_incarnation(
         run_id: &RunId,
         actor_id: u32,
-        geometry: (u32, u32, u32),
-        condition_len: u32,
+        config: &Config,
         incarnation: u64,
     ) -> Result<Self, RunError> {
-        Ok(Self {
-            link: ActorLink::open_conditioned(
-                run_id,
-                actor_id,
-                geometry,
-                condition_len,
-                INSERT_TIMEOUT,
-                Some(incarnation),
-            )?,
-            loan: None,
-            private_frame: None,
-        })
+        Self::open_link(run_id, actor_id, config, Some(incarnation))
     }
 
     /// As [`ShmSink::open`], but only receiving parameters: the evaluation
@@ -338,12 +329,10 @@ impl<S: Service> ShmSink<S> {
     pub fn open_receive_only(
         run_id: &RunId,
         actor_id: u32,
-        geometry: (u32, u32, u32),
-        condition_len: u32,
+        config: &Config,
     ) -> Result<Self, RunError> {
-        let mut sink = Self::open(run_id, actor_id, geometry, condition_len)?;
-        let len = (geometry.0 * geometry.1 * geometry.2) as usize + 4 * condition_len as usize;
-        sink.private_frame = Some(vec![0; len]);
+        let mut sink = Self::open(run_id, actor_id, config)?;
+        sink.private_frame = Some(vec![0; config.transition_payload_len()]);
         Ok(sink)
     }
 }
@@ -585,12 +574,10 @@ impl<S: Service> Actor<ShmSink<S>> {
         actor_id: u32,
         eval: bool,
     ) -> Result<Self, RunError> {
-        let geometry = config.observation_geometry();
-        let condition_len = config.condition_len() as u32;
         let sink = if eval {
-            ShmSink::open_receive_only(run_id, actor_id, geometry, condition_len)?
+            ShmSink::open_receive_only(run_id, actor_id, &config)?
         } else {
-            ShmSink::open(run_id, actor_id, geometry, condition_len)?
+            ShmSink::open(run_id, actor_id, &config)?
         };
         Self::new(config, sink, actor_id, eval)
     }

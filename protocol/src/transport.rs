@@ -771,6 +771,8 @@ pub struct ActorLink<S: Service> {
     frame: (u32, u32, u32),
     /// f32 values of conditioning after each frame.
     condition_len: u32,
+    /// Bytes of a transition's payload: the frame, then the conditioning.
+    payload_len: usize,
     counters: ActorLinkCounters,
     gave_up: Arc<AtomicU64>,
     termination: Termination,
@@ -921,6 +923,7 @@ impl<S: Service> ActorLink<S> {
             next_sequence: 0,
             frame: geometry,
             condition_len,
+            payload_len: payload_bytes,
             counters: ActorLinkCounters::default(),
             gave_up,
             termination: Termination::default(),
@@ -931,8 +934,7 @@ impl<S: Service> ActorLink<S> {
 
     /// Loans a transition in shared memory.
     pub fn loan(&mut self) -> Result<TransitionLoan<S>, TransportError> {
-        let len =
-            (self.frame.0 * self.frame.1 * self.frame.2) as usize + 4 * self.condition_len as usize;
+        let len = self.payload_len;
         let mut sample =
             self.transitions
                 .loan_slice_uninit(len)

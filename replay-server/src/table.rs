@@ -476,7 +476,7 @@ impl ReplayTable {
         );
         if geometry != ours
             || header.condition_len as usize != self.config.condition_len
-            || frame.len() != self.config.frame_bytes() + 4 * self.config.condition_len
+            || frame.len() != header.payload_bytes()
             || header.action_dim as usize > ACTION_CAPACITY
         {
             self.counters.dropped_malformed += 1;
@@ -872,10 +872,8 @@ impl ReplayTable {
             // frame repeats.
             let item_sources = &mut sources[k * window..(k + 1) * window];
             item_sources[history] = i as u32;
-            if c > 0 {
-                let at = k * per_item * c;
-                out.conditions[at..at + c].copy_from_slice(&self.conditions[i * c..(i + 1) * c]);
-            }
+            let at = k * per_item * c;
+            out.conditions[at..at + c].copy_from_slice(&self.conditions[i * c..(i + 1) * c]);
             let mut earliest = i;
             for h in (0..history).rev() {
                 let prev = self.slots[earliest].prev;
@@ -903,20 +901,16 @@ impl ReplayTable {
                     last_flags = s.meta.flags;
                     sources[k * window + history + j + 1] = si as u32;
                     cur = s.next;
-                    if c > 0 {
-                        let at = (k * per_item + j + 1) * c;
-                        out.conditions[at..at + c]
-                            .copy_from_slice(&self.conditions[si * c..(si + 1) * c]);
-                    }
+                    let at = (k * per_item + j + 1) * c;
+                    out.conditions[at..at + c]
+                        .copy_from_slice(&self.conditions[si * c..(si + 1) * c]);
                 } else {
                     out.sparse_rewards[r] = 0.0;
                     out.dense_rewards[r] = 0.0;
                     out.discounts[r] = 0.0;
                     out.d_scores[r] = 0.0;
-                    if c > 0 {
-                        let at = (k * per_item + j + 1) * c;
-                        out.conditions[at..at + c].fill(0.0);
-                    }
+                    let at = (k * per_item + j + 1) * c;
+                    out.conditions[at..at + c].fill(0.0);
                 }
             }
             out.last_flags[k] = last_flags;

@@ -152,14 +152,7 @@ pub fn run(config: &Config, args: &LockstepArgs) -> Result<LockstepReport, Locks
         stats: None,
     };
     let mut learner = LearnerProcess::<local::Service>::open(&config, expert, &run_id, files)?;
-    let geometry = config.observation_geometry();
-    let sink = ShmSink::<local::Service>::open_with_incarnation(
-        &run_id,
-        0,
-        geometry,
-        config.condition_len() as u32,
-        1,
-    )?;
+    let sink = ShmSink::<local::Service>::open_with_incarnation(&run_id, 0, &config, 1)?;
     let mut actor = Actor::new(config.clone(), sink, 0, false)?;
 
     let b = config.d4pg.batch_size;
