@@ -246,6 +246,8 @@ class Runner:
         # Seed-major: the first seed of every arm, then the second, so that
         # an experiment cut short still compares every arm.
         arms = [a for a in self.exp["arms"] if only is None or a["name"] in only]
+        if self.publish_to is not None:
+            self.adopt_published(self.publish_to)
         todo = [(a, a["seeds"][k]) for k in range(max(len(a["seeds"]) for a in arms)) for a in arms if k < len(a["seeds"])]
         todo = [(a, s) for a, s in todo if seeds is None or s in seeds]
         n_done = sum((self.run_dir(a, s) / "result.json").exists() for a, s in todo)
@@ -511,6 +513,30 @@ class Runner:
         )
         if plot.returncode != 0:
             log(f"  no PNG: {plot.stderr.strip().splitlines()[-1] if plot.stderr.strip() else 'plot failed'}")
+
+    def adopt_published(self, dest: Path) -> None:
+        """A fresh checkout has the published results but not the run directories
+        (runs/ is not committed): a finished run published in DEST whose run
+        directory is missing here is copied back, so that it is skipped and the
+        results and the PNG keep it, rather than a new publish dropping it. A
+        published run whose config is not what the experiment file now gives for
+        its arm is left alone (and will run again)."""
+        for arm in self.exp["arms"]:
+            for seed in arm["seeds"]:
+                d = self.run_dir(arm, seed)
+                src = dest / arm["name"] / f"seed-{seed}"
+                if d.exists() or not (src / "result.json").is_file() or not (src / "config.toml").is_file():
+                    continue
+                fresh = self.out / ".config.adopt.toml"
+                self.run_config(arm, seed, fresh)
+                same = (src / "config.toml").read_text() == fresh.read_text() or self.same_config(src / "config.toml", fresh)
+                fresh.unlink(missing_ok=True)
+                if not same:
+                    log(f"{arm['name']} seed {seed}: the run published in {src} has another config than "
+                        f"{self.exp['file']} now gives; not adopted (it runs again and its publish replaces it)")
+                    continue
+                shutil.copytree(src, d)
+                log(f"{arm['name']} seed {seed}: adopted the finished run published in {src}")
 
     def publish(self, dest: Path) -> None:
         """Copy what is worth committing: results.json, results.png, and per finished

@@ -188,6 +188,48 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
             "the learner checkpoint is not published"
         );
     }
+
+    // A fresh checkout: the published runs but no run directories. The
+    // runner adopts them (runs nothing) and a publish keeps every run.
+    let fresh_out = f.dir.join("experiment-smoke-fresh-checkout");
+    let mut third_args = second_args.clone();
+    third_args[2] = fresh_out.to_str().unwrap();
+    let third = wait_output(
+        runner(&third_args)
+            .spawn()
+            .expect("start experiment.sh a third time"),
+        Duration::from_secs(120),
+        "experiment.sh (fresh checkout)",
+    );
+    assert!(third.status.success(), "{}", text(&third));
+    let log = String::from_utf8_lossy(&third.stderr);
+    for (arm, seed) in &expected {
+        assert!(
+            log.contains(&format!("{arm} seed {seed}: adopted the finished run")),
+            "{log}"
+        );
+        assert!(
+            log.contains(&format!("{arm} seed {seed}: finished before, skipped")),
+            "{log}"
+        );
+    }
+    assert!(!log.contains("starting:"), "a run was started: {log}");
+    let finals = |r: &Value| -> Vec<(String, u64, Value, usize)> {
+        let mut v = Vec::new();
+        for arm in r["arms"].as_array().unwrap() {
+            for run in arm["runs"].as_array().unwrap() {
+                v.push((
+                    arm["name"].as_str().unwrap().to_owned(),
+                    run["seed"].as_u64().unwrap(),
+                    run["final_mean_return"].clone(),
+                    run["curve"].as_array().map_or(0, Vec::len),
+                ));
+            }
+        }
+        v
+    };
+    let republished = read_json(&published.join("results.json")).unwrap();
+    assert_eq!(finals(&republished), finals(&results), "{republished}");
 }
 
 #[test]
