@@ -339,6 +339,9 @@ class Runner:
             "replay_restored": replay_restored,
             "load_start": loadavg(),
             "load1_samples": [],
+            # Sittings of one run may land on different machines (a fresh
+            # checkout resumes a published run): say which CPU each had.
+            "cpu_model": cpu_model(),
         }
         sittings.append(s)
         write_json(d / "sittings.json", sittings)
@@ -381,6 +384,7 @@ class Runner:
         st = read_json(d / "learner.stats.json") or {}
         s["resumed_at_step"] = st.get("resumed_from_step") if resumed else None
         s["steps_after"] = learner_steps(d)
+        s["math_backend"] = math_backend(d / "learner.log")
         tail = (d / "local.log").read_text().splitlines()[-1:] if (d / "local.log").exists() else []
         s["reason"] = tail[0] if tail else ""
         write_json(d / "sittings.json", sittings)
@@ -516,16 +520,20 @@ class Runner:
 
     def adopt_published(self, dest: Path) -> None:
         """A fresh checkout has the published results but not the run directories
-        (runs/ is not committed): a finished run published in DEST whose run
-        directory is missing here is copied back, so that it is skipped and the
-        results and the PNG keep it, rather than a new publish dropping it. A
-        published run whose config is not what the experiment file now gives for
-        its arm is left alone (and will run again)."""
+        (runs/ is not committed): a run published in DEST whose run directory is
+        missing here is copied back. A finished one is then skipped and the
+        results and the PNG keep it, rather than a new publish dropping it; an
+        unfinished one resumes from its published checkpoint, with an empty
+        replay table (the snapshot is not published). A published run whose
+        config is not what the experiment file now gives for its arm, or an
+        unfinished one without a checkpoint, is left alone (it runs again)."""
         for arm in self.exp["arms"]:
             for seed in arm["seeds"]:
                 d = self.run_dir(arm, seed)
                 src = dest / arm["name"] / f"seed-{seed}"
-                if d.exists() or not (src / "result.json").is_file() or not (src / "config.toml").is_file():
+                finished = (src / "result.json").is_file()
+                resumable = (src / "checkpoint" / "LATEST").is_file()
+                if d.exists() or not (finished or resumable) or not (src / "config.toml").is_file():
                     continue
                 fresh = self.out / ".config.adopt.toml"
                 self.run_config(arm, seed, fresh)
@@ -536,11 +544,17 @@ class Runner:
                         f"{self.exp['file']} now gives; not adopted (it runs again and its publish replaces it)")
                     continue
                 shutil.copytree(src, d)
-                log(f"{arm['name']} seed {seed}: adopted the finished run published in {src}")
+                if finished:
+                    log(f"{arm['name']} seed {seed}: adopted the finished run published in {src}")
+                else:
+                    step = (src / "checkpoint" / "LATEST").read_text().strip()
+                    log(f"{arm['name']} seed {seed}: adopted the unfinished run published in {src} "
+                        f"(checkpoint {step}; it resumes there without its replay table)")
 
     def publish(self, dest: Path) -> None:
-        """Copy what is worth committing: results.json, results.png, and per finished
-        run its result.json, final_eval.json, sittings.json, eval.jsonl and policy/."""
+        """Copy what is worth committing: results.json, results.png, per finished
+        run its result.json, final_eval.json, sittings.json, eval.jsonl and policy/,
+        per unfinished run where it stands and its newest checkpoint."""
         dest.mkdir(parents=True, exist_ok=True)
         for name in ("results.json", "results.png"):
             if (self.out / name).exists():
@@ -556,9 +570,20 @@ class Runner:
                 # An unfinished run (to resume in a later sitting) publishes
                 # where it stands: its sittings and evaluation rounds.
                 names = ("result.json", "final_eval.json", "sittings.json", "eval.jsonl", "config.toml", "summary.json")
-                for name in names if finished else ("sittings.json", "eval.jsonl", "config.toml"):
+                for name in names if finished else ("sittings.json", "eval.jsonl", "config.toml", "learner.stats.json"):
                     if (d / name).exists():
                         shutil.copy2(d / name, t / name)
+                # ... and its newest learner checkpoint (networks and Adam
+                # state, not the replay snapshot), so that a fresh checkout
+                # resumes it (adopt_published); a finished run drops it.
+                published_ckpt = t / "checkpoint"
+                if published_ckpt.exists():
+                    shutil.rmtree(published_ckpt)
+                latest = d / "checkpoint" / "LATEST"
+                if not finished and latest.is_file():
+                    step = latest.read_text().strip()
+                    shutil.copytree(d / "checkpoint" / step, published_ckpt / step)
+                    shutil.copy2(latest, published_ckpt / "LATEST")
                 if finished and (d / "policy").is_dir():
                     shutil.copytree(d / "policy", t / "policy", dirs_exist_ok=True)
                 if any(d.glob("actor-*.episodes.jsonl")):
@@ -642,6 +667,19 @@ def curve(d: Path) -> list[dict]:
             }
         )
     return rounds
+
+
+def math_backend(log_path: Path) -> str | None:
+    """The last `math backend` line of a learner log, as `backend precision`
+    (e.g. `onednn bf16`): with `learner.backend = "auto"` and bf16 asked
+    for, a CPU without bf16 units runs f32."""
+    try:
+        text = log_path.read_text(errors="replace")
+    except OSError:
+        return None
+    text = re.sub(r"\x1b\[[0-9;]*m", "", text)  # tracing's colours
+    found = re.findall(r'math backend backend="(\w+)" precision="(\w+)"', text)
+    return " ".join(found[-1]) if found else None
 
 
 def git(*args: str) -> str:

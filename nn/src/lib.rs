@@ -101,8 +101,8 @@ pub use loss::{info_nce, sigmoid_bce_with_logits, softmax_cross_entropy};
 pub use module::{Module, Param};
 pub use onednn::{
     Backend, BackendChoice, BackendRequest, Precision, available as onednn_available,
-    current_backend, kernels as onednn_kernels, roof_gflops, select_backend, staged_runs,
-    with_backend, without_staging,
+    bf16_supported, current_backend, kernels as onednn_kernels, roof_gflops, select_backend,
+    staged_runs, with_backend, without_staging,
 };
 pub use optim::{
     Adam, clip_grad_global_norm, clip_grad_global_norm_many, global_grad_norm, zero_grad,

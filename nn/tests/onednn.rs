@@ -112,7 +112,8 @@ fn compare_in(
         // With products on oneDNN, bf16 rounding shows in the output: the
         // oneDNN path really ran (agreeing with faer alone would also hold
         // for faer itself).
-        if bf16_products && precision == Precision::Bf16 {
+        // (Without bf16 units, bf16 runs in f32: nothing to see.)
+        if bf16_products && precision == Precision::Bf16 && bf16_supported() {
             assert!(
                 rel_l2(&got.out, &want.out) > 0.0,
                 "{label}: bf16 output equals faer's bit for bit"
@@ -398,6 +399,10 @@ fn kernels_are_named() {
 #[test]
 fn norms_writing_bf16_into_the_next_convolution_change_no_bit() {
     if !have_onednn() {
+        return;
+    }
+    if !bf16_supported() {
+        eprintln!("skipped: the CPU has no bf16 units (no bf16 convolutions to stage into)");
         return;
     }
     let _threads = lock_threads();

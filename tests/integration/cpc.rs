@@ -1,6 +1,7 @@
 //! `learner cpc` on the fixture's demonstrations: the checkpoint it writes
 //! and the figures its JSON line gives; a lockstep run with D on its
-//! features; bad arguments and checkpoints refused by name.
+//! features; k-step conditioning in lockstep and through local.sh; bad
+//! arguments and checkpoints refused by name.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -165,6 +166,36 @@ fn cpc_trains_on_the_demonstrations_and_writes_a_checkpoint() {
             "{key}: {run}"
         );
     }
+    // The same, distributed: local.sh with 2 actors and the evaluator, each
+    // computing its own W_2 c_t; the replay server stores every transition
+    // (none malformed), the learner trains on them, the counters reconcile
+    // and the final evaluation (`actor eval`, conditioned too) runs.
+    let id = system_tests::run_id("cpc-condition");
+    let dir = f.dir.join(&id);
+    let o = system_tests::run_local(
+        &[
+            "--config",
+            conditioned.to_str().unwrap(),
+            "--actors",
+            "2",
+            "--run-id",
+            &id,
+            "--run-dir",
+            dir.to_str().unwrap(),
+            "--learner-steps",
+            "10",
+            "--final-eval",
+            "1",
+        ],
+        Duration::from_secs(240),
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    let s = crate::runs::checked_summary(&dir, &id);
+    assert!(s["learner_steps"].as_u64().unwrap() >= 10, "{s}");
+    assert_eq!(s["transitions_dropped"]["malformed"], 0, "{s}");
+    assert!(s["transitions_stored"].as_u64().unwrap() > 0, "{s}");
+    assert_eq!(s["final_eval"]["episodes"], 1, "{s}");
+
     // The checkpoint's width must be the config's.
     let wrong = write_config(
         &f.dir,

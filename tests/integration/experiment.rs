@@ -1,7 +1,8 @@
 //! `launch/experiment.sh` on `experiments/smoke.toml`: every arm and seed
 //! in results.json, a run interrupted in the middle resumed by a second
-//! sitting, finished runs skipped, and a bad override named with its file
-//! and arm.
+//! sitting, finished runs skipped, a fresh checkout of the published
+//! results adopting them (an unfinished run resumed from its published
+//! checkpoint), and a bad override named with its file and arm.
 
 use serde_json::Value;
 use std::os::unix::process::CommandExt;
@@ -59,7 +60,10 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     // end) in the middle of the second run: once its learner has recorded
     // some steps, well short of the budget (a fixed delay raced the
     // learner: on a fast machine the run had finished by then).
-    let child = runner(&args).spawn().expect("start experiment.sh");
+    let published = f.dir.join("experiment-smoke-published");
+    let mut first_args = args.to_vec();
+    first_args.extend(["--publish", published.to_str().unwrap()]);
+    let child = runner(&first_args).spawn().expect("start experiment.sh");
     let pid = child.id();
     let second = out.join("sparse/seed-0/learner.stats.json");
     let started = wait_until(Duration::from_secs(240), || {
@@ -87,10 +91,73 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     assert!(done.contains(&("imitation".into(), 0)), "{results}");
     assert!(!done.contains(&("sparse".into(), 1)), "{results}");
     let first_result = std::fs::read_to_string(out.join("imitation/seed-0/result.json")).unwrap();
+    // The interrupted run is published with its newest learner checkpoint
+    // (what a fresh checkout resumes from), not its replay snapshot.
+    let latest = published.join("sparse/seed-0/checkpoint/LATEST");
+    let step =
+        std::fs::read_to_string(&latest).expect("the unfinished run's checkpoint is published");
+    assert!(
+        published
+            .join("sparse/seed-0/checkpoint")
+            .join(step.trim())
+            .join("params.safetensors")
+            .is_file()
+    );
+    assert!(!published.join("sparse/seed-0/replay.snapshot").exists());
+
+    // A fresh checkout of what was published (no run directories): the
+    // unfinished run is adopted and resumes from the published checkpoint,
+    // with an empty replay table.
+    let checkout = f.dir.join("experiment-smoke-checkout");
+    copy_dir(&published, &checkout);
+    let checkout_out = f.dir.join("experiment-smoke-checkout-out");
+    let resumed = wait_output(
+        runner(&[
+            file.to_str().unwrap(),
+            "--out",
+            checkout_out.to_str().unwrap(),
+            "--set",
+            &demos,
+            "--only",
+            "sparse",
+            "--seeds",
+            "0",
+            "--publish",
+            checkout.to_str().unwrap(),
+        ])
+        .spawn()
+        .expect("start experiment.sh in a fresh checkout"),
+        Duration::from_secs(240),
+        "experiment.sh (fresh checkout, unfinished run)",
+    );
+    assert!(resumed.status.success(), "{}", text(&resumed));
+    let log = String::from_utf8_lossy(&resumed.stderr);
+    assert!(
+        log.contains("sparse seed 0: adopted the unfinished run"),
+        "{log}"
+    );
+    let sittings = read_json(&checkout_out.join("sparse/seed-0/sittings.json")).unwrap();
+    let sittings = sittings.as_array().unwrap();
+    assert_eq!(sittings.len(), 2, "{sittings:?}");
+    let before = sittings[0]["steps_after"].as_u64().unwrap();
+    assert_eq!(
+        sittings[1]["resumed_at_step"].as_u64(),
+        Some(before),
+        "{sittings:?}"
+    );
+    assert_eq!(sittings[1]["replay_restored"], false, "{sittings:?}");
+    let result = read_json(&checkout_out.join("sparse/seed-0/result.json")).unwrap();
+    assert!(
+        result["learner_steps"].as_u64().unwrap() >= BUDGET,
+        "{result}"
+    );
+    assert!(
+        !checkout.join("sparse/seed-0/checkpoint").exists(),
+        "a finished run keeps its published checkpoint"
+    );
 
     // Second sitting: skips what finished, resumes the interrupted run,
     // completes, and publishes what is worth committing.
-    let published = f.dir.join("experiment-smoke-published");
     let mut second_args = args.to_vec();
     second_args.extend(["--publish", published.to_str().unwrap()]);
     let second_out = wait_output(
@@ -145,6 +212,15 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     assert_eq!(sittings.len(), 2, "{sittings:?}");
     let before = sittings[0]["steps_after"].as_u64().unwrap();
     assert!(before > 0 && before < BUDGET, "{sittings:?}");
+    // Each sitting names its CPU and the learner's math backend.
+    for s in sittings {
+        assert!(s["cpu_model"].is_string(), "{s}");
+        let backend = s["math_backend"].as_str().unwrap_or_default();
+        assert!(
+            ["faer f32", "onednn f32", "onednn bf16"].contains(&backend),
+            "{s}"
+        );
+    }
     assert_eq!(
         sittings[1]["resumed_at_step"].as_u64(),
         Some(before),
@@ -261,4 +337,17 @@ fn an_unknown_key_in_an_arm_names_the_experiment_file_and_the_arm() {
         !Path::new(&out.join("fine")).exists(),
         "a run started before the check"
     );
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
 }

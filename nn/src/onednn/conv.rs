@@ -68,6 +68,20 @@ impl ConvShape {
         ]
     }
 
+    /// The input and the output (or their gradients) in plain NHWC in
+    /// `p`'s type: where oneDNN has a fast kernel on them, no reorder runs
+    /// before or after the primitive (on AVX2 it would otherwise pick its
+    /// blocked layouts, and the reorders into and out of them cost about
+    /// as much as the convolutions).
+    fn nhwc_mds(&self, p: Precision) -> (MemoryDesc, MemoryDesc) {
+        let (ho, wo) = self.out();
+        let dt = dt_of(p);
+        (
+            md(&[self.n, self.c, self.h, self.w], dt, ffi::TAG_ACDB),
+            md(&[self.n, self.o, ho, wo], dt, ffi::TAG_ACDB),
+        )
+    }
+
     fn any_mds(&self, p: Precision) -> [MemoryDesc; 4] {
         let (ho, wo) = self.out();
         let dt = dt_of(p);
@@ -85,11 +99,12 @@ impl ConvShape {
 /// after: in f32 the training forward has only a reference kernel for a
 /// fixed NHWC output).
 fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
-    let [src, wei, bias, nhwc_dst] = s.any_mds(p);
+    let [any_src, wei, bias, nhwc_dst] = s.any_mds(p);
+    let (nhwc_src, _) = s.nhwc_mds(p);
     let (ho, wo) = s.out();
     let any_dst = md(&[s.n, s.o, ho, wo], ffi::DT_F32, ffi::TAG_ANY);
     let (strides, pl, pr) = s.geometry();
-    let make = |dst: &MemoryDesc| {
+    let make = |src: &MemoryDesc, dst: &MemoryDesc| {
         let mut desc = ConvDesc([0; 5976]);
         // SAFETY: valid descriptors and 2-element geometry arrays.
         ok(
@@ -98,7 +113,7 @@ fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
                     &mut desc,
                     prop,
                     ffi::CONVOLUTION_DIRECT,
-                    &src,
+                    src,
                     &wei,
                     &bias,
                     dst,
@@ -111,10 +126,20 @@ fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
         );
         Prim::from_desc(&desc as *const _ as *const _, None, "")
     };
-    let prim = match make(&nhwc_dst) {
-        Some(prim) if !prim.is_reference() => prim,
-        _ => make(&any_dst)
-            .unwrap_or_else(|| panic!("oneDNN has no convolution for {s:?} in {}", p.name())),
+    // Plain NHWC in and out, else NHWC out from the input layout oneDNN
+    // picks, else both its own; the first with a fast kernel.
+    let nhwc = s
+        .src_nhwc
+        .then(|| make(&nhwc_src, &nhwc_dst))
+        .flatten()
+        .filter(|prim| !prim.is_reference());
+    let prim = match nhwc {
+        Some(prim) => prim,
+        None => match make(&any_src, &nhwc_dst) {
+            Some(prim) if !prim.is_reference() => prim,
+            _ => make(&any_src, &any_dst)
+                .unwrap_or_else(|| panic!("oneDNN has no convolution for {s:?} in {}", p.name())),
+        },
     };
     prim.record(label);
     prim
@@ -291,10 +316,13 @@ impl ConvTrain {
         // diff_dst comes in our precision's type for both backward passes.
         let (ho, wo) = shape.out();
         let a_ddst = md(&[shape.n, shape.o, ho, wo], dt_of(precision), ffi::TAG_ANY);
+        let (nhwc_src, nhwc_ddst) = shape.nhwc_mds(precision);
         let data = input_grad.then(|| {
             // The input gradient in our layout where a fast kernel writes
-            // it, else in the one oneDNN picks (reordered after).
-            let make = |diff_src: &MemoryDesc| {
+            // it, from the output gradient in plain NHWC where one reads
+            // it; else from the layout oneDNN picks; else both its own
+            // (reordered before and after).
+            let make = |diff_src: &MemoryDesc, diff_dst: &MemoryDesc| {
                 let mut desc = ConvDesc([0; 5976]);
                 // SAFETY: valid descriptors and geometry arrays.
                 ok(
@@ -304,7 +332,7 @@ impl ConvTrain {
                             ffi::CONVOLUTION_DIRECT,
                             diff_src,
                             &a_wei,
-                            &a_ddst,
+                            diff_dst,
                             strides.as_ptr(),
                             pl.as_ptr(),
                             pr.as_ptr(),
@@ -314,9 +342,11 @@ impl ConvTrain {
                 );
                 Prim::from_desc(&desc as *const _ as *const _, Some(&fwd.fwd), "")
             };
-            let prim = match make(&u_src) {
-                Some(prim) if !prim.is_reference() => prim,
-                _ => make(&f32_any[0]).unwrap_or_else(|| {
+            let fast = |prim: Option<Prim>| prim.filter(|prim| !prim.is_reference());
+            let prim = match fast(make(&u_src, &nhwc_ddst)).or_else(|| fast(make(&u_src, &a_ddst)))
+            {
+                Some(prim) => prim,
+                None => make(&f32_any[0], &a_ddst).unwrap_or_else(|| {
                     panic!("oneDNN has no backward-data convolution for {shape:?}")
                 }),
             };
@@ -326,30 +356,38 @@ impl ConvTrain {
             let dsrc = Stage::output(&prim.md(ffi::QUERY_DIFF_SRC_MD), &u_src);
             (prim, wei, ddst, dsrc)
         });
-        let mut desc = ConvDesc([0; 5976]);
-        // SAFETY: valid descriptors and geometry arrays.
-        ok(
-            unsafe {
-                (api().api.dnnl_convolution_backward_weights_desc_init)(
-                    &mut desc,
-                    ffi::CONVOLUTION_DIRECT,
-                    &a_src,
-                    &f32_any[1],
-                    &f32_any[2],
-                    &a_ddst,
-                    strides.as_ptr(),
-                    pl.as_ptr(),
-                    pr.as_ptr(),
-                )
-            },
-            "dnnl_convolution_backward_weights_desc_init",
-        );
-        let weights = Prim::from_desc(
-            &desc as *const _ as *const _,
-            Some(&fwd.fwd),
-            &format!("conv bwd-weights {p}"),
-        )
-        .unwrap_or_else(|| panic!("oneDNN has no backward-weights convolution for {shape:?}"));
+        // The forward's input and the output gradient in plain NHWC where
+        // a fast kernel reads them, else in the layouts oneDNN picks.
+        let make = |src: &MemoryDesc, diff_dst: &MemoryDesc| {
+            let mut desc = ConvDesc([0; 5976]);
+            // SAFETY: valid descriptors and geometry arrays.
+            ok(
+                unsafe {
+                    (api().api.dnnl_convolution_backward_weights_desc_init)(
+                        &mut desc,
+                        ffi::CONVOLUTION_DIRECT,
+                        src,
+                        &f32_any[1],
+                        &f32_any[2],
+                        diff_dst,
+                        strides.as_ptr(),
+                        pl.as_ptr(),
+                        pr.as_ptr(),
+                    )
+                },
+                "dnnl_convolution_backward_weights_desc_init",
+            );
+            Prim::from_desc(&desc as *const _ as *const _, Some(&fwd.fwd), "")
+        };
+        let nhwc = shape
+            .src_nhwc
+            .then(|| make(&nhwc_src, &nhwc_ddst))
+            .flatten()
+            .filter(|prim| !prim.is_reference());
+        let weights = nhwc
+            .or_else(|| make(&a_src, &a_ddst))
+            .unwrap_or_else(|| panic!("oneDNN has no backward-weights convolution for {shape:?}"));
+        weights.record(&format!("conv bwd-weights {p}"));
         let fwd_src = fwd.fwd.md(ffi::QUERY_SRC_MD);
         let bw_src_md = weights.md(ffi::QUERY_SRC_MD);
         let bw_src =

@@ -208,9 +208,16 @@ thread_local! {
     static LOCAL: std::cell::Cell<Option<u8>> = const { std::cell::Cell::new(None) };
 }
 
+/// Whether the CPU has bf16 matrix units (AMX-BF16 or AVX-512-BF16), on
+/// which alone oneDNN 2.6 has bf16 convolutions and matmuls.
+pub fn bf16_supported() -> bool {
+    !cpu_bf16_units().is_empty()
+}
+
 /// Runs `f` with `backend` and `precision` on this thread only (tests
 /// compare backends side by side this way; no environment override
-/// applies). Fails when oneDNN is asked for and cannot be loaded.
+/// applies). Fails when oneDNN is asked for and cannot be loaded. bf16 on
+/// a CPU without bf16 units runs in f32, as [`select_backend`] chooses.
 pub fn with_backend<R>(
     backend: Backend,
     precision: Precision,
@@ -222,6 +229,7 @@ pub fn with_backend<R>(
             ctx()?;
             match p {
                 Precision::F32 => 1,
+                Precision::Bf16 if !bf16_supported() => 1,
                 Precision::Bf16 => 2,
             }
         }
@@ -890,6 +898,10 @@ impl Stage {
 /// best of a few runs (primitive time only; inputs converted once).
 pub fn roof_gflops(precision: Precision) -> Result<f64, String> {
     ctx()?;
+    if precision == Precision::Bf16 && cpu_bf16_units().is_empty() {
+        // oneDNN 2.6 has no bf16 matmul or convolution on such a CPU.
+        return Err("the CPU has neither AMX-BF16 nor AVX-512-BF16".into());
+    }
     let best = |f: &dyn Fn(), flop: f64| {
         f();
         (0..5)

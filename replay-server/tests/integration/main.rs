@@ -273,9 +273,12 @@ fn actors_under_backpressure_get_equal_shares() {
     learner
         .request_batches(MAX_BATCH_CREDITS as u32, 0)
         .unwrap();
+    // Enough batches that the actors' start (one thread can be scheduled a
+    // few hundred transitions before the other on a loaded machine) is a
+    // small part of the shares.
     let mut batches = 0u64;
     let deadline = Instant::now() + Duration::from_secs(120);
-    while batches < 150 {
+    while batches < 600 {
         assert!(Instant::now() < deadline, "only {batches} batches arrived");
         let Some(batch) = learner.recv_batch(Duration::from_millis(50)).unwrap() else {
             continue;
@@ -301,7 +304,7 @@ fn actors_under_backpressure_get_equal_shares() {
     let received = |a: &str| s["per_actor"][a]["received"].as_u64().unwrap_or(0) as f64;
     let (r0, r1) = (received("0"), received("1"));
     let mean = (r0 + r1) / 2.0;
-    assert!(mean > 200.0, "too few transitions to judge: {s}");
+    assert!(mean > 600.0, "too few transitions to judge: {s}");
     for r in [r0, r1] {
         assert!(
             (r - mean).abs() <= 0.2 * mean,
