@@ -149,6 +149,15 @@ run_dir=${run_dir:-runs/$run_id}
 mkdir -p "$run_dir" || exit 1
 run_dir=$(cd "$run_dir" && pwd)
 config=$(cd "$(dirname "$config")" && pwd)/$(basename "$config")
+# Every process reads run.actors (it sizes the run's shared-memory services
+# and bounds the actor ids): with --actors N other than the file's, they
+# all read a copy that says N.
+if [ "$actors" != "$config_actors" ]; then
+    if ! "$bin/learner" config-set --config "$config" --out "$run_dir/local-config.toml" "run.actors=$actors" >/dev/null; then
+        exit 1
+    fi
+    config="$run_dir/local-config.toml"
+fi
 
 if ! "$bin/learner" cleanup --run-id "$run_id" >/dev/null; then
     exit 1

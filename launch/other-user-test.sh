@@ -43,7 +43,10 @@ as_other() { runuser -u "$user" -- "$@"; }
 
 # What the other user may execute: a copy of the actor and of the config.
 mkdir -p "$tmp/other"
-cp target/release/actor configs/smoke.toml "$tmp/other/"
+cp target/release/actor "$tmp/other/"
+# The intruder's config admits its actor id (run.actors bounds the ids an
+# actor accepts), so that only the run's permissions can keep it out.
+target/release/learner config-set --config configs/smoke.toml --out "$tmp/other/smoke.toml" run.actors=16 >/dev/null
 chmod 755 "$tmp" "$tmp/other" "$tmp/other/actor"
 chmod 644 "$tmp/other/smoke.toml"
 

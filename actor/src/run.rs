@@ -144,6 +144,17 @@ pub enum RunError {
         #[source]
         source: std::io::Error,
     },
+    #[error(
+        "--actor-id {id}{eval} is outside the run: {path} has run.actors = {actors} \
+         (training actors take the ids below it, the evaluator the id {actors}; the run's \
+         shared-memory services are sized for them): raise run.actors to add actors"
+    )]
+    ActorId {
+        id: u32,
+        eval: &'static str,
+        actors: usize,
+        path: PathBuf,
+    },
     #[error("action dimension {got} of task {task:?} exceeds the protocol's {capacity}")]
     ActionDim {
         task: protocol::config::Task,
@@ -1063,6 +1074,17 @@ fn choose_action(
 /// `actor run`: the whole process (also the body of `main`).
 pub fn run(args: &RunArgs) -> Result<(), RunError> {
     let config = Config::from_file(&args.config)?;
+    let actors = config.run.actors;
+    let id = args.actor_id as usize;
+    if (args.eval && id != actors) || (!args.eval && id >= actors) {
+        return Err(RunError::ActorId {
+            id: args.actor_id,
+            eval: if args.eval { " --eval" } else { "" },
+            actors,
+            path: args.config.clone(),
+        });
+    }
+    protocol::transport::size_services_for(actors);
     // Acting is one frame at a time on one thread, beside the learner's.
     let backend = agent::select_backend(&config, 1)?;
     tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");

@@ -622,6 +622,7 @@ pub fn run(args: &TrainArgs) -> Result<(), TrainError> {
     if let Some(s) = args.max_steps {
         config.learner.max_steps = s;
     }
+    protocol::transport::size_services_for(config.run.actors);
     let run_id = RunId::new(&args.run_id)?;
     let run_dir = args
         .run_dir

@@ -592,6 +592,13 @@ impl Config {
             value,
             reason,
         };
+        if self.run.actors > crate::transport::MAX_ACTORS {
+            return Err(invalid(
+                "run.actors",
+                self.run.actors.to_string(),
+                "must be at most 1024 (the most actors a run's shared-memory services are sized for)",
+            ));
+        }
         let d = &self.d4pg;
         if d.atoms < 2 {
             return Err(invalid(
@@ -1001,6 +1008,22 @@ mod tests {
     fn invalid_value_is_named() {
         let err = Config::from_toml_str("[d4pg]\natoms = 1\n", Path::new("y.toml")).unwrap_err();
         assert!(err.to_string().contains("d4pg.atoms"), "{err}");
+    }
+
+    #[test]
+    fn more_actors_than_the_services_hold_are_refused() {
+        let max = crate::transport::MAX_ACTORS;
+        let ok = format!("[run]\nactors = {max}\n");
+        assert!(Config::from_toml_str(&ok, Path::new("a.toml")).is_ok());
+        let over = format!("[run]\nactors = {}\n", max + 1);
+        let err = Config::from_toml_str(&over, Path::new("a.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("run.actors") && err.contains(&(max + 1).to_string()),
+            "{err}"
+        );
+        assert!(err.contains(&format!("at most {max}")), "{err}");
     }
 
     #[test]

@@ -23,13 +23,20 @@
 //!
 //! | service | pattern | publishers → subscribers | payload | queue |
 //! |---|---|---|---|---|
-//! | `actor_to_replay` | pub-sub | actors (≤ 264) → replay | `[u8]` frame + `TransitionHeader` | 32 per actor, no overflow: a full queue makes the actor's send wait up to its insert timeout (how the replay rate limiter throttles actors), then drop |
+//! | `actor_to_replay` | pub-sub | actors (≤ 2 (`run.actors` + 1) + 8) → replay | `[u8]` frame + `TransitionHeader` | 32 per actor, no overflow: a full queue makes the actor's send wait up to its insert timeout (how the replay rate limiter throttles actors), then drop |
 //! | `replay_to_learner` | pub-sub | replay → learner | `[u8]` batch + `BatchHeader` | 2 (credit-bounded) |
 //! | `learner_to_replay` | pub-sub | learner → replay | `[PriorityEntry]` + `PriorityHeader` | 16 |
 //! | `learner_to_actor` | pub-sub | learner → actors | `[u8]` blob + `ParamsHeader` | 1, history 1, overwrite: only the newest matters |
 //! | `replay_stats` | pub-sub | replay → any | `ReplayStats` | 1, history 1 |
 //! | `replay_wake` | event | actors, learner → replay | | |
 //! | `learner_wake` | event | replay → learner | | |
+//!
+//! Limits: whichever process creates a service sizes it from its config's
+//! `run.actors` ([`transport::size_services_for`]; at most
+//! [`transport::MAX_ACTORS`]): ports for every actor and the evaluator,
+//! twice (a restarted actor beside its dead incarnation until that is
+//! cleaned), plus 8 for tools; the other processes open it as it is. An
+//! actor whose id lies outside `run.actors` is refused at start.
 //!
 //! Sizes in shared memory: an actor's segment holds
 //! `frame_bytes x (2 x (32 + 2) + 2)` (3.4 MB at 128x128); the batch

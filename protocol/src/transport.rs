@@ -21,20 +21,47 @@ use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
-use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
-use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::attribute::{AttributeKey, AttributeSpecifier, AttributeValue};
+use iceoryx2::service::builder::event::{EventCreateError, EventOpenError};
 use iceoryx2::service::builder::publish_subscribe::{
-    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+    PublishSubscribeCreateError, PublishSubscribeOpenError,
 };
 use std::fmt::Display;
 use std::mem::MaybeUninit;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
 
-/// Actor processes a run may have at once (publishers of `actor_to_replay`,
-/// subscribers of `learner_to_actor`), plus room for restarts in flight.
-pub const MAX_ACTORS: usize = 256;
+/// The most training actors a run may have (`run.actors`, checked by the
+/// config's validation).
+pub const MAX_ACTORS: usize = 1024;
+/// Training actors the services are sized for in a process that did not
+/// call [`size_services_for`] (tests, benches).
+const DEFAULT_SERVICE_ACTORS: usize = 256;
+static SERVICE_ACTORS: AtomicUsize = AtomicUsize::new(DEFAULT_SERVICE_ACTORS);
+
+/// Sizes the services this process creates for a run of `actors` training
+/// actors (its config's `run.actors`, clamped to [`MAX_ACTORS`]) and the
+/// evaluator: publishers of `actor_to_replay`, subscribers of
+/// `learner_to_actor`, notifiers and nodes. Every binary calls it from its
+/// config before it opens a link. Whichever process of a run creates a
+/// service sizes it; the others open it as it is, so a run's processes
+/// need not agree on the number, but an actor beyond it cannot connect
+/// (the actor binary refuses an id outside `run.actors` at start).
+pub fn size_services_for(actors: usize) {
+    SERVICE_ACTORS.store(actors.min(MAX_ACTORS), Ordering::Relaxed);
+}
+
+/// Ports of the actor-facing services: every actor and the evaluator,
+/// twice (a restarted actor's new port while its dead one waits to be
+/// cleaned), and room for tools (`learner status`, benches).
+fn actor_ports() -> usize {
+    2 * (SERVICE_ACTORS.load(Ordering::Relaxed) + 1) + 8
+}
+
+fn run_nodes() -> usize {
+    actor_ports() + EXTRA_NODES
+}
 /// Transitions an actor may have queued towards the replay server before
 /// its sends wait (backpressure).
 pub const TRANSITION_QUEUE: usize = 32;
@@ -227,6 +254,15 @@ fn version_verifier_for(version: u32) -> AttributeVerifier {
         .expect("one attribute fits")
 }
 
+/// The version attribute a service is created with.
+fn version_specifier_for(version: u32) -> AttributeSpecifier {
+    let value = AttributeValue::try_from(version.to_string().as_str())
+        .expect("a number is a valid attribute value");
+    AttributeSpecifier::new()
+        .define(&version_key(), &value)
+        .expect("one attribute fits")
+}
+
 /// Fails with [`TransportError::VersionMismatch`] when the service exists
 /// and was created by a process of another protocol version.
 fn check_version<S: Service>(
@@ -267,24 +303,19 @@ trait OpenFailure: std::error::Error + Send + Sync + 'static {
     fn incompatible(&self) -> bool;
 }
 
-impl OpenFailure for PublishSubscribeOpenOrCreateError {
+impl OpenFailure for PublishSubscribeOpenError {
     fn incompatible(&self) -> bool {
         matches!(
             self,
-            PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
-                PublishSubscribeOpenError::IncompatibleAttributes
-                    | PublishSubscribeOpenError::IncompatibleTypes
-            )
+            PublishSubscribeOpenError::IncompatibleAttributes
+                | PublishSubscribeOpenError::IncompatibleTypes
         )
     }
 }
 
-impl OpenFailure for EventOpenOrCreateError {
+impl OpenFailure for EventOpenError {
     fn incompatible(&self) -> bool {
-        matches!(
-            self,
-            EventOpenOrCreateError::EventOpenError(EventOpenError::IncompatibleAttributes)
-        )
+        matches!(self, EventOpenError::IncompatibleAttributes)
     }
 }
 
@@ -420,6 +451,83 @@ pub fn cleanup_stale<S: Service>(run_id: &RunId) -> Result<u64, TransportError> 
 
 // ---------------------------------------------------------------- services
 
+/// What a failed open says about creating the service.
+enum Absent {
+    /// It does not exist: create it.
+    Create,
+    /// It is being created or destroyed: try to open it again.
+    Wait,
+    /// Any other failure.
+    Fail,
+}
+
+/// How long [`open_then_create`] retries a service in flux.
+const OPEN_OR_CREATE_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// Opens a service as it exists (as its creator sized it: nothing is
+/// required of its sizes, so a process sized for fewer actors can open a
+/// service made for more, and the reverse), else creates it with this
+/// process's sizes; a creation that lost a race to another process opens
+/// what that one made. The error: `Ok(open error)` or `Err(create error)`.
+fn open_then_create<F, O, C>(
+    mut open: impl FnMut() -> Result<F, O>,
+    absent: impl Fn(&O) -> Absent,
+    mut create: impl FnMut() -> Result<F, C>,
+    raced: impl Fn(&C) -> bool,
+) -> Result<F, Result<O, C>> {
+    let start = std::time::Instant::now();
+    loop {
+        let e = match open() {
+            Ok(f) => return Ok(f),
+            Err(e) => e,
+        };
+        let in_time = start.elapsed() < OPEN_OR_CREATE_TIMEOUT;
+        match absent(&e) {
+            Absent::Fail => return Err(Ok(e)),
+            Absent::Wait if !in_time => return Err(Ok(e)),
+            Absent::Wait => {}
+            Absent::Create => match create() {
+                Ok(f) => return Ok(f),
+                Err(c) if raced(&c) && in_time => {}
+                Err(c) => return Err(Err(c)),
+            },
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn pubsub_absent(e: &PublishSubscribeOpenError) -> Absent {
+    match e {
+        PublishSubscribeOpenError::DoesNotExist => Absent::Create,
+        PublishSubscribeOpenError::HangsInCreation
+        | PublishSubscribeOpenError::IsMarkedForDestruction => Absent::Wait,
+        _ => Absent::Fail,
+    }
+}
+
+fn pubsub_raced(e: &PublishSubscribeCreateError) -> bool {
+    matches!(
+        e,
+        PublishSubscribeCreateError::AlreadyExists
+            | PublishSubscribeCreateError::IsBeingCreatedByAnotherInstance
+    )
+}
+
+fn event_absent(e: &EventOpenError) -> Absent {
+    match e {
+        EventOpenError::DoesNotExist => Absent::Create,
+        EventOpenError::HangsInCreation | EventOpenError::IsMarkedForDestruction => Absent::Wait,
+        _ => Absent::Fail,
+    }
+}
+
+fn event_raced(e: &EventCreateError) -> bool {
+    matches!(
+        e,
+        EventCreateError::AlreadyExists | EventCreateError::IsBeingCreatedByAnotherInstance
+    )
+}
+
 struct Opened<F> {
     factory: F,
     name: String,
@@ -436,23 +544,36 @@ macro_rules! open_pubsub {
             &config,
             $version,
         )?;
-        let $b = $node
-            .service_builder(&name)
-            .publish_subscribe::<$payload>()
-            .user_header::<$header>()
-            .payload_alignment(Alignment::new(PAYLOAD_ALIGNMENT).expect("power of two"));
-        let factory = $cfg
-            .open_or_create_with_attributes(&version_verifier_for($version))
-            .map_err(|e| {
-                open_error::<S>(
-                    e,
-                    &name,
-                    &service,
-                    MessagingPattern::PublishSubscribe,
-                    &config,
-                    $version,
-                )
-            })?;
+        let builder = || {
+            $node
+                .service_builder(&name)
+                .publish_subscribe::<$payload>()
+                .user_header::<$header>()
+                .payload_alignment(Alignment::new(PAYLOAD_ALIGNMENT).expect("power of two"))
+        };
+        let factory = open_then_create(
+            || builder().open_with_attributes(&version_verifier_for($version)),
+            pubsub_absent,
+            || {
+                let $b = builder();
+                $cfg.create_with_attributes(&version_specifier_for($version))
+            },
+            pubsub_raced,
+        )
+        .map_err(|e| match e {
+            Ok(e) => open_error::<S>(
+                e,
+                &name,
+                &service,
+                MessagingPattern::PublishSubscribe,
+                &config,
+                $version,
+            ),
+            Err(e) => TransportError::OpenService {
+                service: service.clone(),
+                source: e.into(),
+            },
+        })?;
         Opened {
             factory,
             name: service,
@@ -497,9 +618,9 @@ fn open_transitions<S: Service>(
         TransitionHeader,
         version,
         |b| b
-            .max_publishers(MAX_ACTORS + 8)
+            .max_publishers(actor_ports())
             .max_subscribers(2)
-            .max_nodes(MAX_ACTORS + EXTRA_NODES)
+            .max_nodes(run_nodes())
             .subscriber_max_buffer_size(TRANSITION_QUEUE)
             .subscriber_max_borrowed_samples(MAX_BORROWED_TRANSITIONS)
             .history_size(0)
@@ -564,8 +685,8 @@ fn open_params<S: Service>(
         PROTOCOL_VERSION,
         |b| b
             .max_publishers(2)
-            .max_subscribers(MAX_ACTORS + 8)
-            .max_nodes(MAX_ACTORS + EXTRA_NODES)
+            .max_subscribers(actor_ports())
+            .max_nodes(run_nodes())
             .subscriber_max_buffer_size(1)
             .subscriber_max_borrowed_samples(1)
             .history_size(1)
@@ -587,7 +708,7 @@ fn open_stats<S: Service>(
         |b| b
             .max_publishers(2)
             .max_subscribers(16)
-            .max_nodes(MAX_ACTORS + EXTRA_NODES)
+            .max_nodes(run_nodes())
             .subscriber_max_buffer_size(1)
             .subscriber_max_borrowed_samples(1)
             .history_size(1)
@@ -609,23 +730,37 @@ fn open_event<S: Service>(
         &config,
         PROTOCOL_VERSION,
     )?;
-    let factory = node
-        .service_builder(&name)
-        .event()
-        .max_notifiers(MAX_ACTORS + 8)
-        .max_listeners(2)
-        .max_nodes(MAX_ACTORS + EXTRA_NODES)
-        .open_or_create_with_attributes(&version_verifier_for(PROTOCOL_VERSION))
-        .map_err(|e| {
-            open_error::<S>(
-                e,
-                &name,
-                &service,
-                MessagingPattern::Event,
-                &config,
-                PROTOCOL_VERSION,
-            )
-        })?;
+    let factory = open_then_create(
+        || {
+            node.service_builder(&name)
+                .event()
+                .open_with_attributes(&version_verifier_for(PROTOCOL_VERSION))
+        },
+        event_absent,
+        || {
+            node.service_builder(&name)
+                .event()
+                .max_notifiers(actor_ports())
+                .max_listeners(2)
+                .max_nodes(run_nodes())
+                .create_with_attributes(&version_specifier_for(PROTOCOL_VERSION))
+        },
+        event_raced,
+    )
+    .map_err(|e| match e {
+        Ok(e) => open_error::<S>(
+            e,
+            &name,
+            &service,
+            MessagingPattern::Event,
+            &config,
+            PROTOCOL_VERSION,
+        ),
+        Err(e) => TransportError::OpenService {
+            service: service.clone(),
+            source: e.into(),
+        },
+    })?;
     Ok(Opened {
         factory,
         name: service,

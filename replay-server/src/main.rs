@@ -117,6 +117,7 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let config_path = args.config.context("--config FILE is required")?;
     let run_id = args.run_id.context("--run-id ID is required")?;
     let config = Config::from_file(&config_path)?;
+    protocol::transport::size_services_for(config.run.actors);
     let run_id = RunId::new(&run_id)?;
     let options = replay_server::ServerOptions {
         stats_path: args.stats,

@@ -141,6 +141,7 @@ pub fn run(config: &Config, args: &LockstepArgs) -> Result<LockstepReport, Locks
     let backend =
         agent::select_backend(&config, config.learner.threads).map_err(TrainError::from)?;
     tracing::info!(backend = backend.backend.name(), precision = backend.precision.name(), detail = %backend.detail, "math backend");
+    protocol::transport::size_services_for(config.run.actors);
     let run_id = RunId::new(&format!("lockstep-{}-{seed}", std::process::id()))?;
     // The replay server first: it subscribes before the learner asks for
     // batches and the actor publishes.

@@ -145,3 +145,53 @@ fn a_protocol_version_mismatch_names_both_versions() {
         );
     }
 }
+
+/// An actor whose id is beyond the config's `run.actors` (which sizes the
+/// run's shared-memory services) is refused at start, naming its id, the
+/// number and the file; so is `local.sh --actors` above the most a run's
+/// services are sized for.
+#[test]
+fn actors_beyond_run_actors_are_refused_at_start_with_the_number() {
+    let f = fixture();
+    let id = run_id("beyond");
+    let file = f.config.file_name().unwrap().to_string_lossy().into_owned();
+    // The fixture's run.actors is 2: ids 0 and 1 train, 2 evaluates.
+    for (actor_id, eval) in [("2", false), ("7", false), ("1", true)] {
+        let mut c = Command::new(bin("actor"));
+        c.args(["run", "--run-id", &id, "--actor-id", actor_id])
+            .args(["--max-steps", "5", "--config"])
+            .arg(&f.config);
+        if eval {
+            c.arg("--eval");
+        }
+        let line = one_line_error(&run_bounded(&mut c, Duration::from_secs(60)));
+        assert!(
+            line.contains(&format!("--actor-id {actor_id}"))
+                && line.contains("run.actors = 2")
+                && line.contains(&file),
+            "{line}"
+        );
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let out = run_bounded(
+        Command::new("bash")
+            .arg(repo_root().join("launch/local.sh"))
+            .args([
+                "--no-build",
+                "--run-id",
+                &id,
+                "--actors",
+                "1025",
+                "--run-dir",
+            ])
+            .arg(dir.path().join("run"))
+            .arg("--config")
+            .arg(&f.config),
+        Duration::from_secs(60),
+    );
+    let line = one_line_error(&out);
+    assert!(
+        line.contains("run.actors") && line.contains("1025") && line.contains("at most 1024"),
+        "{line}"
+    );
+}

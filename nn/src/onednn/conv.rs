@@ -73,6 +73,13 @@ impl ConvShape {
     /// before or after the primitive (on AVX2 it would otherwise pick its
     /// blocked layouts, and the reorders into and out of them cost about
     /// as much as the convolutions).
+    /// Whether to ask for [`ConvShape::nhwc_mds`] first: in f32 (in bf16
+    /// the AMX kernels chose plain NHWC by themselves, and their choice is
+    /// left as it was measured).
+    fn prefer_nhwc(&self, p: Precision) -> bool {
+        self.src_nhwc && p == Precision::F32
+    }
+
     fn nhwc_mds(&self, p: Precision) -> (MemoryDesc, MemoryDesc) {
         let (ho, wo) = self.out();
         let dt = dt_of(p);
@@ -129,7 +136,7 @@ fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
     // Plain NHWC in and out, else NHWC out from the input layout oneDNN
     // picks, else both its own; the first with a fast kernel.
     let nhwc = s
-        .src_nhwc
+        .prefer_nhwc(p)
         .then(|| make(&nhwc_src, &nhwc_dst))
         .flatten()
         .filter(|prim| !prim.is_reference());
@@ -343,8 +350,11 @@ impl ConvTrain {
                 Prim::from_desc(&desc as *const _ as *const _, Some(&fwd.fwd), "")
             };
             let fast = |prim: Option<Prim>| prim.filter(|prim| !prim.is_reference());
-            let prim = match fast(make(&u_src, &nhwc_ddst)).or_else(|| fast(make(&u_src, &a_ddst)))
-            {
+            let nhwc = shape
+                .prefer_nhwc(precision)
+                .then(|| fast(make(&u_src, &nhwc_ddst)))
+                .flatten();
+            let prim = match nhwc.or_else(|| fast(make(&u_src, &a_ddst))) {
                 Some(prim) => prim,
                 None => make(&f32_any[0], &a_ddst).unwrap_or_else(|| {
                     panic!("oneDNN has no backward-data convolution for {shape:?}")
@@ -380,7 +390,7 @@ impl ConvTrain {
             Prim::from_desc(&desc as *const _ as *const _, Some(&fwd.fwd), "")
         };
         let nhwc = shape
-            .src_nhwc
+            .prefer_nhwc(precision)
             .then(|| make(&nhwc_src, &nhwc_ddst))
             .flatten()
             .filter(|prim| !prim.is_reference());
