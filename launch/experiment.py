@@ -211,6 +211,8 @@ class Runner:
         """Whether `old` (a run's config.toml, perhaps written by an older build) says what `fresh` says:
         `old` read and written again by this build's `learner config-set` (keys this build added take
         their defaults) is the same text."""
+        if old.read_text() == fresh.read_text():
+            return True
         again = old.with_name(".config.again.toml")
         r = self.config_set(old, again, [])
         same = r.returncode == 0 and again.read_text() == fresh.read_text()
@@ -285,7 +287,7 @@ class Runner:
         config = d / "config.toml"
         fresh = d / ".config.new.toml"
         self.run_config(arm, seed, fresh)
-        if config.exists() and config.read_text() != fresh.read_text() and not self.same_config(config, fresh):
+        if config.exists() and not self.same_config(config, fresh):
             fresh.unlink()
             raise ExperimentError(
                 f"{d}: its config.toml differs from what {self.exp['file']} now gives for arm "
@@ -537,7 +539,7 @@ class Runner:
                     continue
                 fresh = self.out / ".config.adopt.toml"
                 self.run_config(arm, seed, fresh)
-                same = (src / "config.toml").read_text() == fresh.read_text() or self.same_config(src / "config.toml", fresh)
+                same = self.same_config(src / "config.toml", fresh)
                 fresh.unlink(missing_ok=True)
                 if not same:
                     log(f"{arm['name']} seed {seed}: the run published in {src} has another config than "

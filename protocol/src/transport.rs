@@ -246,20 +246,21 @@ fn version_key() -> AttributeKey {
     AttributeKey::try_from(VERSION_ATTRIBUTE).expect("constant attribute key is valid")
 }
 
+fn version_value(version: u32) -> AttributeValue {
+    AttributeValue::try_from(version.to_string().as_str())
+        .expect("a number is a valid attribute value")
+}
+
 fn version_verifier_for(version: u32) -> AttributeVerifier {
-    let value = AttributeValue::try_from(version.to_string().as_str())
-        .expect("a number is a valid attribute value");
     AttributeVerifier::new()
-        .require(&version_key(), &value)
+        .require(&version_key(), &version_value(version))
         .expect("one attribute fits")
 }
 
 /// The version attribute a service is created with.
 fn version_specifier_for(version: u32) -> AttributeSpecifier {
-    let value = AttributeValue::try_from(version.to_string().as_str())
-        .expect("a number is a valid attribute value");
     AttributeSpecifier::new()
-        .define(&version_key(), &value)
+        .define(&version_key(), &version_value(version))
         .expect("one attribute fits")
 }
 
@@ -319,24 +320,31 @@ impl OpenFailure for EventOpenError {
     }
 }
 
-/// The error of a failed open-or-create: [`TransportError::VersionMismatch`]
-/// where the running service speaks another version, else `OpenService`.
+/// The error of a failed [`open_then_create`] (`Ok`: the open failed,
+/// `Err`: the creation): [`TransportError::VersionMismatch`] where the
+/// running service speaks another version, else `OpenService`.
 fn open_error<S: Service>(
-    e: impl OpenFailure,
+    e: Result<impl OpenFailure, impl std::error::Error + Send + Sync + 'static>,
     name: &ServiceName,
     service: &str,
     pattern: MessagingPattern,
     config: &Config,
     ours: u32,
 ) -> TransportError {
-    if e.incompatible()
-        && let Err(v) = check_version::<S>(name, service, pattern, config, ours)
-    {
-        return v;
-    }
+    let source: IoxError = match e {
+        Ok(open) => {
+            if open.incompatible()
+                && let Err(v) = check_version::<S>(name, service, pattern, config, ours)
+            {
+                return v;
+            }
+            open.into()
+        }
+        Err(create) => create.into(),
+    };
     TransportError::OpenService {
         service: service.to_owned(),
-        source: e.into(),
+        source,
     }
 }
 
@@ -560,19 +568,15 @@ macro_rules! open_pubsub {
             },
             pubsub_raced,
         )
-        .map_err(|e| match e {
-            Ok(e) => open_error::<S>(
+        .map_err(|e| {
+            open_error::<S>(
                 e,
                 &name,
                 &service,
                 MessagingPattern::PublishSubscribe,
                 &config,
                 $version,
-            ),
-            Err(e) => TransportError::OpenService {
-                service: service.clone(),
-                source: e.into(),
-            },
+            )
         })?;
         Opened {
             factory,
@@ -747,19 +751,15 @@ fn open_event<S: Service>(
         },
         event_raced,
     )
-    .map_err(|e| match e {
-        Ok(e) => open_error::<S>(
+    .map_err(|e| {
+        open_error::<S>(
             e,
             &name,
             &service,
             MessagingPattern::Event,
             &config,
             PROTOCOL_VERSION,
-        ),
-        Err(e) => TransportError::OpenService {
-            service: service.clone(),
-            source: e.into(),
-        },
+        )
     })?;
     Ok(Opened {
         factory,

@@ -136,16 +136,7 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
         log.contains("sparse seed 0: adopted the unfinished run"),
         "{log}"
     );
-    let sittings = read_json(&checkout_out.join("sparse/seed-0/sittings.json")).unwrap();
-    let sittings = sittings.as_array().unwrap();
-    assert_eq!(sittings.len(), 2, "{sittings:?}");
-    let before = sittings[0]["steps_after"].as_u64().unwrap();
-    assert_eq!(
-        sittings[1]["resumed_at_step"].as_u64(),
-        Some(before),
-        "{sittings:?}"
-    );
-    assert_eq!(sittings[1]["replay_restored"], false, "{sittings:?}");
+    resumed_mid_budget(&checkout_out.join("sparse/seed-0"), false);
     let result = read_json(&checkout_out.join("sparse/seed-0/result.json")).unwrap();
     assert!(
         result["learner_steps"].as_u64().unwrap() >= BUDGET,
@@ -207,27 +198,8 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
 
     // The interrupted run: two sittings; the second resumed from the
     // checkpoint the first wrote at its SIGTERM, mid-budget.
-    let sittings = read_json(&out.join("sparse/seed-0/sittings.json")).unwrap();
-    let sittings = sittings.as_array().unwrap();
-    assert_eq!(sittings.len(), 2, "{sittings:?}");
-    let before = sittings[0]["steps_after"].as_u64().unwrap();
-    assert!(before > 0 && before < BUDGET, "{sittings:?}");
-    // Each sitting names its CPU and the learner's math backend.
-    for s in sittings {
-        assert!(s["cpu_model"].is_string(), "{s}");
-        let backend = s["math_backend"].as_str().unwrap_or_default();
-        assert!(
-            ["faer f32", "onednn f32", "onednn bf16"].contains(&backend),
-            "{s}"
-        );
-    }
-    assert_eq!(
-        sittings[1]["resumed_at_step"].as_u64(),
-        Some(before),
-        "{sittings:?}"
-    );
     // ... with the replay table its replay server saved at that SIGTERM.
-    assert_eq!(sittings[1]["replay_restored"], true, "{sittings:?}");
+    resumed_mid_budget(&out.join("sparse/seed-0"), true);
     let replay_log = std::fs::read_to_string(out.join("sparse/seed-0/replay.log")).unwrap();
     assert!(
         replay_log.contains("replay snapshot restored"),
@@ -336,6 +308,34 @@ fn an_unknown_key_in_an_arm_names_the_experiment_file_and_the_arm() {
     assert!(
         !Path::new(&out.join("fine")).exists(),
         "a run started before the check"
+    );
+}
+
+/// A run of two sittings, the second resumed at the step where the first
+/// stopped, mid-budget, with its replay table restored or not; each
+/// sitting names its CPU and the learner's math backend.
+fn resumed_mid_budget(run_dir: &Path, replay_restored: bool) {
+    let sittings = read_json(&run_dir.join("sittings.json")).unwrap();
+    let sittings = sittings.as_array().unwrap();
+    assert_eq!(sittings.len(), 2, "{sittings:?}");
+    let before = sittings[0]["steps_after"].as_u64().unwrap();
+    assert!(before > 0 && before < BUDGET, "{sittings:?}");
+    for s in sittings {
+        assert!(s["cpu_model"].is_string(), "{s}");
+        let backend = s["math_backend"].as_str().unwrap_or_default();
+        assert!(
+            ["faer f32", "onednn f32", "onednn bf16"].contains(&backend),
+            "{s}"
+        );
+    }
+    assert_eq!(
+        sittings[1]["resumed_at_step"].as_u64(),
+        Some(before),
+        "{sittings:?}"
+    );
+    assert_eq!(
+        sittings[1]["replay_restored"], replay_restored,
+        "{sittings:?}"
     );
 }
 

@@ -68,11 +68,6 @@ impl ConvShape {
         ]
     }
 
-    /// The input and the output (or their gradients) in plain NHWC in
-    /// `p`'s type: where oneDNN has a fast kernel on them, no reorder runs
-    /// before or after the primitive (on AVX2 it would otherwise pick its
-    /// blocked layouts, and the reorders into and out of them cost about
-    /// as much as the convolutions).
     /// Whether to ask for [`ConvShape::nhwc_mds`] first: in f32 (in bf16
     /// the AMX kernels chose plain NHWC by themselves, and their choice is
     /// left as it was measured).
@@ -80,6 +75,11 @@ impl ConvShape {
         self.src_nhwc && p == Precision::F32
     }
 
+    /// The input and the output (or their gradients) in plain NHWC in
+    /// `p`'s type: where oneDNN has a fast kernel on them, no reorder runs
+    /// before or after the primitive (on AVX2 it would otherwise pick its
+    /// blocked layouts, and the reorders into and out of them cost about
+    /// as much as the convolutions).
     fn nhwc_mds(&self, p: Precision) -> (MemoryDesc, MemoryDesc) {
         let (ho, wo) = self.out();
         let dt = dt_of(p);
@@ -99,6 +99,11 @@ impl ConvShape {
             md(&[self.n, self.o, ho, wo], ffi::DT_F32, ffi::TAG_ACDB),
         ]
     }
+}
+
+/// A primitive oneDNN made with a fast (not its reference) kernel.
+fn fast(prim: Option<Prim>) -> Option<Prim> {
+    prim.filter(|prim| !prim.is_reference())
 }
 
 /// The forward primitive, its output NHWC f32 where oneDNN has a fast
@@ -135,19 +140,13 @@ fn forward_prim(s: &ConvShape, p: Precision, prop: i32, label: &str) -> Prim {
     };
     // Plain NHWC in and out, else NHWC out from the input layout oneDNN
     // picks, else both its own; the first with a fast kernel.
-    let nhwc = s
+    let prim = s
         .prefer_nhwc(p)
-        .then(|| make(&nhwc_src, &nhwc_dst))
+        .then(|| fast(make(&nhwc_src, &nhwc_dst)))
         .flatten()
-        .filter(|prim| !prim.is_reference());
-    let prim = match nhwc {
-        Some(prim) => prim,
-        None => match make(&any_src, &nhwc_dst) {
-            Some(prim) if !prim.is_reference() => prim,
-            _ => make(&any_src, &any_dst)
-                .unwrap_or_else(|| panic!("oneDNN has no convolution for {s:?} in {}", p.name())),
-        },
-    };
+        .or_else(|| fast(make(&any_src, &nhwc_dst)))
+        .or_else(|| make(&any_src, &any_dst))
+        .unwrap_or_else(|| panic!("oneDNN has no convolution for {s:?} in {}", p.name()));
     prim.record(label);
     prim
 }
@@ -349,17 +348,13 @@ impl ConvTrain {
                 );
                 Prim::from_desc(&desc as *const _ as *const _, Some(&fwd.fwd), "")
             };
-            let fast = |prim: Option<Prim>| prim.filter(|prim| !prim.is_reference());
-            let nhwc = shape
+            let prim = shape
                 .prefer_nhwc(precision)
                 .then(|| fast(make(&u_src, &nhwc_ddst)))
-                .flatten();
-            let prim = match nhwc.or_else(|| fast(make(&u_src, &a_ddst))) {
-                Some(prim) => prim,
-                None => make(&f32_any[0], &a_ddst).unwrap_or_else(|| {
-                    panic!("oneDNN has no backward-data convolution for {shape:?}")
-                }),
-            };
+                .flatten()
+                .or_else(|| fast(make(&u_src, &a_ddst)))
+                .or_else(|| make(&f32_any[0], &a_ddst))
+                .unwrap_or_else(|| panic!("oneDNN has no backward-data convolution for {shape:?}"));
             prim.record(&format!("conv bwd-data {p}"));
             let wei = Stage::input(&u_wei, &prim.md(ffi::QUERY_WEIGHTS_MD), false);
             let ddst = Stage::input(&u_dst, &prim.md(ffi::QUERY_DIFF_DST_MD), false);
@@ -389,12 +384,10 @@ impl ConvTrain {
             );
             Prim::from_desc(&desc as *const _ as *const _, Some(&fwd.fwd), "")
         };
-        let nhwc = shape
+        let weights = shape
             .prefer_nhwc(precision)
-            .then(|| make(&nhwc_src, &nhwc_ddst))
+            .then(|| fast(make(&nhwc_src, &nhwc_ddst)))
             .flatten()
-            .filter(|prim| !prim.is_reference());
-        let weights = nhwc
             .or_else(|| make(&a_src, &a_ddst))
             .unwrap_or_else(|| panic!("oneDNN has no backward-weights convolution for {shape:?}"));
         weights.record(&format!("conv bwd-weights {p}"));

@@ -898,7 +898,7 @@ impl Stage {
 /// best of a few runs (primitive time only; inputs converted once).
 pub fn roof_gflops(precision: Precision) -> Result<f64, String> {
     ctx()?;
-    if precision == Precision::Bf16 && cpu_bf16_units().is_empty() {
+    if precision == Precision::Bf16 && !bf16_supported() {
         // oneDNN 2.6 has no bf16 matmul or convolution on such a CPU.
         return Err("the CPU has neither AMX-BF16 nor AVX-512-BF16".into());
     }
