@@ -7,7 +7,7 @@
 #   launch/local.sh [--config FILE] [--actors N] [--run-dir DIR]
 #                   [--minutes M] [--learner-steps S] [--run-id ID]
 #                   [--demo-episodes E] [--no-learner] [--no-eval] [--no-build] [--status-every S]
-#                   [--final-eval N]
+#                   [--final-eval N] [--listen tcp/ADDR:PORT --remote-actors M]
 #
 #   --config FILE      run config (default configs/cpu.toml)
 #   --actors N         training actors (default: run.actors of the config)
@@ -35,6 +35,15 @@
 #                      are then the final policy's (default 0: none; the
 #                      evaluation actor's run averages are kept as
 #                      eval_*_run_average either way)
+#   --listen EP        also start a bridge (`bridge learner-host`) listening on
+#                      the Zenoh endpoint EP (tcp/ADDR:PORT) for actors on
+#                      other hosts (launch/remote-actors.sh --connect EP there);
+#                      it is supervised like an actor, and the remote hosts'
+#                      stats reach RUN_DIR through it (summary.json counts
+#                      what a dropped link lost as lost_in_bridge)
+#   --remote-actors M  actors the other hosts will run (ids N .. N+M-1 after
+#                      this host's N): run.actors becomes N + M, which sizes
+#                      the shared-memory services (default 0; needs --listen)
 #
 # Supervision: an actor that dies is restarted with the same id (counted as
 # actor_restarts); a learner killed by a signal (SIGKILL, a crash) is
@@ -85,13 +94,15 @@ replay_grace_s=${LOCAL_REPLAY_GRACE_S:-120}
 status_every_s=${LOCAL_STATUS_S:-30}
 final_eval=0
 final_eval_seed=20261216
+listen=""
+remote_actors=0
 interrupted=0
 max_restarts_per_actor=${LOCAL_MAX_RESTARTS:-20}
 max_restarts_per_learner=${LOCAL_MAX_LEARNER_RESTARTS:-5}
 
 die_usage() {
     echo "local.sh: $*" >&2
-    echo "usage: launch/local.sh [--config FILE] [--actors N] [--run-dir DIR] [--minutes M] [--learner-steps S] [--run-id ID] [--demo-episodes E] [--no-learner] [--no-eval] [--no-build] [--status-every S] [--final-eval N]" >&2
+    echo "usage: launch/local.sh [--config FILE] [--actors N] [--run-dir DIR] [--minutes M] [--learner-steps S] [--run-id ID] [--demo-episodes E] [--no-learner] [--no-eval] [--no-build] [--status-every S] [--final-eval N] [--listen tcp/ADDR:PORT] [--remote-actors M]" >&2
     exit 2
 }
 
@@ -109,6 +120,8 @@ while [ $# -gt 0 ]; do
     --no-build) build=0; shift ;;
     --status-every) status_every_s=${2:?--status-every needs a number of seconds}; shift 2 ;;
     --final-eval) final_eval=${2:?--final-eval needs a number of episodes}; shift 2 ;;
+    --listen) listen=${2:?--listen needs an endpoint tcp/ADDR:PORT}; shift 2 ;;
+    --remote-actors) remote_actors=${2:?--remote-actors needs a number}; shift 2 ;;
     -h | --help) awk 'NR > 1 && /^set -uo/ { exit } NR > 1 { print }' "${BASH_SOURCE[0]}"; exit 0 ;;
     *) die_usage "unknown argument \`$1\`" ;;
     esac
@@ -120,6 +133,9 @@ done
 [ -n "$learner_steps" ] && ! [[ "$learner_steps" =~ ^[1-9][0-9]*$ ]] && die_usage "--learner-steps must be a positive whole number, got \`$learner_steps\`"
 [ -n "$minutes" ] && ! [[ "$minutes" =~ ^[0-9]*\.?[0-9]+$ ]] && die_usage "--minutes must be a number, got \`$minutes\`"
 [ -n "$learner_steps" ] && [ "$with_learner" = 0 ] && die_usage "--learner-steps needs the learner"
+[[ "$remote_actors" =~ ^[0-9]+$ ]] || die_usage "--remote-actors must be a whole number, got \`$remote_actors\`"
+[ "$remote_actors" -gt 0 ] && [ -z "$listen" ] && die_usage "--remote-actors needs --listen (the bridge the remote actors reach this host through)"
+[ -n "$listen" ] && ! [[ "$listen" =~ ^tcp/.+:[0-9]+$ ]] && die_usage "--listen must be a Zenoh endpoint tcp/ADDR:PORT, got \`$listen\`"
 [ -f "$config" ] || { echo "local.sh: config file $config not found" >&2; exit 1; }
 
 log() { echo "[local.sh $(date +%H:%M:%S)] $*" >&2; }
@@ -127,13 +143,17 @@ log() { echo "[local.sh $(date +%H:%M:%S)] $*" >&2; }
 # ------------------------------------------------------------------ build
 if [ "$build" = 1 ]; then
     # A no-op when the binaries are fresh; rebuilds what is stale.
-    log "building (cargo build --release -p actor -p learner -p replay-server)"
-    (cd "$repo" && cargo build --release -q -p actor -p learner -p replay-server) || {
+    packages=(-p actor -p learner -p replay-server)
+    [ -n "$listen" ] && packages+=(-p bridge)
+    log "building (cargo build --release ${packages[*]})"
+    (cd "$repo" && cargo build --release -q "${packages[@]}") || {
         echo "local.sh: build failed" >&2
         exit 1
     }
 fi
-for b in actor learner replay-server; do
+binaries=(actor learner replay-server)
+[ -n "$listen" ] && binaries+=(bridge)
+for b in "${binaries[@]}"; do
     [ -x "$bin/$b" ] || { echo "local.sh: $bin/$b is missing (run without --no-build, or cargo build --release)" >&2; exit 1; }
 done
 
@@ -145,15 +165,17 @@ if ! values=$("$bin/learner" config-get --config "$config" run.demos run.actors 
 fi
 { read -r demos; read -r config_actors; read -r task; read -r image_size; read -r reward; read -r observation; } <<<"$values"
 actors=${actors:-$config_actors}
+# Training actors of the whole run: this host's and the remote hosts'.
+run_actors=$((actors + remote_actors))
 run_dir=${run_dir:-runs/$run_id}
 mkdir -p "$run_dir" || exit 1
 run_dir=$(cd "$run_dir" && pwd)
 config=$(cd "$(dirname "$config")" && pwd)/$(basename "$config")
 # Every process reads run.actors (it sizes the run's shared-memory services
-# and bounds the actor ids): with --actors N other than the file's, they
-# all read a copy that says N.
-if [ "$actors" != "$config_actors" ]; then
-    if ! "$bin/learner" config-set --config "$config" --out "$run_dir/local-config.toml" "run.actors=$actors" >/dev/null; then
+# and bounds the actor ids): with --actors N (+ --remote-actors M) other
+# than the file's, they all read a copy that says N + M.
+if [ "$run_actors" != "$config_actors" ]; then
+    if ! "$bin/learner" config-set --config "$config" --out "$run_dir/local-config.toml" "run.actors=$run_actors" >/dev/null; then
         exit 1
     fi
     config="$run_dir/local-config.toml"
@@ -240,8 +262,14 @@ start_actor() {
 
 start_eval() {
     local r=${restarts[eval]:-0}
-    start eval "$bin/actor" run --config "$config" --run-id "$run_id" --actor-id "$actors" --eval \
+    start eval "$bin/actor" run --config "$config" --run-id "$run_id" --actor-id "$run_actors" --eval \
         --stats "$run_dir/eval.r$r.stats.json" --eval-log "$run_dir/eval.jsonl"
+}
+
+start_bridge() {
+    local r=${restarts[bridge]:-0}
+    start bridge "$bin/bridge" learner-host --config "$config" --run-id "$run_id" --run-dir "$run_dir" \
+        --listen "$listen" --local-actors "$actors" --stats "$run_dir/bridge.r$r.stats.json"
 }
 
 alive() { [ -n "${pid_of[$1]:-}" ] && kill -0 "${pid_of[$1]}" 2>/dev/null; }
@@ -275,6 +303,10 @@ shutdown() {
     done
     log "stopping: actors"
     stop_group "${actor_names[@]}"
+    if [ -n "${pid_of[bridge]:-}" ]; then
+        log "stopping: bridge (stop the remote hosts first: what they send after this is lost)"
+        stop_group bridge
+    fi
     if [ -n "${pid_of[learner]:-}" ]; then
         log "stopping: learner"
         stop_group learner
@@ -298,11 +330,11 @@ shutdown() {
     elapsed=$(awk -v a="$start_ns" -v b="$(date +%s%N)" 'BEGIN { printf "%.3f", (b - a) / 1e9 }')
     restart_total=0
     for name in "${!restarts[@]}"; do
-        case "$name" in eval | learner) ;; *) restart_total=$((restart_total + restarts[$name])) ;; esac
+        case "$name" in eval | learner | bridge) ;; *) restart_total=$((restart_total + restarts[$name])) ;; esac
     done
     if "$bin/learner" summarize --run-dir "$run_dir" --actor-restarts "$restart_total" \
         --learner-restarts "${restarts[learner]:-0}" \
-        --duration-s "$elapsed" --actors "$actors" >"$run_dir/summarize.log" 2>&1; then
+        --duration-s "$elapsed" --actors "$run_actors" >"$run_dir/summarize.log" 2>&1; then
         log "summary: $run_dir/summary.json"
         "$bin/learner" status --run-dir "$run_dir" --final 2>/dev/null | while read -r line; do log "$line"; done
     else
@@ -341,6 +373,7 @@ start_learner() {
 [ "$with_learner" = 1 ] && start_learner
 for ((k = 0; k < actors; k++)); do start_actor "$k"; done
 [ "$with_eval" = 1 ] && start_eval
+[ -n "$listen" ] && start_bridge
 
 next_status=$(( $(date +%s) + status_every_s ))
 deadline=""
@@ -406,6 +439,14 @@ while [ -z "$reason" ]; do
         restarts[eval]=$((${restarts[eval]:-0} + 1))
         log "evaluation actor exited with status $rc; restarting it"
         start_eval
+    fi
+    if [ -n "$listen" ] && ! alive bridge; then
+        wait "${pid_of[bridge]}" 2>/dev/null
+        rc=$?
+        record_exit bridge "$rc" run
+        restarts[bridge]=$((${restarts[bridge]:-0} + 1))
+        log "bridge exited with status $rc; restarting it (see $run_dir/bridge.log)"
+        start_bridge
     fi
     if [ -n "$deadline" ] && [ "$(date +%s%N)" -ge "$deadline" ]; then
         reason="time limit of $minutes minutes reached"

@@ -149,3 +149,111 @@ impl TransitionHeader {
         &self.action[..(self.action_dim as usize).min(ACTION_CAPACITY)]
     }
 }
+
+impl TransitionHeader {
+    /// Bytes of the header's wire form ([`TransitionHeader::write_wire`]).
+    pub const WIRE_BYTES: usize = 120;
+
+    /// Appends the header in its wire form: every field little-endian, in
+    /// declaration order, no padding (what crosses hosts; shared memory
+    /// carries the `#[repr(C)]` struct itself).
+    pub fn write_wire(&self, out: &mut Vec<u8>) {
+        let mut w = crate::wire::Writer(out);
+        w.u32(self.protocol_version);
+        w.u32(self.actor_id);
+        w.u64(self.incarnation);
+        w.u64(self.sequence);
+        w.u64(self.episode_id);
+        w.u32(self.step);
+        w.u32(self.flags);
+        for a in self.action {
+            w.f32(a);
+        }
+        w.u32(self.action_dim);
+        w.f32(self.sparse_reward);
+        w.f32(self.dense_reward);
+        w.f32(self.discount);
+        w.f32(self.d_score);
+        w.u64(self.param_version);
+        w.u32(self.frame_width);
+        w.u32(self.frame_height);
+        w.u32(self.frame_channels);
+        w.u32(self.condition_len);
+    }
+
+    /// Reads a header written by [`TransitionHeader::write_wire`] off the
+    /// front of `bytes`; returns it and the bytes after it, or `None` when
+    /// `bytes` is shorter than [`TransitionHeader::WIRE_BYTES`].
+    pub fn read_wire(bytes: &[u8]) -> Option<(Self, &[u8])> {
+        let mut r = crate::wire::Reader(bytes);
+        let mut h = TransitionHeader {
+            protocol_version: r.u32()?,
+            actor_id: r.u32()?,
+            incarnation: r.u64()?,
+            sequence: r.u64()?,
+            episode_id: r.u64()?,
+            step: r.u32()?,
+            flags: r.u32()?,
+            ..TransitionHeader::default()
+        };
+        for a in &mut h.action {
+            *a = r.f32()?;
+        }
+        h.action_dim = r.u32()?;
+        h.sparse_reward = r.f32()?;
+        h.dense_reward = r.f32()?;
+        h.discount = r.f32()?;
+        h.d_score = r.f32()?;
+        h.param_version = r.u64()?;
+        h.frame_width = r.u32()?;
+        h.frame_height = r.u32()?;
+        h.frame_channels = r.u32()?;
+        h.condition_len = r.u32()?;
+        Some((h, r.rest()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_wire_form_round_trips_every_field_and_keeps_the_payload_after_it() {
+        let h = TransitionHeader {
+            protocol_version: 7,
+            actor_id: 3,
+            incarnation: 0x0102_0304_0506_0708,
+            sequence: 99,
+            episode_id: 12,
+            step: 41,
+            flags: flags::LAST | flags::TRUNCATED,
+            action: [0.5, -1.0, 0.25, 0.0, 1.0, -0.5, 0.125, 2.0, -2.0],
+            action_dim: 6,
+            sparse_reward: 1.0,
+            dense_reward: 0.375,
+            discount: 0.0,
+            d_score: f32::NAN,
+            param_version: 1234,
+            frame_width: 64,
+            frame_height: 48,
+            frame_channels: 9,
+            condition_len: 16,
+        };
+        let mut bytes = Vec::new();
+        h.write_wire(&mut bytes);
+        assert_eq!(bytes.len(), TransitionHeader::WIRE_BYTES);
+        assert_eq!(&bytes[..4], &7u32.to_le_bytes(), "version first");
+        bytes.extend_from_slice(b"frame");
+        let (back, rest) = TransitionHeader::read_wire(&bytes).unwrap();
+        assert_eq!(rest, b"frame");
+        assert!(back.d_score.is_nan());
+        assert_eq!(
+            TransitionHeader {
+                d_score: 0.0,
+                ..back
+            },
+            TransitionHeader { d_score: 0.0, ..h }
+        );
+        assert!(TransitionHeader::read_wire(&bytes[..TransitionHeader::WIRE_BYTES - 1]).is_none());
+    }
+}

@@ -79,6 +79,7 @@ pub mod learner_to_replay;
 pub mod replay_stats;
 pub mod replay_to_learner;
 pub mod transport;
+mod wire;
 
 pub use config::{Config, ConfigError};
 

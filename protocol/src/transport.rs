@@ -32,6 +32,9 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::time::Duration;
 
+mod relay;
+pub use relay::{ActorHostLink, RemoteActorsLink};
+
 /// The most training actors a run may have (`run.actors`, checked by the
 /// config's validation).
 pub const MAX_ACTORS: usize = 1024;
@@ -1004,25 +1007,14 @@ impl<S: Service> ActorLink<S> {
         let payload_bytes =
             (geometry.0 * geometry.1 * geometry.2) as usize + 4 * condition_len as usize;
         let gave_up = Arc::new(AtomicU64::new(0));
-        let gave_up_in_handler = gave_up.clone();
-        let transitions = t
-            .factory
-            .publisher_builder()
-            .initial_max_slice_len(payload_bytes)
-            .allocation_strategy(AllocationStrategy::Static)
-            .max_loaned_samples(2)
-            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(move |info: &BackpressureInfo| {
-                // iceoryx2 waits adaptively between retries (spin, yield, sleep).
-                if info.elapsed_time >= insert_timeout {
-                    gave_up_in_handler.fetch_add(1, Ordering::Relaxed);
-                    BackpressureAction::DiscardDataAndFail
-                } else {
-                    BackpressureAction::Retry
-                }
-            })
-            .create()
-            .map_err(|e| port_err(&t.name, "publisher", e))?;
+        let transitions = transition_publisher(
+            &t.factory,
+            &t.name,
+            payload_bytes,
+            AllocationStrategy::Static,
+            insert_timeout,
+            &gave_up,
+        )?;
         let params = p
             .factory
             .subscriber_builder()
@@ -1101,30 +1093,14 @@ impl<S: Service> ActorLink<S> {
         self.counters.published += 1;
         // SAFETY: every byte of the payload is initialised (see `shm_bytes`).
         let sample = unsafe { loan.sample.assume_init() };
-        let gave_up_before = self.gave_up.load(Ordering::Relaxed);
-        let delivery = match sample.send() {
-            // iceoryx2 reports a receiver whose queue stayed full as "0
-            // receivers"; the handler's counter tells the two cases apart.
-            Ok(0) if self.gave_up.load(Ordering::Relaxed) != gave_up_before => {
-                Delivery::Backpressure
-            }
-            Ok(0) => Delivery::NoReceiver,
-            Ok(_) => Delivery::Delivered,
-            Err(iceoryx2::port::SendError::UnableToDeliver) => Delivery::Backpressure,
-            Err(e) => {
-                return Err(TransportError::Send {
-                    service: self.transitions_service.clone(),
-                    source: e.into(),
-                });
-            }
-        };
+        let delivery = send_transition(
+            sample,
+            &self.gave_up,
+            &self.replay_wake,
+            &self.transitions_service,
+        )?;
         match delivery {
-            Delivery::Delivered => {
-                self.counters.delivered += 1;
-                // A missed wake-up only delays the replay server by its poll
-                // interval, so a failed notify is not an error.
-                let _ = self.replay_wake.notify();
-            }
+            Delivery::Delivered => self.counters.delivered += 1,
             Delivery::NoReceiver => self.counters.dropped_no_receiver += 1,
             Delivery::Backpressure => self.counters.dropped_backpressure += 1,
         }
@@ -1134,39 +1110,11 @@ impl<S: Service> ActorLink<S> {
     /// The newest parameters published since the last call, if any (older
     /// ones are skipped).
     pub fn latest_params(&mut self) -> Result<Option<ParamsSample<S>>, TransportError> {
-        let mut newest = None;
-        loop {
-            // A subscriber may borrow one sample of this service: the one
-            // held is released before the next is taken (a blob published
-            // between two receives would otherwise fail the second with
-            // ExceedsMaxBorrows).
-            if newest.is_some() {
-                let more = self
-                    .params
-                    .has_samples()
-                    .map_err(|e| TransportError::Receive {
-                        service: self.params_service.clone(),
-                        source: e.into(),
-                    })?;
-                if !more {
-                    return Ok(newest);
-                }
-                newest = None;
-            }
-            match self.params.receive() {
-                Ok(Some(sample)) => {
-                    self.counters.params_received += 1;
-                    newest = Some(ParamsSample { sample });
-                }
-                Ok(None) => return Ok(newest),
-                Err(e) => {
-                    return Err(TransportError::Receive {
-                        service: self.params_service.clone(),
-                        source: e.into(),
-                    });
-                }
-            }
-        }
+        newest_params(
+            &self.params,
+            &self.params_service,
+            &mut self.counters.params_received,
+        )
     }
 
     pub fn counters(&self) -> ActorLinkCounters {
@@ -1178,6 +1126,101 @@ impl<S: Service> ActorLink<S> {
     /// `true` once SIGINT or SIGTERM arrived (iceoryx2's handler).
     pub fn termination_requested(&self) -> bool {
         self.termination.requested(&self.node)
+    }
+}
+
+/// The publisher of one actor's transitions: a send waits up to
+/// `insert_timeout` while the replay server's queue for it is full, then
+/// drops the transition, counted in `gave_up`.
+fn transition_publisher<S: Service>(
+    factory: &PubSub<S, [u8], TransitionHeader>,
+    service: &str,
+    payload_bytes: usize,
+    allocation: AllocationStrategy,
+    insert_timeout: Duration,
+    gave_up: &Arc<AtomicU64>,
+) -> Result<Publisher<S, [u8], TransitionHeader>, TransportError> {
+    let gave_up_in_handler = gave_up.clone();
+    factory
+        .publisher_builder()
+        .initial_max_slice_len(payload_bytes)
+        .allocation_strategy(allocation)
+        .max_loaned_samples(2)
+        .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+        .set_backpressure_handler(move |info: &BackpressureInfo| {
+            // iceoryx2 waits adaptively between retries (spin, yield, sleep).
+            if info.elapsed_time >= insert_timeout {
+                gave_up_in_handler.fetch_add(1, Ordering::Relaxed);
+                BackpressureAction::DiscardDataAndFail
+            } else {
+                BackpressureAction::Retry
+            }
+        })
+        .create()
+        .map_err(|e| port_err(service, "publisher", e))
+}
+
+/// Sends a transition of a [`transition_publisher`] and wakes the replay
+/// server when it was delivered.
+fn send_transition<S: Service>(
+    sample: iceoryx2::sample_mut::SampleMut<S, [u8], TransitionHeader>,
+    gave_up: &AtomicU64,
+    replay_wake: &Notifier<S>,
+    service: &str,
+) -> Result<Delivery, TransportError> {
+    let gave_up_before = gave_up.load(Ordering::Relaxed);
+    let delivery = match sample.send() {
+        // iceoryx2 reports a receiver whose queue stayed full as "0
+        // receivers"; the handler's counter tells the two cases apart.
+        Ok(0) if gave_up.load(Ordering::Relaxed) != gave_up_before => Delivery::Backpressure,
+        Ok(0) => Delivery::NoReceiver,
+        Ok(_) => Delivery::Delivered,
+        Err(iceoryx2::port::SendError::UnableToDeliver) => Delivery::Backpressure,
+        Err(e) => {
+            return Err(TransportError::Send {
+                service: service.to_owned(),
+                source: e.into(),
+            });
+        }
+    };
+    if delivery == Delivery::Delivered {
+        // A missed wake-up only delays the replay server by its poll
+        // interval, so a failed notify is not an error.
+        let _ = replay_wake.notify();
+    }
+    Ok(delivery)
+}
+
+/// The newest parameter blob queued on `params` since the last call, if
+/// any (older ones are skipped); counts every blob taken in `received`.
+fn newest_params<S: Service>(
+    params: &Subscriber<S, [u8], ParamsHeader>,
+    service: &str,
+    received: &mut u64,
+) -> Result<Option<ParamsSample<S>>, TransportError> {
+    let receive_err = |e: IoxError| TransportError::Receive {
+        service: service.to_owned(),
+        source: e,
+    };
+    let mut newest = None;
+    loop {
+        // A subscriber may borrow one sample of this service: the one held
+        // is released before the next is taken (a blob published between
+        // two receives would otherwise fail the second with
+        // ExceedsMaxBorrows).
+        if newest.is_some() {
+            if !params.has_samples().map_err(|e| receive_err(e.into()))? {
+                return Ok(newest);
+            }
+            newest = None;
+        }
+        match params.receive().map_err(|e| receive_err(e.into()))? {
+            Some(sample) => {
+                *received += 1;
+                newest = Some(ParamsSample { sample });
+            }
+            None => return Ok(newest),
+        }
     }
 }
 

@@ -7,7 +7,8 @@ use protocol::actor_to_replay::{TransitionHeader, flags};
 use protocol::learner_to_replay::PriorityEntry;
 use protocol::replay_to_learner::{BatchHeader, BatchViewMut};
 use protocol::transport::{
-    ActorLink, Delivery, LearnerLink, MAX_BATCH_CREDITS, ReplayLink, RunId, TransportError,
+    ActorHostLink, ActorLink, Delivery, LearnerLink, MAX_BATCH_CREDITS, RemoteActorsLink,
+    ReplayLink, RunId, TransportError,
 };
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::{Duration, Instant};
@@ -366,4 +367,72 @@ fn a_transport_error_keeps_the_iceoryx2_error_as_its_typed_source() {
         chain.contains("cannot loan") && chain.contains("ExceedsMaxLoans"),
         "{chain}"
     );
+}
+
+/// The bridge's two stand-ins, with two run ids as the two hosts: an
+/// actor's transitions reach the other side's replay server with the header
+/// its own link stamped (actor id, incarnation, sequence), and the other
+/// side's learner's blob reaches the actor with its header unchanged.
+#[test]
+fn relayed_transitions_and_params_keep_their_headers() {
+    let (learner_host, actor_host) = (run_id("relay-a"), run_id("relay-b"));
+    let replay = ReplayLink::<ipc::Service>::open(&learner_host, 1 << 16).unwrap();
+    let learner = LearnerLink::<ipc::Service>::open(&learner_host, 4, 1024).unwrap();
+    let mut remote =
+        RemoteActorsLink::<ipc::Service>::open(&learner_host, "bridge", Duration::from_secs(1))
+            .unwrap();
+    let bridge = ActorHostLink::<ipc::Service>::open(&actor_host, "bridge", 1024).unwrap();
+    let mut actor =
+        ActorLink::<ipc::Service>::open(&actor_host, 5, (W, H, 3), Duration::from_secs(1)).unwrap();
+    for step in 0..3u32 {
+        let mut t = actor.loan().unwrap();
+        t.frame_mut().fill(step as u8 + 1);
+        t.header_mut().step = step;
+        assert_eq!(actor.publish(t).unwrap(), Delivery::Delivered);
+    }
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let mut relayed = 0;
+    while relayed < 3 {
+        assert!(Instant::now() < deadline, "the bridge got {relayed} of 3");
+        match bridge.recv_transition().unwrap() {
+            Some(t) => {
+                let (h, frame) = (*t.header(), t.frame().to_vec());
+                drop(t);
+                assert_eq!(remote.forward(&h, &frame).unwrap(), Delivery::Delivered);
+                relayed += 1;
+            }
+            None => {
+                bridge.wait(Duration::from_millis(10)).unwrap();
+            }
+        }
+    }
+    assert_eq!(remote.actors(), 1);
+    for step in 0..3u32 {
+        let t = recv_transition(&replay);
+        let h = t.header();
+        assert_eq!((h.actor_id, h.sequence, h.step), (5, step as u64, step));
+        assert_eq!(h.incarnation, actor.incarnation());
+        assert!(t.frame().iter().all(|&b| b == step as u8 + 1));
+    }
+
+    let mut p = learner.loan_params(64).unwrap();
+    p.blob_mut().fill(9);
+    learner.publish_params(p, 4, 2, 40).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(10);
+    let (h, blob) = loop {
+        learner.update_connections().unwrap();
+        if let Some(p) = remote.latest_params().unwrap() {
+            break (*p.header(), p.blob().to_vec());
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no blob on the learner host's side"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert_eq!(bridge.publish_params(&h, &blob).unwrap(), 1);
+    let got = actor.latest_params().unwrap().expect("the relayed blob");
+    assert_eq!(got.header().param_version, 4);
+    assert_eq!(got.header().learner_incarnation, learner.incarnation());
+    assert_eq!(got.blob(), &blob[..]);
 }

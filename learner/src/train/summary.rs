@@ -7,6 +7,9 @@
 //! - `eval.rR.stats.json` and `eval.jsonl`: the evaluation actor;
 //! - `replay.stats.json`: the replay server's final counters;
 //! - `learner.stats.json`: the learner's;
+//! - with actors on other hosts (`launch/local.sh --listen`): their
+//!   `actor-K.rR.stats.json`, forwarded by the bridges and tagged `"host"`,
+//!   and `bridge.rR.stats.json`, this host's bridge's counters;
 //! - `exits.jsonl`: one line per process exit the launcher saw (see
 //!   [`ExitRecord`]), counted per process kind as `spontaneous_exits`,
 //!   `killed_exits` and `clean_exits`.
@@ -63,6 +66,12 @@ pub struct Dropped {
     /// `published - stored - (the reasons above)`; nonzero only for runs with
     /// killed actors (`actor_restarts > 0`).
     pub lost_with_killed_actor: u64,
+    /// Delivered by actors on another host to their host's bridge and
+    /// never handed to the replay server by this host's bridge (on the way
+    /// when a link or a bridge went down): what the remote actors' stats
+    /// (tagged `"host"` by the bridge) say they delivered, less the
+    /// `delivered` of this host's `bridge.rR.stats.json` files.
+    pub lost_in_bridge: u64,
 }
 
 /// The process kinds of a run, the keys of the exit counts.
@@ -234,6 +243,9 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
     let mut acting: BTreeMap<u64, (u64, f64)> = BTreeMap::new();
     let (mut no_receiver, mut backpressure, mut send_failed) = (0, 0, 0);
     let (mut delivered, mut killed_delivered) = (0, 0);
+    // Delivered by actors on other hosts (to their bridge), and by this
+    // host's bridge to the replay server.
+    let (mut remote_delivered, mut bridged, mut with_bridge) = (0, 0, false);
     for path in &entries {
         let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
             continue;
@@ -248,6 +260,14 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
             },
             None => continue,
         };
+        if role == "bridge" {
+            match read_json(path) {
+                Some(v) => bridged += num(&v, "delivered"),
+                None => s.missing.push(name.to_owned()),
+            }
+            with_bridge = true;
+            continue;
+        }
         if !(role.starts_with("actor-") || role == "eval") {
             continue;
         }
@@ -255,6 +275,9 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
             s.missing.push(name.to_owned());
             continue;
         };
+        if v.get("host").is_some() {
+            remote_delivered += num(&v, "delivered");
+        }
         s.transitions_published += num(&v, "published");
         delivered += num(&v, "delivered");
         no_receiver += num(&v, "dropped_no_receiver");
@@ -311,6 +334,9 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
         None => {}
     }
     let d = &mut s.transitions_dropped;
+    if with_bridge {
+        d.lost_in_bridge = remote_delivered.saturating_sub(bridged);
+    }
     d.no_receiver = no_receiver;
     d.backpressure = backpressure;
     d.send_failed = send_failed;
@@ -320,7 +346,8 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
         + d.send_failed
         + d.protocol_version
         + d.malformed
-        + d.evaluation;
+        + d.evaluation
+        + d.lost_in_bridge;
     let rest = s.transitions_published as i64 - explained as i64;
     // Transitions a killed incarnation had delivered but the replay server
     // never took out of its queue: bounded by what those actors delivered
@@ -338,11 +365,12 @@ pub fn summarize(args: &SummarizeArgs) -> Result<Summary, TrainError> {
         + d.protocol_version
         + d.malformed
         + d.evaluation
-        + d.lost_with_killed_actor;
+        + d.lost_with_killed_actor
+        + d.lost_in_bridge;
     s.unaccounted = s.transitions_published as i64 - (s.transitions_stored + d.total) as i64;
     let actor_side = d.no_receiver + d.backpressure + d.send_failed;
     s.reconciled = s.unaccounted == 0
-        && s.replay_sequence_gaps <= actor_side + d.lost_with_killed_actor
+        && s.replay_sequence_gaps <= actor_side + d.lost_with_killed_actor + d.lost_in_bridge
         && s.missing.is_empty();
 
     if let Ok(text) = std::fs::read_to_string(dir.join("eval.jsonl")) {
@@ -565,6 +593,43 @@ mod tests {
             "transitions_lost_in_transit": 2}),
         );
         assert!(!summarize(&args(d)).unwrap().reconciled);
+    }
+
+    #[test]
+    fn transitions_lost_between_hosts_are_a_named_drop_and_reconcile() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        put(
+            d,
+            "actor-0.r0.stats.json",
+            json!({"actor_id": 0, "published": 10, "delivered": 10, "final_record": true}),
+        );
+        // Actor 1 ran on host b: it delivered 20 to b's bridge, of which this
+        // host's bridge (two incarnations) handed 17 to the replay server.
+        put(
+            d,
+            "actor-1.r0.stats.json",
+            json!({"actor_id": 1, "published": 20, "delivered": 20, "final_record": true,
+                   "host": "b"}),
+        );
+        put(d, "bridge.r0.stats.json", json!({"delivered": 12}));
+        put(d, "bridge.r1.stats.json", json!({"delivered": 5}));
+        put(
+            d,
+            "replay.stats.json",
+            json!({"transitions_received": 27, "transitions_stored": 27,
+                   "transitions_lost_in_transit": 3}),
+        );
+        let s = summarize(&args(d)).unwrap();
+        assert_eq!(s.transitions_dropped.lost_in_bridge, 3);
+        assert_eq!(s.transitions_dropped.total, 3);
+        assert!(s.reconciled, "{s:?}");
+        // The same losses without the bridge's counters are unexplained.
+        std::fs::remove_file(d.join("bridge.r0.stats.json")).unwrap();
+        std::fs::remove_file(d.join("bridge.r1.stats.json")).unwrap();
+        let s = summarize(&args(d)).unwrap();
+        assert_eq!(s.transitions_dropped.lost_in_bridge, 0);
+        assert!(!s.reconciled);
     }
 
     #[test]
