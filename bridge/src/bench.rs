@@ -13,11 +13,12 @@
 //! same process's.
 
 use anyhow::{Context, bail};
+use bridge::ChildGuard;
 use iceoryx2::prelude::ipc;
 use protocol::transport::{ActorLink, Delivery, LearnerLink, ReplayLink, RunId};
 use serde_json::{Value, json};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// Options of `bridge bench`.
@@ -26,24 +27,6 @@ pub struct BenchOptions<'a> {
     pub transitions: usize,
     pub latency_samples: usize,
     pub param_mb: usize,
-}
-
-struct Killed(Child);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        // SIGTERM first, so the bridge removes its shared memory.
-        let _ = Command::new("kill").arg(self.0.id().to_string()).status();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.0.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 fn free_port() -> anyhow::Result<u16> {
@@ -212,9 +195,9 @@ pub fn run(opts: &BenchOptions) -> anyhow::Result<Value> {
     let endpoint = format!("tcp/127.0.0.1:{}", free_port()?);
     let load_start = load_average();
     let start = Instant::now();
-    let spawn = |args: &[&str], log: &str| -> anyhow::Result<Killed> {
+    let spawn = |args: &[&str], log: &str| -> anyhow::Result<ChildGuard> {
         let log = std::fs::File::create(dir.path().join(log))?;
-        Ok(Killed(
+        Ok(ChildGuard(
             Command::new(&exe)
                 .args(args)
                 .stdout(Stdio::null())

@@ -194,6 +194,28 @@ impl GapCounter {
     }
 }
 
+/// A child process (a bridge a bench or a test started) stopped when
+/// dropped: SIGTERM, so that it removes its shared memory, then SIGKILL
+/// after 5 s.
+pub struct ChildGuard(pub std::process::Child);
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("kill")
+            .arg(self.0.id().to_string())
+            .status();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(5);
+        while std::time::Instant::now() < deadline {
+            if let Ok(Some(_)) = self.0.try_wait() {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// Writes `value` as JSON to `path` through `path.tmp` and a rename (a
 /// reader never sees half a file).
 pub fn write_json(path: &Path, value: &serde_json::Value) -> std::io::Result<()> {

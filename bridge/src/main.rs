@@ -239,6 +239,15 @@ fn zerr(e: zenoh::Error) -> anyhow::Error {
     anyhow::anyhow!("{e}")
 }
 
+/// Writes a bridge's counters to its `--stats` file, if it has one.
+fn save_stats(path: Option<&Path>, counters: &impl serde::Serialize) {
+    if let Some(p) = path
+        && let Err(e) = write_json(p, &serde_json::to_value(counters).unwrap_or(Value::Null))
+    {
+        tracing::warn!("cannot write {}: {e}", p.display());
+    }
+}
+
 // ---------------------------------------------------------------- learner host
 
 #[derive(Debug, Default, serde::Serialize)]
@@ -397,13 +406,8 @@ fn learner_host(
     let mut last_stats = Instant::now();
     let write_stats = |c: &Mutex<LearnerHostCounters>, final_record: bool| {
         let mut c = c.lock().unwrap();
-        c.uptime_s = start.elapsed().as_secs_f64();
-        c.final_record = final_record;
-        if let Some(p) = &stats_path
-            && let Err(e) = write_json(p, &serde_json::to_value(&*c).unwrap_or(Value::Null))
-        {
-            tracing::warn!("cannot write {}: {e}", p.display());
-        }
+        (c.uptime_s, c.final_record) = (start.elapsed().as_secs_f64(), final_record);
+        save_stats(stats_path.as_deref(), &*c);
     };
     while !link.termination_requested() {
         let mut next = transitions
@@ -677,13 +681,8 @@ fn actor_host(
     let mut last_check = Instant::now() - Duration::from_secs(1);
     let mut last_stats = Instant::now();
     let write_stats = |c: &mut ActorHostCounters, final_record: bool| {
-        c.uptime_s = start.elapsed().as_secs_f64();
-        c.final_record = final_record;
-        if let Some(p) = &stats_path
-            && let Err(e) = write_json(p, &serde_json::to_value(&*c).unwrap_or(Value::Null))
-        {
-            tracing::warn!("cannot write {}: {e}", p.display());
-        }
+        (c.uptime_s, c.final_record) = (start.elapsed().as_secs_f64(), final_record);
+        save_stats(stats_path.as_deref(), c);
     };
     while !link.termination_requested() {
         if last_check.elapsed() >= Duration::from_millis(100) {

@@ -2,9 +2,10 @@
 //! or run id, and the actor host's error names both sides' values; a
 //! matching peer gets the run's config and its first free actor id.
 
+use bridge::ChildGuard;
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Output, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
 fn repo() -> PathBuf {
@@ -20,24 +21,6 @@ fn free_port() -> u16 {
         .local_addr()
         .unwrap()
         .port()
-}
-
-struct Killed(Child);
-impl Drop for Killed {
-    fn drop(&mut self) {
-        // SIGTERM, so that the bridge removes its shared memory; SIGKILL
-        // after 5 s.
-        let _ = Command::new("kill").arg(self.0.id().to_string()).status();
-        let deadline = Instant::now() + Duration::from_secs(5);
-        while Instant::now() < deadline {
-            if let Ok(Some(_)) = self.0.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 fn hello(endpoint: &str, run_id: &str, extra: &[&str]) -> Output {
@@ -67,7 +50,7 @@ fn a_peer_of_another_version_or_run_id_is_refused_naming_both() {
     let endpoint = format!("tcp/127.0.0.1:{port}");
     let run_id = format!("t{}-bridge-refusal", std::process::id());
     let config = repo().join("configs/smoke.toml");
-    let learner = Killed(
+    let learner = ChildGuard(
         Command::new(env!("CARGO_BIN_EXE_bridge"))
             .args(["learner-host", "--config"])
             .arg(&config)

@@ -782,6 +782,80 @@ fn port_err(
     }
 }
 
+/// The subscriber of the transitions of a host's actors (the replay
+/// server's, or an actor host's bridge's).
+fn transitions_subscriber<S: Service>(
+    t: &Opened<PubSub<S, [u8], TransitionHeader>>,
+) -> Result<Subscriber<S, [u8], TransitionHeader>, TransportError> {
+    t.factory
+        .subscriber_builder()
+        .buffer_size(TRANSITION_QUEUE)
+        .create()
+        .map_err(|e| port_err(&t.name, "subscriber", e))
+}
+
+/// The next transition, if one is queued by an actor of which
+/// `transitions` holds fewer than [`MAX_BORROWED_TRANSITIONS`] samples.
+fn receive_transition<S: Service>(
+    transitions: &Subscriber<S, [u8], TransitionHeader>,
+    service: &str,
+) -> Result<Option<TransitionSample<S>>, TransportError> {
+    match transitions.receive() {
+        Ok(o) => Ok(o.map(|sample| TransitionSample { sample })),
+        // Every actor with data queued is at the borrow limit: nothing
+        // more to take until the held samples are released.
+        Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => Ok(None),
+        Err(e) => Err(TransportError::Receive {
+            service: service.to_owned(),
+            source: e.into(),
+        }),
+    }
+}
+
+/// The publisher of parameter blobs of about `param_bytes` (larger ones
+/// grow the segment): the learner's, or an actor host's bridge's.
+fn params_publisher<S: Service>(
+    p: &Opened<PubSub<S, [u8], ParamsHeader>>,
+    param_bytes: usize,
+) -> Result<Publisher<S, [u8], ParamsHeader>, TransportError> {
+    p.factory
+        .publisher_builder()
+        .initial_max_slice_len(param_bytes.max(1))
+        .allocation_strategy(AllocationStrategy::PowerOfTwo)
+        .max_loaned_samples(1)
+        // Only the newest blob matters: the queues overwrite, actors copy
+        // the blob out and release it, so a handful of samples suffices
+        // instead of one per subscriber (see DESIGN.md pitfalls).
+        .override_sample_preallocation(|_| 6)
+        .create()
+        .map_err(|e| port_err(&p.name, "publisher", e))
+}
+
+/// A subscriber of parameter blobs that keeps only the newest.
+fn params_subscriber<S: Service>(
+    p: &Opened<PubSub<S, [u8], ParamsHeader>>,
+) -> Result<Subscriber<S, [u8], ParamsHeader>, TransportError> {
+    p.factory
+        .subscriber_builder()
+        .buffer_size(1)
+        .create()
+        .map_err(|e| port_err(&p.name, "subscriber", e))
+}
+
+fn notifier<S: Service>(e: &Opened<EventFactory<S>>) -> Result<Notifier<S>, TransportError> {
+    e.factory
+        .notifier_builder()
+        .create()
+        .map_err(|err| port_err(&e.name, "notifier", err))
+}
+
+fn listener<S: Service>(e: &Opened<EventFactory<S>>) -> Result<Listener<S>, TransportError> {
+    e.factory
+        .listener_builder()
+        .create()
+        .map_err(|err| port_err(&e.name, "listener", err))
+}
+
 /// Casts a loaned byte slice to initialised bytes.
 fn shm_bytes(slice: &mut [MaybeUninit<u8>]) -> &mut [u8] {
     // SAFETY: the slice lies in an iceoryx2 data segment, a POSIX shared
@@ -1015,17 +1089,8 @@ impl<S: Service> ActorLink<S> {
             insert_timeout,
             &gave_up,
         )?;
-        let params = p
-            .factory
-            .subscriber_builder()
-            .buffer_size(1)
-            .create()
-            .map_err(|e| port_err(&p.name, "subscriber", e))?;
-        let replay_wake = w
-            .factory
-            .notifier_builder()
-            .create()
-            .map_err(|e| port_err(&w.name, "notifier", e))?;
+        let params = params_subscriber(&p)?;
+        let replay_wake = notifier(&w)?;
         let incarnation = incarnation.unwrap_or_else(|| {
             let nanos = std::time::SystemTime::now()
                 .duration_since(std::time::UNIX_EPOCH)
@@ -1300,12 +1365,7 @@ impl<S: Service> ReplayLink<S> {
         let s = open_stats(&node, run_id)?;
         let rw = open_event(&node, run_id, Channel::ReplayWake)?;
         let lw = open_event(&node, run_id, Channel::LearnerWake)?;
-        let transitions = t
-            .factory
-            .subscriber_builder()
-            .buffer_size(TRANSITION_QUEUE)
-            .create()
-            .map_err(|e| port_err(&t.name, "subscriber", e))?;
+        let transitions = transitions_subscriber(&t)?;
         let priorities = p
             .factory
             .subscriber_builder()
@@ -1329,16 +1389,8 @@ impl<S: Service> ReplayLink<S> {
             .publisher_builder()
             .create()
             .map_err(|e| port_err(&s.name, "publisher", e))?;
-        let wake = rw
-            .factory
-            .listener_builder()
-            .create()
-            .map_err(|e| port_err(&rw.name, "listener", e))?;
-        let learner_wake = lw
-            .factory
-            .notifier_builder()
-            .create()
-            .map_err(|e| port_err(&lw.name, "notifier", e))?;
+        let wake = listener(&rw)?;
+        let learner_wake = notifier(&lw)?;
         Ok(Self {
             transitions,
             priorities,
@@ -1362,16 +1414,7 @@ impl<S: Service> ReplayLink<S> {
     /// The next transition, if one is queued by an actor of which this
     /// side holds fewer than [`MAX_BORROWED_TRANSITIONS`] samples.
     pub fn recv_transition(&self) -> Result<Option<TransitionSample<S>>, TransportError> {
-        match self.transitions.receive() {
-            Ok(o) => Ok(o.map(|sample| TransitionSample { sample })),
-            // Every actor with data queued is at the borrow limit: nothing
-            // more to take until the held samples are released.
-            Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => Ok(None),
-            Err(e) => Err(TransportError::Receive {
-                service: self.transitions_service.clone(),
-                source: e.into(),
-            }),
-        }
+        receive_transition(&self.transitions, &self.transitions_service)
     }
 
     /// Connects to newly started actors without taking their data: while
@@ -1555,34 +1598,15 @@ impl<S: Service> LearnerLink<S> {
             })
             .create()
             .map_err(|e| port_err(&p.name, "publisher", e))?;
-        let params = a
-            .factory
-            .publisher_builder()
-            .initial_max_slice_len(param_bytes.max(1))
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .max_loaned_samples(1)
-            // Only the newest blob matters: the queues overwrite, actors copy
-            // the blob out and release it, so a handful of samples suffices
-            // instead of one per subscriber (see DESIGN.md pitfalls).
-            .override_sample_preallocation(|_| 6)
-            .create()
-            .map_err(|e| port_err(&a.name, "publisher", e))?;
+        let params = params_publisher(&a, param_bytes)?;
         let stats = s
             .factory
             .subscriber_builder()
             .buffer_size(1)
             .create()
             .map_err(|e| port_err(&s.name, "subscriber", e))?;
-        let replay_wake = rw
-            .factory
-            .notifier_builder()
-            .create()
-            .map_err(|e| port_err(&rw.name, "notifier", e))?;
-        let wake = lw
-            .factory
-            .listener_builder()
-            .create()
-            .map_err(|e| port_err(&lw.name, "listener", e))?;
+        let replay_wake = notifier(&rw)?;
+        let wake = listener(&lw)?;
         Ok(Self {
             batches,
             priorities,

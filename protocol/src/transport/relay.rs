@@ -49,17 +49,8 @@ impl<S: Service> RemoteActorsLink<S> {
         let t = open_transitions(&node, run_id, PROTOCOL_VERSION)?;
         let p = open_params(&node, run_id)?;
         let w = open_event(&node, run_id, Channel::ReplayWake)?;
-        let params = p
-            .factory
-            .subscriber_builder()
-            .buffer_size(1)
-            .create()
-            .map_err(|e| port_err(&p.name, "subscriber", e))?;
-        let replay_wake = w
-            .factory
-            .notifier_builder()
-            .create()
-            .map_err(|e| port_err(&w.name, "notifier", e))?;
+        let params = params_subscriber(&p)?;
+        let replay_wake = notifier(&w)?;
         Ok(Self {
             transitions: t.factory,
             transitions_service: t.name,
@@ -164,27 +155,9 @@ impl<S: Service> ActorHostLink<S> {
         let t = open_transitions(&node, run_id, PROTOCOL_VERSION)?;
         let p = open_params(&node, run_id)?;
         let w = open_event(&node, run_id, Channel::ReplayWake)?;
-        let transitions = t
-            .factory
-            .subscriber_builder()
-            .buffer_size(TRANSITION_QUEUE)
-            .create()
-            .map_err(|e| port_err(&t.name, "subscriber", e))?;
-        let params = p
-            .factory
-            .publisher_builder()
-            .initial_max_slice_len(param_bytes.max(1))
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
-            .max_loaned_samples(1)
-            // As the learner's: only the newest blob matters.
-            .override_sample_preallocation(|_| 6)
-            .create()
-            .map_err(|e| port_err(&p.name, "publisher", e))?;
-        let wake = w
-            .factory
-            .listener_builder()
-            .create()
-            .map_err(|e| port_err(&w.name, "listener", e))?;
+        let transitions = transitions_subscriber(&t)?;
+        let params = params_publisher(&p, param_bytes)?;
+        let wake = listener(&w)?;
         Ok(Self {
             transitions,
             wake,
@@ -200,14 +173,7 @@ impl<S: Service> ActorHostLink<S> {
 
     /// The next transition of an actor of this host, if one is queued.
     pub fn recv_transition(&self) -> Result<Option<TransitionSample<S>>, TransportError> {
-        match self.transitions.receive() {
-            Ok(o) => Ok(o.map(|sample| TransitionSample { sample })),
-            Err(iceoryx2::port::ReceiveError::ExceedsMaxBorrows) => Ok(None),
-            Err(e) => Err(TransportError::Receive {
-                service: self.transitions_service.clone(),
-                source: e.into(),
-            }),
-        }
+        receive_transition(&self.transitions, &self.transitions_service)
     }
 
     /// Waits up to `timeout` for an actor's wake-up (a transition sent).
