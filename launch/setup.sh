@@ -16,7 +16,8 @@ debian_packages=(
     python3-pip         # pip, where python3 is Debian's own
     procps              # pgrep: launch/soak.sh finds the run's processes
     passwd              # useradd/userdel: launch/other-user-test.sh's second user
-    util-linux          # runuser: the same script acts as that user
+    util-linux          # runuser (other-user-test.sh acts as that user), unshare (two-hosts-test.sh's mount namespaces)
+    mount               # mount: two-hosts-test.sh's private /dev/shm and /tmp/iceoryx2
 )
 python_packages=(
     mcap                  # official MCAP reader: demos are checked against it
