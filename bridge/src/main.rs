@@ -676,7 +676,6 @@ fn actor_host(
         })
     };
 
-    let mut buf = Vec::new();
     let mut peer = false;
     let mut last_check = Instant::now() - Duration::from_secs(1);
     let mut last_stats = Instant::now();
@@ -705,9 +704,11 @@ fn actor_host(
                 counters.dropped_no_peer += 1;
                 continue;
             }
-            encode_transition(t.header(), t.frame(), &mut buf);
+            // Encoded once into a buffer Zenoh takes over (no second copy).
+            let mut msg = Vec::new();
+            encode_transition(t.header(), t.frame(), &mut msg);
             drop(t);
-            transitions.put(buf.clone()).wait().map_err(zerr)?;
+            transitions.put(msg).wait().map_err(zerr)?;
             counters.forwarded += 1;
         }
         while let Some(sample) = params.try_recv().map_err(zerr)? {
