@@ -23,6 +23,12 @@ pub struct BenchArgs {
     /// Seconds spent measuring each figure.
     #[arg(long, default_value_t = 2.0)]
     pub seconds: f64,
+    /// Also measure what this config's `imitation.cpc_condition_k` adds to
+    /// an acting step (its task and frame size then come from the config;
+    /// `--task` must name the same task): `step_ms_condition_off/on`,
+    /// `conditioning_overhead`.
+    #[arg(long, value_name = "FILE")]
+    pub cpc_config: Option<std::path::PathBuf>,
 }
 
 /// HOOK for the actor runtime (`run.rs`): figures of the acting loop with
@@ -61,6 +67,25 @@ pub fn run(args: &BenchArgs) -> Result<Map<String, Value>, ActorError> {
         unreachable!("BenchFigures serialises as an object");
     };
     report.extend(runtime_figures(args)?);
+    if let Some(path) = &args.cpc_config {
+        let config = protocol::Config::from_file(path)?;
+        if config.env.task != args.task.task() {
+            return Err(ActorError::InvalidArgument {
+                argument: "cpc-config",
+                value: path.display().to_string(),
+                reason: format!(
+                    "its env.task is {:?}, --task names {:?}",
+                    config.env.task,
+                    args.task.task()
+                ),
+            });
+        }
+        let figures = crate::run::conditioning_overhead(&config, path, args.seconds * 2.0)?;
+        match serde_json::to_value(figures).expect("figures serialise") {
+            Value::Object(m) => report.extend(m),
+            _ => unreachable!("ConditioningOverhead serialises as an object"),
+        }
+    }
     if args.json {
         println!("{}", Value::Object(report.clone()));
     } else {

@@ -1353,6 +1353,89 @@ pub fn transport_overhead(
     result
 }
 
+/// What `imitation.cpc_condition_k` adds to an acting step (`actor bench
+/// --cpc-config F`): one actor of `F` and one of `F` with conditioning off,
+/// each acting with its policy (parameters of a freshly initialised learner:
+/// the cost does not depend on their values) into a [`NullSink`], in
+/// alternating rounds filling `seconds`. Both compute the same policy and
+/// the same `D(s')` scoring; the one with conditioning also runs the CPC
+/// encoder on each frame, its GRU and `W_k c_t`, and its policy takes the
+/// wider input. Early termination is off in both (see
+/// [`conditioning_overhead`]).
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct ConditioningOverhead {
+    /// `imitation.cpc_condition_k` of the measured config.
+    pub cpc_condition_k: usize,
+    pub step_ms_condition_off: f64,
+    pub step_ms_condition_on: f64,
+    pub env_steps_per_s_condition_off: f64,
+    pub env_steps_per_s_condition_on: f64,
+    /// `on / off - 1`.
+    pub conditioning_overhead: f64,
+    pub rounds: u32,
+}
+
+/// An actor of `config` with its policy installed, sending nowhere.
+fn acting_actor(config: Config) -> Result<Actor<NullSink>, RunError> {
+    let learner = agent::Learner::new(&config)?;
+    let mut blob = vec![0u8; learner.blob_len()];
+    learner.write_blob(&mut blob)?;
+    let networks = ActingNetworks::from_blob(&blob, &config)?;
+    let sink = NullSink::new(config.transition_payload_len());
+    let mut actor = Actor::new(config, sink, 0, false)?;
+    actor.set_policy(networks);
+    Ok(actor)
+}
+
+/// Measures [`ConditioningOverhead`] for `config`, which must have
+/// `imitation.cpc_condition_k > 0` (`path` names it in the error).
+pub fn conditioning_overhead(
+    config: &Config,
+    path: &Path,
+    seconds: f64,
+) -> Result<ConditioningOverhead, RunError> {
+    let k = config.imitation.cpc_condition_k;
+    if k == 0 {
+        return Err(RunError::Config(protocol::ConfigError::Invalid {
+            path: path.to_owned(),
+            field: "imitation.cpc_condition_k",
+            value: "0".into(),
+            reason: "the conditioning bench measures a config that conditions \
+                     (for example experiments/fig4-jaco.toml's cpc-condition arm)",
+        }));
+    }
+    // Episodes run to their length in both (early termination would end
+    // them where each one's randomly initialised D happens to score low,
+    // and resets cost more than steps); D(s') is still scored where the
+    // config scores it for the reward (`imitation.reward_from_actor_scores`).
+    let mut on_config = config.clone();
+    on_config.imitation.early_termination = false;
+    let mut off_config = on_config.clone();
+    off_config.imitation.cpc_condition_k = 0;
+    let mut off = acting_actor(off_config)?;
+    let mut on = acting_actor(on_config)?;
+    let rounds = 4u32;
+    let slice = (seconds / f64::from(2 * rounds + 2)).max(0.05);
+    time_steps(&mut off, slice)?;
+    time_steps(&mut on, slice)?;
+    let (mut total_off, mut total_on) = (0.0, 0.0);
+    for _ in 0..rounds {
+        total_off += time_steps(&mut off, slice)?;
+        total_on += time_steps(&mut on, slice)?;
+    }
+    let r = f64::from(rounds);
+    let (off_ms, on_ms) = (total_off / r, total_on / r);
+    Ok(ConditioningOverhead {
+        cpc_condition_k: k,
+        step_ms_condition_off: off_ms,
+        step_ms_condition_on: on_ms,
+        env_steps_per_s_condition_off: 1e3 / off_ms,
+        env_steps_per_s_condition_on: 1e3 / on_ms,
+        conditioning_overhead: on_ms / off_ms - 1.0,
+        rounds,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1366,6 +1449,50 @@ mod tests {
         let mut c = Config::from_toml_str(&text, Path::new("smoke.toml")).unwrap();
         c.env.episode_steps = 6;
         c
+    }
+
+    /// `configs/cpu.toml` with D on the committed CPC checkpoint's features
+    /// and conditioning on `W_5 c_t` (the cpc-condition arm of
+    /// experiments/fig4-jaco.toml), short episodes.
+    fn conditioning_config() -> (Config, PathBuf) {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let path = root.join("configs/cpu.toml");
+        let mut c = Config::from_file(&path).unwrap();
+        c.env.episode_steps = 8;
+        c.imitation.reward = protocol::config::RewardKind::SparseImitation;
+        c.imitation.features = protocol::config::FeatureKind::Cpc;
+        c.imitation.cpc_checkpoint = root.join("docs/experiments/cpc-jaco/checkpoint");
+        c.imitation.cpc_condition_k = 5;
+        (c, path)
+    }
+
+    #[test]
+    fn the_conditioning_bench_compares_an_actor_that_conditions_with_one_that_does_not() {
+        let (config, path) = conditioning_config();
+        let mut off_config = config.clone();
+        off_config.imitation.cpc_condition_k = 0;
+        let on = acting_actor(config.clone()).unwrap();
+        let off = acting_actor(off_config.clone()).unwrap();
+        assert!(on.has_policy() && off.has_policy());
+        assert!(on.conditioner.is_some() && off.conditioner.is_none());
+        assert_eq!(
+            config.transition_payload_len(),
+            off_config.transition_payload_len() + 4 * 128
+        );
+        let figures = conditioning_overhead(&config, &path, 0.4).unwrap();
+        assert_eq!(figures.cpc_condition_k, 5);
+        assert_eq!(figures.rounds, 4);
+        for ms in [figures.step_ms_condition_off, figures.step_ms_condition_on] {
+            assert!(ms.is_finite() && ms > 0.0, "{figures:?}");
+        }
+        let err = conditioning_overhead(&off_config, &path, 0.4)
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(
+            err.contains("imitation.cpc_condition_k") && err.contains("cpu.toml"),
+            "{err}"
+        );
     }
 
     #[test]
