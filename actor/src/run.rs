@@ -1271,6 +1271,27 @@ fn time_steps<K: Sink>(a: &mut Actor<K>, seconds: f64) -> Result<f64, RunError> 
     Ok(started.elapsed().as_secs_f64() * 1e3 / steps as f64)
 }
 
+/// Mean milliseconds per step of `off` and of `on`, acting in 4
+/// alternating rounds (after one warm-up round each: renderer creation,
+/// page faults in the segments) that fill `seconds` in all; and the rounds.
+fn alternate_rounds<A: Sink, B: Sink>(
+    off: &mut Actor<A>,
+    on: &mut Actor<B>,
+    seconds: f64,
+) -> Result<(f64, f64, u32), RunError> {
+    let rounds = 4u32;
+    let slice = (seconds / f64::from(2 * rounds + 2)).max(0.05);
+    time_steps(off, slice)?;
+    time_steps(on, slice)?;
+    let (mut total_off, mut total_on) = (0.0, 0.0);
+    for _ in 0..rounds {
+        total_off += time_steps(off, slice)?;
+        total_on += time_steps(on, slice)?;
+    }
+    let r = f64::from(rounds);
+    Ok((total_off / r, total_on / r, rounds))
+}
+
 /// Measures what publishing adds to an actor's step on `task` at
 /// `image_size`: alternating rounds (publishing off, then on) filling
 /// `seconds` in all, over a private run id whose receiving side drains the
@@ -1327,18 +1348,7 @@ pub fn transport_overhead(
             false,
         )?;
         let mut on = Actor::<ShmSink<ipc::Service>>::connect(config.clone(), &run_id, 0, false)?;
-        let rounds = 4u32;
-        let slice = (seconds / f64::from(2 * rounds + 2)).max(0.05);
-        // Warm up both (renderer creation, page faults in the segments).
-        time_steps(&mut off, slice)?;
-        time_steps(&mut on, slice)?;
-        let (mut total_off, mut total_on) = (0.0, 0.0);
-        for _ in 0..rounds {
-            total_off += time_steps(&mut off, slice)?;
-            total_on += time_steps(&mut on, slice)?;
-        }
-        let r = f64::from(rounds);
-        let (off_ms, on_ms) = (total_off / r, total_on / r);
+        let (off_ms, on_ms, rounds) = alternate_rounds(&mut off, &mut on, seconds)?;
         Ok(TransportOverhead {
             step_ms_publish_off: off_ms,
             step_ms_publish_on: on_ms,
@@ -1414,17 +1424,7 @@ pub fn conditioning_overhead(
     off_config.imitation.cpc_condition_k = 0;
     let mut off = acting_actor(off_config)?;
     let mut on = acting_actor(on_config)?;
-    let rounds = 4u32;
-    let slice = (seconds / f64::from(2 * rounds + 2)).max(0.05);
-    time_steps(&mut off, slice)?;
-    time_steps(&mut on, slice)?;
-    let (mut total_off, mut total_on) = (0.0, 0.0);
-    for _ in 0..rounds {
-        total_off += time_steps(&mut off, slice)?;
-        total_on += time_steps(&mut on, slice)?;
-    }
-    let r = f64::from(rounds);
-    let (off_ms, on_ms) = (total_off / r, total_on / r);
+    let (off_ms, on_ms, rounds) = alternate_rounds(&mut off, &mut on, seconds)?;
     Ok(ConditioningOverhead {
         cpc_condition_k: k,
         step_ms_condition_off: off_ms,
