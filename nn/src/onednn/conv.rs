@@ -39,6 +39,24 @@ impl ConvShape {
         self.n * self.c * self.h * self.w
     }
 
+    /// Elements of the output.
+    fn dst_len(&self) -> usize {
+        let (ho, wo) = self.out();
+        self.n * self.o * ho * wo
+    }
+
+    /// Panics unless the weight (`[o, c, 3, 3]`) and bias (`[o]`) slices
+    /// have this shape's sizes: oneDNN reads and writes them through raw
+    /// pointers, so a short slice would be read or written past its end.
+    fn check_params(&self, what: &str, weight: usize, bias: usize) {
+        assert_eq!(
+            weight,
+            self.o * self.c * 9,
+            "oneDNN conv {what}: weight length for {self:?}"
+        );
+        assert_eq!(bias, self.o, "oneDNN conv {what}: bias length for {self:?}");
+    }
+
     /// How pixels reach `prim`'s input through `stage`.
     fn pixel_write(&self, stage: &Stage, prim: &Prim) -> PixelWrite {
         if !self.src_nhwc {
@@ -235,10 +253,26 @@ impl ConvInfer {
         }
     }
 
-    /// `out = conv(x)`; every slice has the shape's size.
+    /// `out = conv(x)`; every slice has the shape's size (checked: the
+    /// library reads and writes them through raw pointers).
     pub fn run(&mut self, x: ConvSrc<'_>, weight: &[f32], bias: &[f32], out: &mut [f32]) {
+        self.shape.check_params("forward", weight.len(), bias.len());
+        assert_eq!(
+            out.len(),
+            self.shape.dst_len(),
+            "oneDNN conv forward: output length for {:?}",
+            self.shape
+        );
         let s = match x {
-            ConvSrc::F32(x) => self.src.load(x.as_ptr()),
+            ConvSrc::F32(x) => {
+                assert_eq!(
+                    x.len(),
+                    self.shape.src_len(),
+                    "oneDNN conv forward: input length for {:?}",
+                    self.shape
+                );
+                self.src.load(x.as_ptr())
+            }
             ConvSrc::Pixels(p) => {
                 assert!(self.shape.src_nhwc, "pixels are NHWC");
                 assert_eq!(
@@ -478,6 +512,28 @@ impl ConvTrain {
             grad_out.is_some() || self.staged_ddst,
             "a staged output gradient needs a staged buffer"
         );
+        // The library reads and writes these through raw pointers.
+        let shape = &self.shape;
+        shape.check_params("backward", weight.len(), bias_grad.len());
+        assert_eq!(
+            weight_grad.len(),
+            weight.len(),
+            "oneDNN conv backward: weight gradient length for {shape:?}"
+        );
+        if let Some(g) = grad_out {
+            assert_eq!(
+                g.len(),
+                shape.dst_len(),
+                "oneDNN conv backward: output gradient length for {shape:?}"
+            );
+        }
+        if self.data.is_some() {
+            assert_eq!(
+                grad_in.len(),
+                shape.src_len(),
+                "oneDNN conv backward: input gradient length for {shape:?}"
+            );
+        }
         if grad_out.is_none() {
             super::count_staged();
         }
@@ -516,5 +572,73 @@ impl ConvTrain {
             arg(ffi::ARG_DIFF_BIAS, self.diff_bias.0),
         ]);
         self.diff_weights.store();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn shape() -> ConvShape {
+        super::super::ctx().expect("libdnnl.so.2 loads (launch/setup.sh installs it)");
+        ConvShape {
+            n: 2,
+            c: 3,
+            h: 8,
+            w: 8,
+            o: 4,
+            stride: 2,
+            src_nhwc: true,
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "forward: output length")]
+    fn a_short_output_is_refused_before_the_library_writes_past_it() {
+        let s = shape();
+        let mut conv = ConvInfer::new(s, Precision::F32);
+        let x = vec![1.0; s.src_len()];
+        let mut out = vec![0.0; s.dst_len() - 1];
+        conv.run(ConvSrc::F32(&x), &[0.1; 108], &[0.0; 4], &mut out);
+    }
+
+    #[test]
+    #[should_panic(expected = "backward: weight gradient length")]
+    fn a_short_weight_gradient_is_refused() {
+        let s = shape();
+        let mut conv = ConvTrain::new(s, Precision::F32, true);
+        let x = vec![1.0; s.src_len()];
+        let w = [0.1; 108];
+        let mut out = vec![0.0; s.dst_len()];
+        conv.forward(ConvSrc::F32(&x), &w, &[0.0; 4], &mut out);
+        let mut grad_in = vec![0.0; s.src_len()];
+        conv.backward(Some(&out), &w, &mut grad_in, &mut [0.0; 107], &mut [0.0; 4]);
+    }
+
+    #[test]
+    fn buffers_of_the_shapes_sizes_run() {
+        let s = shape();
+        let mut conv = ConvTrain::new(s, Precision::F32, true);
+        let x = vec![1.0; s.src_len()];
+        let w = [0.1; 108];
+        let mut out = vec![0.0; s.dst_len()];
+        conv.forward(ConvSrc::F32(&x), &w, &[0.5; 4], &mut out);
+        // The centre output pixel (1, 1) of sample 0, channel 0 (NHWC) sees
+        // all 27 inputs of its 3x3 window: 27 * 0.1 + 0.5.
+        let (ho, wo) = (4, 4);
+        let at = (wo + 1) * 4;
+        assert!((out[at] - 3.2).abs() < 1e-5, "{}", out[at]);
+        assert_eq!(out.len(), 2 * 4 * ho * wo);
+        let mut grad_in = vec![0.0; s.src_len()];
+        let (mut dw, mut db) = ([0.0; 108], [0.0; 4]);
+        conv.backward(
+            Some(&vec![1.0; s.dst_len()]),
+            &w,
+            &mut grad_in,
+            &mut dw,
+            &mut db,
+        );
+        // Each bias gradient sums the 2 * 16 output gradients of its channel.
+        assert!(db.iter().all(|&g| (g - 32.0).abs() < 1e-4), "{db:?}");
     }
 }

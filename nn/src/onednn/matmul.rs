@@ -92,8 +92,31 @@ impl LinearPlan {
         }
     }
 
+    /// Panics unless each `(name, length, expected)` matches: the library
+    /// reads and writes the slices through raw pointers, so a short one
+    /// would be read or written past its end.
+    fn check(&self, what: &str, lengths: &[(&str, usize, usize)]) {
+        for &(name, len, want) in lengths {
+            assert_eq!(
+                len, want,
+                "oneDNN matmul {what}: {name} length (rows {}, input {}, output {})",
+                self.rows, self.dims.0, self.dims.1
+            );
+        }
+    }
+
     /// `y = x W^T + b`; keeps the converted `x` for the backward pass.
     pub fn forward(&self, x: &[f32], weight: &[f32], bias: &[f32], y: &mut [f32]) {
+        let ((input, output), rows) = (self.dims, self.rows);
+        self.check(
+            "forward",
+            &[
+                ("input", x.len(), rows * input),
+                ("weight", weight.len(), output * input),
+                ("bias", bias.len(), output),
+                ("output", y.len(), rows * output),
+            ],
+        );
         let xs = self.x.load(x.as_ptr());
         let w = self.w.load(weight.as_ptr());
         self.bias.point(bias.as_ptr());
@@ -118,6 +141,15 @@ impl LinearPlan {
     ) {
         let (input, output) = self.dims;
         let rows = self.rows;
+        self.check(
+            "backward",
+            &[
+                ("output gradient", gy.len(), rows * output),
+                ("weight", weight.len(), output * input),
+                ("weight gradient", weight_grad.len(), output * input),
+                ("input gradient", grad_in.len(), rows * input),
+            ],
+        );
         let precision = self.precision;
         let bwd = self.bwd.get_or_insert_with(|| {
             let dt = dt_of(precision);
@@ -165,5 +197,45 @@ impl LinearPlan {
             arg(ffi::ARG_DST, out),
         ]);
         bwd.dx_out.store();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A plan of 4 rows, 8 inputs and 3 outputs on oneDNN f32.
+    fn plan() -> LinearPlan {
+        super::super::ctx().expect("libdnnl.so.2 loads (launch/setup.sh installs it)");
+        LinearPlan::new(4, 8, 3, Precision::F32, true)
+    }
+
+    #[test]
+    fn forward_and_backward_accept_buffers_of_the_plans_sizes() {
+        let mut p = plan();
+        let (x, w, b) = (vec![1.0; 32], vec![0.5; 24], vec![0.25; 3]);
+        let mut y = vec![0.0; 12];
+        p.forward(&x, &w, &b, &mut y);
+        assert!(y.iter().all(|&v| (v - 4.25).abs() < 1e-6), "{y:?}");
+        let (mut dw, mut dx) = (vec![0.0; 24], vec![0.0; 32]);
+        p.backward(&[1.0; 12], &w, &mut dw, &mut dx);
+        assert!(dw.iter().all(|&v| (v - 4.0).abs() < 1e-6), "{dw:?}");
+        assert!(dx.iter().all(|&v| (v - 1.5).abs() < 1e-6), "{dx:?}");
+    }
+
+    #[test]
+    #[should_panic(expected = "forward: output length")]
+    fn a_short_output_is_refused_before_the_library_writes_past_it() {
+        let (x, w, b) = (vec![1.0; 32], vec![0.5; 24], vec![0.25; 3]);
+        plan().forward(&x, &w, &b, &mut [0.0; 11]);
+    }
+
+    #[test]
+    #[should_panic(expected = "backward: input gradient length")]
+    fn a_short_input_gradient_is_refused() {
+        let mut p = plan();
+        let (x, w, b) = (vec![1.0; 32], vec![0.5; 24], vec![0.25; 3]);
+        p.forward(&x, &w, &b, &mut [0.0; 12]);
+        p.backward(&[1.0; 12], &w, &mut [0.0; 24], &mut [0.0; 31]);
     }
 }
