@@ -602,15 +602,28 @@ mod tests {
         conv.run(ConvSrc::F32(&x), &[0.1; 108], &[0.0; 4], &mut out);
     }
 
+    /// A training plan of [`shape`] after a forward of all-ones input with
+    /// weights `W` (0.1 each) and bias 0.5; its output.
+    fn trained(s: ConvShape) -> (ConvTrain, Vec<f32>) {
+        let mut conv = ConvTrain::new(s, Precision::F32, true);
+        let mut out = vec![0.0; s.dst_len()];
+        conv.forward(
+            ConvSrc::F32(&vec![1.0; s.src_len()]),
+            &W,
+            &[0.5; 4],
+            &mut out,
+        );
+        (conv, out)
+    }
+
+    const W: [f32; 108] = [0.1; 108];
+
     #[test]
     #[should_panic(expected = "backward: weight gradient length")]
     fn a_short_weight_gradient_is_refused() {
         let s = shape();
-        let mut conv = ConvTrain::new(s, Precision::F32, true);
-        let x = vec![1.0; s.src_len()];
-        let w = [0.1; 108];
-        let mut out = vec![0.0; s.dst_len()];
-        conv.forward(ConvSrc::F32(&x), &w, &[0.0; 4], &mut out);
+        let (conv, out) = trained(s);
+        let w = W;
         let mut grad_in = vec![0.0; s.src_len()];
         conv.backward(Some(&out), &w, &mut grad_in, &mut [0.0; 107], &mut [0.0; 4]);
     }
@@ -618,11 +631,8 @@ mod tests {
     #[test]
     fn buffers_of_the_shapes_sizes_run() {
         let s = shape();
-        let mut conv = ConvTrain::new(s, Precision::F32, true);
-        let x = vec![1.0; s.src_len()];
-        let w = [0.1; 108];
-        let mut out = vec![0.0; s.dst_len()];
-        conv.forward(ConvSrc::F32(&x), &w, &[0.5; 4], &mut out);
+        let (conv, out) = trained(s);
+        let w = W;
         // The centre output pixel (1, 1) of sample 0, channel 0 (NHWC) sees
         // all 27 inputs of its 3x3 window: 27 * 0.1 + 0.5.
         let (ho, wo) = (4, 4);
