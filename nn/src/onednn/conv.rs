@@ -599,12 +599,12 @@ mod tests {
         let mut conv = ConvInfer::new(s, Precision::F32);
         let x = vec![1.0; s.src_len()];
         let mut out = vec![0.0; s.dst_len() - 1];
-        conv.run(ConvSrc::F32(&x), &[0.1; 108], &[0.0; 4], &mut out);
+        conv.run(ConvSrc::F32(&x), &W, &[0.0; 4], &mut out);
     }
 
-    /// A training plan of [`shape`] after a forward of all-ones input with
-    /// weights `W` (0.1 each) and bias 0.5; its output.
-    fn trained(s: ConvShape) -> (ConvTrain, Vec<f32>) {
+    /// A training plan of shape `s` after a forward of all-ones input with
+    /// weights `W` (0.1 each) and bias 0.5, and that forward's output.
+    fn after_forward(s: ConvShape) -> (ConvTrain, Vec<f32>) {
         let mut conv = ConvTrain::new(s, Precision::F32, true);
         let mut out = vec![0.0; s.dst_len()];
         conv.forward(
@@ -622,17 +622,15 @@ mod tests {
     #[should_panic(expected = "backward: weight gradient length")]
     fn a_short_weight_gradient_is_refused() {
         let s = shape();
-        let (conv, out) = trained(s);
-        let w = W;
+        let (conv, out) = after_forward(s);
         let mut grad_in = vec![0.0; s.src_len()];
-        conv.backward(Some(&out), &w, &mut grad_in, &mut [0.0; 107], &mut [0.0; 4]);
+        conv.backward(Some(&out), &W, &mut grad_in, &mut [0.0; 107], &mut [0.0; 4]);
     }
 
     #[test]
     fn buffers_of_the_shapes_sizes_run() {
         let s = shape();
-        let (conv, out) = trained(s);
-        let w = W;
+        let (conv, out) = after_forward(s);
         // The centre output pixel (1, 1) of sample 0, channel 0 (NHWC) sees
         // all 27 inputs of its 3x3 window: 27 * 0.1 + 0.5.
         let (ho, wo) = (4, 4);
@@ -643,12 +641,27 @@ mod tests {
         let (mut dw, mut db) = ([0.0; 108], [0.0; 4]);
         conv.backward(
             Some(&vec![1.0; s.dst_len()]),
-            &w,
+            &W,
             &mut grad_in,
             &mut dw,
             &mut db,
         );
         // Each bias gradient sums the 2 * 16 output gradients of its channel.
         assert!(db.iter().all(|&g| (g - 32.0).abs() < 1e-4), "{db:?}");
+        // With padding 1, a tap in the kernel's first row (column) reads the
+        // padding for output row (column) 0: it sees 3 of the 4 rows
+        // (columns), the other taps all 4. So each weight gradient, a sum of
+        // ones over the 2 samples' outputs its tap reads, is 2 * 3 * 3,
+        // 2 * 3 * 4 or 2 * 4 * 4, whatever the layout, and they total
+        // 4 outputs * 3 inputs * 2 * (3 + 4 + 4)^2.
+        assert!(
+            dw.iter()
+                .all(|&g| [18.0, 24.0, 32.0].iter().any(|&e| (g - e).abs() < 1e-4)),
+            "{dw:?}"
+        );
+        assert!((dw.iter().sum::<f32>() - 2904.0).abs() < 1e-2);
+        // Every (output, tap) pair that reads an input gives it 0.1: the
+        // input gradients total 0.1 times the weight gradients' total.
+        assert!((grad_in.iter().sum::<f32>() - 290.4).abs() < 1e-2);
     }
 }
