@@ -6,7 +6,12 @@
 //! [`ActingNetworks`] requires; `actor eval` never scores it). D's own
 //! feature network (`discriminator_encoder.*`, with `imitation.features` =
 //! `pixels` or `random`) is left out, so the acting networks of a policy are
-//! built from [`policy_config`] (value features).
+//! built from [`policy_config`] (value features: D's head has the same
+//! width on them). With `imitation.features = "cpc"` D's head reads CPC's
+//! `imitation.cpc_dim` values, not the torso's, so the frozen CPC encoder
+//! (`cpc.encoder.*`) stays in the policy and its acting networks keep CPC
+//! features (they read `imitation.cpc_checkpoint` too, as a conditioned
+//! policy's conditioner does).
 //!
 //! [`load`] reads any of:
 //! - a learner's checkpoint directory (`RUN_DIR/checkpoint`, with
@@ -64,12 +69,27 @@ impl Policy {
     }
 }
 
-/// `config` with value features for D: the config a policy's acting
-/// networks are built from (D's feature network is not part of a policy).
+/// The config a policy's acting networks are built from: `config` with
+/// value features for D when D has its own feature network (pixels, random;
+/// not part of a policy), unchanged with value or CPC features.
 pub fn policy_config(config: &Config) -> Config {
     let mut c = config.clone();
-    c.imitation.features = FeatureKind::Value;
+    if matches!(
+        c.imitation.features,
+        FeatureKind::Pixels | FeatureKind::Random
+    ) {
+        c.imitation.features = FeatureKind::Value;
+    }
     c
+}
+
+/// The parameter-name prefixes a policy keeps of a learner's acting
+/// modules for `config` (see the module docs).
+fn policy_prefixes(config: &Config) -> &'static [&'static str] {
+    match config.imitation.features {
+        FeatureKind::Cpc => &["encoder.", "policy.", "discriminator.", "cpc.encoder."],
+        _ => &["encoder.", "policy.", "discriminator."],
+    }
 }
 
 /// What a `--checkpoint` directory holds.
@@ -109,9 +129,10 @@ fn locate(dir: &Path) -> Result<Checkpoint, ActorError> {
     ))
 }
 
-/// The policy blob of a learner: its acting modules without D's feature
-/// network, versioned by its step.
-fn policy_blob(learner: &Learner) -> Result<Vec<u8>, agent::AgentError> {
+/// The policy blob of a learner of `config`: its acting modules without
+/// D's own feature network, versioned by its step.
+fn policy_blob(learner: &Learner, config: &Config) -> Result<Vec<u8>, agent::AgentError> {
+    let prefixes = policy_prefixes(config);
     let modules: Vec<_> = learner
         .acting_modules()
         .into_iter()
@@ -120,11 +141,7 @@ fn policy_blob(learner: &Learner) -> Result<Vec<u8>, agent::AgentError> {
             m.visit_params(&mut |p| {
                 first.get_or_insert_with(|| p.name.clone());
             });
-            first.is_some_and(|name| {
-                ["encoder.", "policy.", "discriminator."]
-                    .iter()
-                    .any(|prefix| name.starts_with(prefix))
-            })
+            first.is_some_and(|name| prefixes.iter().any(|prefix| name.starts_with(prefix)))
         })
         .collect();
     let mut blob = vec![0u8; agent::acting::blob_size(&modules).total()];
@@ -149,7 +166,7 @@ pub fn load(dir: &Path, config: &Config) -> Result<Policy, ActorError> {
     match locate(dir)? {
         Checkpoint::Learner(step_dir) => {
             let learner = restore_learner(&step_dir, config)?;
-            let blob = policy_blob(&learner).map_err(|source| ActorError::Checkpoint {
+            let blob = policy_blob(&learner, config).map_err(|source| ActorError::Checkpoint {
                 path: step_dir.clone(),
                 source,
             })?;
@@ -241,10 +258,11 @@ pub fn export(args: &ExportArgs) -> Result<ExportSummary, ActorError> {
             },
         })?;
     let learner = restore_learner(&step_dir, &manifest.config)?;
-    let blob = policy_blob(&learner).map_err(|source| ActorError::Checkpoint {
-        path: step_dir.clone(),
-        source,
-    })?;
+    let blob =
+        policy_blob(&learner, &manifest.config).map_err(|source| ActorError::Checkpoint {
+            path: step_dir.clone(),
+            source,
+        })?;
     std::fs::create_dir_all(&args.out).map_err(|source| ActorError::Create {
         path: args.out.clone(),
         source,

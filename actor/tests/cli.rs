@@ -541,6 +541,81 @@ fn eval_runs_a_checkpoint_policy_and_its_exported_policy_alike() {
     assert!(stdout.contains("learner step 1"), "{stdout}");
 }
 
+/// `configs/smoke.toml` at 64x64 with D on the committed CPC model's
+/// features (`docs/experiments/cpc-jaco-convs1/`: 128 values, where the
+/// torso has 32) and, with `condition_k > 0`, the policy and critic
+/// conditioned on `W_k c_t`: the cpc and cpc-condition arms of
+/// experiments/fig4-jaco.toml in small.
+fn cpc_config(dir: &Path, condition_k: usize) -> std::path::PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let text = std::fs::read_to_string(smoke_config())
+        .unwrap()
+        .replace("image_size = 32", "image_size = 64");
+    let cpc = root.join("docs/experiments/cpc-jaco-convs1/checkpoint");
+    let path = dir.join(format!("cpc-k{condition_k}.toml"));
+    std::fs::write(
+        &path,
+        format!(
+            "{text}\n[imitation]\nreward = \"sparse-imitation\"\nfeatures = \"cpc\"\n\
+             cpc_checkpoint = {:?}\ncpc_condition_k = {condition_k}\n",
+            cpc.to_str().unwrap()
+        ),
+    )
+    .unwrap();
+    path
+}
+
+#[test]
+fn eval_and_export_policy_run_policies_trained_on_cpc_features() {
+    // D's head on CPC features is wider than on the torso's: a policy
+    // built with value features refused the checkpoint (its
+    // discriminator.fc0.weight is [1, 128], not [1, 32]).
+    let dir = tempfile::tempdir().unwrap();
+    for k in [0, 5] {
+        let config = cpc_config(dir.path(), k);
+        let checkpoint = dir.path().join(format!("checkpoint-k{k}"));
+        save_checkpoint(&config, &checkpoint);
+        let eval = |checkpoint: &Path| {
+            let output = run(&[
+                "eval",
+                "--config",
+                config.to_str().unwrap(),
+                "--checkpoint",
+                checkpoint.to_str().unwrap(),
+                "--episodes",
+                "1",
+                "--seed",
+                "3",
+                "--json",
+            ]);
+            assert!(output.status.success(), "k = {k}: {}", stderr(&output));
+            last_json_line(&output)
+        };
+        let summary = eval(&checkpoint);
+        assert_eq!(summary["episodes"], 1, "{summary}");
+        assert_eq!(summary["learner_step"], 1, "{summary}");
+        let policy = dir.path().join(format!("policy-k{k}"));
+        let output = run(&[
+            "export-policy",
+            "--checkpoint",
+            checkpoint.to_str().unwrap(),
+            "--out",
+            policy.to_str().unwrap(),
+        ]);
+        assert!(output.status.success(), "k = {k}: {}", stderr(&output));
+        // The policy keeps the frozen CPC encoder D reads (cpc.encoder.*).
+        let blob = std::fs::read(policy.join("policy.blob")).unwrap();
+        let name = b"cpc.encoder.fc.weight";
+        assert!(
+            blob.windows(name.len()).any(|w| w == name),
+            "k = {k}: the policy blob names no CPC encoder tensor"
+        );
+        let mut from_policy = eval(&policy);
+        from_policy["checkpoint"] = summary["checkpoint"].clone();
+        assert_eq!(from_policy, summary, "k = {k}");
+    }
+}
+
 #[test]
 fn eval_writes_its_episodes_as_a_video_foxglove_plays() {
     let dir = tempfile::tempdir().unwrap();
