@@ -690,13 +690,22 @@ def git(*args: str) -> str:
 
 
 def cpu_model() -> str:
+    """The CPU's model name, with its family and model numbers: a virtual machine
+    may name only the vendor line ("AMD EPYC"), and two CPUs so named can differ
+    by 2-3x in learner speed (Zen 1, family 23 model 1, against later ones)."""
+    fields: dict[str, str] = {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            key, sep, value = line.partition(":")
+            key = key.strip()
+            if sep and key in ("model name", "cpu family", "model") and key not in fields:
+                fields[key] = value.strip()
     except OSError:
         pass
-    return "unknown"
+    name = fields.get("model name", "unknown")
+    if "cpu family" in fields and "model" in fields:
+        name += f" (family {fields['cpu family']}, model {fields['model']})"
+    return name
 
 
 def freeze(out: Path, target: Path) -> Path:
