@@ -46,6 +46,7 @@ EXPERIMENT_KEYS = {
     "eval_seed": int,
     "actors": int,
     "overrides": list,
+    "baselines": list,
 }
 ARM_KEYS = {"name": str, "overrides": list, "seeds": list, "description": str}
 BINARIES = ("actor", "learner", "replay-server")
@@ -104,6 +105,38 @@ def check_overrides(values: list, where: str) -> list[str]:
     return list(values)
 
 
+def check_baselines(values: list, where: str) -> list[dict]:
+    """`baselines = ["NAME=PATH", ...]`: reference lines for the figure, each an
+    `actor eval --json` result (PATH relative to the repository), such as the
+    behaviour-cloning policy's final evaluation. Read when the experiment is
+    loaded, so a missing or malformed file stops the runner before any run."""
+    out = []
+    for v in values:
+        if not isinstance(v, str) or "=" not in v:
+            raise ExperimentError(f"{where}: baseline {v!r} is not a `NAME=PATH` string "
+                                  "(PATH: an `actor eval --json` result)")
+        name, file = v.split("=", 1)
+        if not NAME_RE.match(name):
+            raise ExperimentError(f"{where}: baseline name `{name}` may hold only letters, digits, _ . -")
+        if any(b["name"] == name for b in out):
+            raise ExperimentError(f"{where}: two baselines are named `{name}`")
+        try:
+            r = json.loads((REPO / file).read_text())
+        except OSError as e:
+            raise ExperimentError(f"{where}: baseline `{name}`: cannot read {file}: {e.strerror}") from e
+        except ValueError as e:
+            raise ExperimentError(f"{where}: baseline `{name}`: {file} is not JSON: {e}") from e
+        if not isinstance(r, dict) or not isinstance(r.get("episodes"), int):
+            raise ExperimentError(f"{where}: baseline `{name}`: {file} is not an `actor eval --json` "
+                                  "result (no whole `episodes`)")
+        entry = {"name": name, "file": file}
+        for key in ("episodes", "seed", "success_rate", "mean_dense_stage", "mean_return", "mean_velocity",
+                    "checkpoint", "learner_step"):
+            entry[key] = r.get(key)
+        out.append(entry)
+    return out
+
+
 def check_seeds(values: list, where: str) -> list[int]:
     if not values or not all(isinstance(s, int) and not isinstance(s, bool) and s >= 0 for s in values):
         raise ExperimentError(f"{where}: `seeds` must be a non-empty list of whole numbers")
@@ -146,6 +179,7 @@ def load_experiment(path: Path) -> dict:
         "eval_seed": exp.get("eval_seed", 20261216),
         "actors": exp.get("actors"),
         "overrides": check_overrides(exp.get("overrides", []), f"{path}: [experiment]"),
+        "baselines": check_baselines(exp.get("baselines", []), f"{path}: [experiment]"),
     }
     if e["max_minutes"] <= 0:
         raise ExperimentError(f"{path}: [experiment] max_minutes must be positive")
@@ -510,6 +544,7 @@ class Runner:
                 "written_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             },
             "arms": arms,
+            "baselines": self.exp["baselines"],
         }
         write_json(self.out / "results.json", results)
         plot = subprocess.run(

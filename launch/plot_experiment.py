@@ -9,7 +9,9 @@ time; the task's measure on top (mean torso velocity for the walker, the
 dense stage reached for Jaco), the evaluation return below. Each seed's
 curve is interpolated onto a common grid up to the shortest seed's last
 round, so the band never mixes a missing seed in. The legend gives each
-arm's finished seeds and mean final evaluation.
+arm's finished seeds and mean final evaluation. Each of results.json's
+`baselines` (one final evaluation, e.g. behaviour cloning) is a black
+horizontal line.
 """
 
 import json
@@ -74,6 +76,21 @@ def main():
                 color = line.get_color()
                 if len(runs) > 1:
                     ax.fill_between(x * scale, lo, hi, alpha=0.2, color=color)
+    # Baselines (the experiment file's `baselines`, e.g. behaviour cloning):
+    # one final evaluation each, drawn as a horizontal line across the panels.
+    for i, b in enumerate(res.get("baselines", [])):
+        style = ("--", ":", "-.")[i % 3]
+        final = b.get(measure)
+        label = f"{b['name']} (actor eval, {b.get('episodes')} episodes"
+        if final is not None:
+            label += f"; final {final:.2f}{' m/s' if walker else ''}"
+        label += ")"
+        for row, y_key in enumerate((measure, "mean_return")):
+            if b.get(y_key) is None:
+                continue
+            for col in range(2):
+                axes[row][col].axhline(b[y_key], color="black", linestyle=style, linewidth=1.2,
+                                       label=label if row == 0 and col == 0 else None)
     axes[0][0].set_ylabel(measure_label)
     axes[1][0].set_ylabel("evaluation return")
     for row in range(2):

@@ -195,6 +195,16 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     }
     assert!(results["provenance"]["commit"].is_string());
     assert!(results["provenance"]["cpu_model"].is_string());
+    // The experiment file's baseline, read from its `actor eval` result.
+    let bc_file = "docs/experiments/bc-jaco/final_eval.json";
+    let bc = read_json(&repo_root().join(bc_file)).unwrap();
+    let baselines = results["baselines"].as_array().expect("baselines");
+    assert_eq!(baselines.len(), 1, "{results}");
+    assert_eq!(baselines[0]["name"], "bc");
+    assert_eq!(baselines[0]["file"], bc_file);
+    assert_eq!(baselines[0]["episodes"], bc["episodes"]);
+    assert_eq!(baselines[0]["mean_dense_stage"], bc["mean_dense_stage"]);
+    assert_eq!(baselines[0]["success_rate"], bc["success_rate"]);
 
     // The interrupted run: two sittings; the second resumed from the
     // checkpoint the first wrote at its SIGTERM, mid-budget.
@@ -309,6 +319,44 @@ fn an_unknown_key_in_an_arm_names_the_experiment_file_and_the_arm() {
         !Path::new(&out.join("fine")).exists(),
         "a run started before the check"
     );
+}
+
+#[test]
+fn a_baseline_that_is_not_an_eval_result_names_the_file_and_the_baseline() {
+    let f = fixture();
+    let out = f.dir.join("bad-baseline-out");
+    for (baseline, says) in [
+        ("bc=docs/experiments/no-such/final_eval.json", "cannot read"),
+        ("bc=README.md", "is not JSON"),
+        ("bc=experiments/smoke.toml", "is not JSON"),
+        ("bc", "is not a `NAME=PATH` string"),
+    ] {
+        let file = f.dir.join("bad-baseline.toml");
+        std::fs::write(
+            &file,
+            format!(
+                "[experiment]\nname = \"bad\"\nbase = \"configs/smoke.toml\"\nlearner_steps = 10\n\
+                 baselines = [\"{baseline}\"]\n\n[[arm]]\nname = \"fine\"\n"
+            ),
+        )
+        .unwrap();
+        let o = wait_output(
+            runner(&[file.to_str().unwrap(), "--out", out.to_str().unwrap()])
+                .spawn()
+                .unwrap(),
+            Duration::from_secs(60),
+            "experiment.sh",
+        );
+        assert_eq!(o.status.code(), Some(2), "{baseline}: {}", text(&o));
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(err.contains(&file.display().to_string()), "{err}");
+        assert!(err.contains(says), "{baseline}: {err}");
+        if baseline.contains('=') {
+            assert!(err.contains("baseline `bc`"), "{err}");
+            assert!(err.contains(baseline.split_once('=').unwrap().1), "{err}");
+        }
+        assert!(!out.join("fine").exists(), "a run started before the check");
+    }
 }
 
 /// A run of two sittings, the second resumed at the step where the first
