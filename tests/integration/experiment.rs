@@ -301,7 +301,15 @@ fn an_unknown_key_in_an_arm_names_the_experiment_file_and_the_arm() {
          [[arm]]\nname = \"typo\"\noverrides = ['imitation.featurez=\"value\"']\n",
     )
     .unwrap();
-    let out = f.dir.join("bad-experiment-out");
+    let err = rejected(&file, &f.dir.join("bad-experiment-out"));
+    assert!(err.contains("arm `typo`"), "{err}");
+    assert!(err.contains("imitation.featurez"), "{err}");
+}
+
+/// Runs the runner on a bad experiment FILE and returns its stderr, after
+/// checking that it exited with status 2, named FILE, and ran nothing (the
+/// check comes before the first run: no run directory of the arm `fine`).
+fn rejected(file: &Path, out: &Path) -> String {
     let o = wait_output(
         runner(&[file.to_str().unwrap(), "--out", out.to_str().unwrap()])
             .spawn()
@@ -310,15 +318,10 @@ fn an_unknown_key_in_an_arm_names_the_experiment_file_and_the_arm() {
         "experiment.sh",
     );
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
-    let err = String::from_utf8_lossy(&o.stderr);
+    let err = String::from_utf8_lossy(&o.stderr).into_owned();
     assert!(err.contains(&file.display().to_string()), "{err}");
-    assert!(err.contains("arm `typo`"), "{err}");
-    assert!(err.contains("imitation.featurez"), "{err}");
-    // Nothing ran: the check comes before the first run.
-    assert!(
-        !Path::new(&out.join("fine")).exists(),
-        "a run started before the check"
-    );
+    assert!(!out.join("fine").exists(), "a run started before the check");
+    err
 }
 
 #[test]
@@ -328,7 +331,10 @@ fn a_baseline_that_is_not_an_eval_result_names_the_file_and_the_baseline() {
     for (baseline, says) in [
         ("bc=docs/experiments/no-such/final_eval.json", "cannot read"),
         ("bc=README.md", "is not JSON"),
-        ("bc=experiments/smoke.toml", "is not JSON"),
+        (
+            "bc=docs/experiments/fig4-jaco/results.json",
+            "is not an `actor eval --json` result",
+        ),
         ("bc", "is not a `NAME=PATH` string"),
     ] {
         let file = f.dir.join("bad-baseline.toml");
@@ -340,22 +346,12 @@ fn a_baseline_that_is_not_an_eval_result_names_the_file_and_the_baseline() {
             ),
         )
         .unwrap();
-        let o = wait_output(
-            runner(&[file.to_str().unwrap(), "--out", out.to_str().unwrap()])
-                .spawn()
-                .unwrap(),
-            Duration::from_secs(60),
-            "experiment.sh",
-        );
-        assert_eq!(o.status.code(), Some(2), "{baseline}: {}", text(&o));
-        let err = String::from_utf8_lossy(&o.stderr);
-        assert!(err.contains(&file.display().to_string()), "{err}");
+        let err = rejected(&file, &out);
         assert!(err.contains(says), "{baseline}: {err}");
-        if baseline.contains('=') {
+        if let Some((_, path)) = baseline.split_once('=') {
             assert!(err.contains("baseline `bc`"), "{err}");
-            assert!(err.contains(baseline.split_once('=').unwrap().1), "{err}");
+            assert!(err.contains(path), "{err}");
         }
-        assert!(!out.join("fine").exists(), "a run started before the check");
     }
 }
 
