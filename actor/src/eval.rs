@@ -28,8 +28,11 @@
 //! Jaco's staged reward), `mean_dense_stage` (the highest dense stage
 //! reached; Jaco, `null` for the walker), `mean_velocity` (the torso's mean
 //! forward velocity in m/s; walker, `null` for Jaco), `checkpoint` (the one
-//! loaded), `seed`, `learner_step`, and `task`, `observation`,
-//! `episode_steps`.
+//! loaded), `seed`, `learner_step`, `task`, `observation`,
+//! `episode_steps`, and `per_episode`: each episode's `seed`, `success`,
+//! `return`, `dense_stage` (Jaco) and `mean_velocity` (walker), in order,
+//! so that a comparison can count episodes (how many reached a stage)
+//! rather than read it back from a mean.
 //!
 //! # Video
 //!
@@ -96,6 +99,23 @@ pub struct EvalSummary {
     pub task: &'static str,
     pub observation: &'static str,
     pub episode_steps: u32,
+    /// Each episode's figures, in episode order.
+    pub per_episode: Vec<EvalEpisode>,
+}
+
+/// One evaluation episode of [`EvalSummary::per_episode`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EvalEpisode {
+    /// The episode's seed ([`eval_episode_seed`]).
+    pub seed: u64,
+    pub success: bool,
+    /// The summed dense reward.
+    #[serde(rename = "return")]
+    pub dense_return: f64,
+    /// Jaco: the highest dense stage reached.
+    pub dense_stage: Option<f64>,
+    /// Walker: the torso's mean forward velocity (m/s).
+    pub mean_velocity: Option<f64>,
 }
 
 impl EvalSummary {
@@ -203,6 +223,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, ActorError> {
         None => None,
     };
     let mut outcomes = Vec::with_capacity(args.episodes as usize);
+    let mut seeds = Vec::with_capacity(args.episodes as usize);
     for index in 0..args.episodes {
         let seed = eval_episode_seed(args.seed, u64::from(index));
         let mut episode = actor.begin_episode(seed);
@@ -231,6 +252,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, ActorError> {
             "evaluation episode"
         );
         outcomes.push(episode.outcome);
+        seeds.push(seed);
     }
     if let Some(v) = video {
         v.writer.finish()?;
@@ -253,6 +275,17 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, ActorError> {
             Observation::State => "state",
         },
         episode_steps: steps,
+        per_episode: outcomes
+            .iter()
+            .zip(seeds)
+            .map(|(o, seed)| EvalEpisode {
+                seed,
+                success: o.success,
+                dense_return: f64::from(o.dense_return),
+                dense_stage: (task == Task::Stack).then_some(f64::from(o.dense_stage)),
+                mean_velocity: (task == Task::Walker).then(|| o.mean_velocity.unwrap_or(0.0)),
+            })
+            .collect(),
     };
     if args.json {
         println!(

@@ -487,6 +487,28 @@ fn eval_runs_a_checkpoint_policy_and_its_exported_policy_alike() {
     assert!(summary["mean_return"].as_f64().unwrap().is_finite());
     assert!(summary["mean_dense_stage"].as_f64().is_some(), "{summary}");
     assert!(summary["mean_velocity"].is_null(), "Jaco: {summary}");
+    // Each episode's figures, in order: the means are theirs.
+    let episodes = summary["per_episode"].as_array().expect("per_episode");
+    assert_eq!(episodes.len(), 2, "{summary}");
+    assert_ne!(episodes[0]["seed"], episodes[1]["seed"], "{summary}");
+    let of = |key: &str| -> Vec<f64> {
+        episodes
+            .iter()
+            .map(|e| e[key].as_f64().unwrap_or_else(|| panic!("{key}: {e}")))
+            .collect()
+    };
+    let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len() as f64;
+    assert_eq!(
+        mean(of("dense_stage")),
+        summary["mean_dense_stage"].as_f64().unwrap()
+    );
+    assert_eq!(mean(of("return")), summary["mean_return"].as_f64().unwrap());
+    let successes = episodes.iter().filter(|e| e["success"] == true).count();
+    assert_eq!(successes as f64 / 2.0, rate, "{summary}");
+    assert!(
+        episodes.iter().all(|e| e["mean_velocity"].is_null()),
+        "Jaco: {summary}"
+    );
     assert!(
         summary["checkpoint"]
             .as_str()
