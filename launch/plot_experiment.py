@@ -16,12 +16,23 @@ horizontal line.
 
 import json
 import sys
+from decimal import ROUND_HALF_UP, Decimal
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+
+def final_text(final, walker):
+    """A final figure for a legend: m/s with 2 decimals on the walker; the
+    dense stage (0 to 1, arms often apart by thousandths) with 3, rounded
+    half up from the decimal the JSON holds (0.0075 -> 0.008, as the docs
+    write it, where binary float formatting gives 0.007)."""
+    if walker:
+        return f"{final:.2f} m/s"
+    return str(Decimal(repr(final)).quantize(Decimal("0.001"), rounding=ROUND_HALF_UP))
 
 
 def band(runs, x_key, y_key):
@@ -62,7 +73,7 @@ def main():
         final = arm.get("mean_final_mean_velocity") if walker else arm.get("mean_final_mean_dense_stage")
         label = f"{arm['name']} ({len(runs)} seed{'s' if len(runs) > 1 else ''}"
         if final is not None:
-            label += f"; final {final:.2f}{' m/s' if walker else ''}"
+            label += f"; final {final_text(final, walker)}"
         label += ")"
         color = None
         for row, y_key in enumerate((measure, "mean_return")):
@@ -83,7 +94,7 @@ def main():
         final = b.get(measure)
         label = f"{b['name']} (actor eval, {b.get('episodes')} episodes"
         if final is not None:
-            label += f"; final {final:.2f}{' m/s' if walker else ''}"
+            label += f"; final {final_text(final, walker)}"
         label += ")"
         for row, y_key in enumerate((measure, "mean_return")):
             if b.get(y_key) is None:
