@@ -223,7 +223,6 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, ActorError> {
         None => None,
     };
     let mut outcomes = Vec::with_capacity(args.episodes as usize);
-    let mut seeds = Vec::with_capacity(args.episodes as usize);
     for index in 0..args.episodes {
         let seed = eval_episode_seed(args.seed, u64::from(index));
         let mut episode = actor.begin_episode(seed);
@@ -252,7 +251,6 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, ActorError> {
             "evaluation episode"
         );
         outcomes.push(episode.outcome);
-        seeds.push(seed);
     }
     if let Some(v) = video {
         v.writer.finish()?;
@@ -277,9 +275,9 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, ActorError> {
         episode_steps: steps,
         per_episode: outcomes
             .iter()
-            .zip(seeds)
-            .map(|(o, seed)| EvalEpisode {
-                seed,
+            .zip(0..)
+            .map(|(o, index)| EvalEpisode {
+                seed: eval_episode_seed(args.seed, index),
                 success: o.success,
                 dense_return: f64::from(o.dense_return),
                 dense_stage: (task == Task::Stack).then_some(f64::from(o.dense_stage)),

@@ -490,7 +490,13 @@ fn eval_runs_a_checkpoint_policy_and_its_exported_policy_alike() {
     // Each episode's figures, in order: the means are theirs.
     let episodes = summary["per_episode"].as_array().expect("per_episode");
     assert_eq!(episodes.len(), 2, "{summary}");
-    assert_ne!(episodes[0]["seed"], episodes[1]["seed"], "{summary}");
+    for (i, e) in episodes.iter().enumerate() {
+        assert_eq!(
+            e["seed"].as_u64(),
+            Some(actor::run::eval_episode_seed(5, i as u64)),
+            "episode {i}: {summary}"
+        );
+    }
     let of = |key: &str| -> Vec<f64> {
         episodes
             .iter()
@@ -518,6 +524,22 @@ fn eval_runs_a_checkpoint_policy_and_its_exported_policy_alike() {
     );
     // The policy and the physics are deterministic.
     assert_eq!(last_json_line(&eval(&checkpoint, &["--json"])), summary);
+    // Episode i is the same episode whatever the count: per_episode is in order.
+    let one = run(&[
+        "eval",
+        "--config",
+        config.to_str().unwrap(),
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--seed",
+        "5",
+        "--json",
+    ]);
+    assert!(one.status.success(), "{}", stderr(&one));
+    let first = last_json_line(&one);
+    assert_eq!(first["per_episode"][0], episodes[0], "{first}");
 
     // The policy alone: a fraction of the checkpoint, the same episodes.
     let policy = dir.path().join("policy");
