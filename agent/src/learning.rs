@@ -263,6 +263,8 @@ struct Buffers {
     act_grad: Tensor,
     d_next: Vec<f32>,
     goal_next: Vec<f32>,
+    /// The items whose next states this update scores with D (`[<= B]`).
+    scored_items: Vec<usize>,
     agent_feats: Tensor,
     expert_feats: Tensor,
     goal_feats: Tensor,
@@ -318,23 +320,24 @@ pub struct Learner {
 const ADAM_BETAS: (f32, f32) = (0.9, 0.999);
 const ADAM_EPS: f32 = 1e-8;
 
-/// Whether an update computes D (and D_goal) on every next state of a
-/// batch with these `steps` (`[B]`) and actor scores (`[B, N]`), and so reads
-/// every next frame (`Batch::next_obs`). When it does not (no discriminator
-/// in the reward, or `imitation.reward_from_actor_scores` with a finite
-/// score at every step), it reads only each item's bootstrap frame, that of
-/// its last step.
-pub fn scores_next_states(cfg: &Config, steps: &[u32], actor_scores: &[f32]) -> bool {
+/// Whether an update computes D (and D_goal) on every next state of one
+/// batch item with `k` steps and the actors' scores `scores` (the item's
+/// `N` entries of `Batch::actor_scores`), and so reads every next frame of
+/// it (`Batch::next_obs`). It does unless the reward has no discriminator,
+/// or `imitation.reward_from_actor_scores` gives the item a finite score at
+/// each of its `k` steps (`goal-imitation` always computes: actors score no
+/// D_goal); an item it does not score is read only at its bootstrap frame,
+/// that of its last step. Decided per item, so the few items actors sent
+/// unscored (those collected before the first parameters reached them)
+/// cost their own frames, not the whole batch's.
+pub fn scores_item(cfg: &Config, k: u32, scores: &[f32]) -> bool {
     let kind = cfg.imitation.reward;
     if !uses_discriminator(kind) {
         return false;
     }
-    let n = cfg.d4pg.n_step;
     let actor_scored = !uses_goal_discriminator(kind)
         && cfg.imitation.reward_from_actor_scores
-        && steps.iter().enumerate().all(|(s, &k)| {
-            (0..k as usize).all(|j| actor_scores.get(s * n + j).is_some_and(|v| v.is_finite()))
-        });
+        && (0..k as usize).all(|j| scores.get(j).is_some_and(|v| v.is_finite()));
     !actor_scored
 }
 
@@ -570,6 +573,7 @@ impl Learner {
             act_grad: Tensor::zeros([b, a]),
             d_next: vec![0.0; b * n],
             goal_next: vec![0.0; b * n],
+            scored_items: Vec::with_capacity(b),
             agent_feats: Tensor::zeros([b, fd]),
             expert_feats: Tensor::zeros([b, fd]),
             goal_feats: Tensor::zeros([b, fd]),
@@ -817,26 +821,31 @@ impl Learner {
         let mut clock = std::time::Instant::now();
         let mut phases = PhaseTimes::default();
 
-        // 1. D(s') and D_goal(s') on the next states, a few steps per pass
-        //    (each frame's score is the same per-sample computation); or,
-        //    with imitation.reward_from_actor_scores, the actors' own scores
-        //    when every step of the batch has one.
-        let actor_scored = use_d && !scores_next_states(cfg, batch.steps, batch.actor_scores);
-        if actor_scored {
-            buf.d_next[..b * n].copy_from_slice(&batch.actor_scores[..b * n]);
-        }
-        if use_d && !actor_scored {
-            let steps_per_pass = next_state_steps_per_pass(b, n);
-            for first in (0..n).step_by(steps_per_pass) {
-                let steps = first..(first + steps_per_pass).min(n);
-                let frames = steps.len() * b;
-                for (j, k) in steps.clone().enumerate() {
-                    for s in 0..b {
-                        let src = (s * n + k) * frame;
-                        let dst = (j * b + s) * frame;
-                        buf.gather[dst..dst + frame]
-                            .copy_from_slice(&batch.next_obs[src..src + frame]);
-                    }
+        // 1. D(s') and D_goal(s') on the next states of the items that need
+        //    them (`scores_item`: all, unless imitation.reward_from_actor_scores
+        //    gives an item the actors' own scores), up to a pass's frames at a
+        //    time (each frame's score is the same per-sample computation).
+        if use_d {
+            let scored = &mut buf.scored_items;
+            scored.clear();
+            for s in 0..b {
+                let row = s * n..(s + 1) * n;
+                if scores_item(cfg, batch.steps[s], &batch.actor_scores[row.clone()]) {
+                    scored.push(s);
+                } else {
+                    buf.d_next[row.clone()].copy_from_slice(&batch.actor_scores[row]);
+                }
+            }
+            let per_pass = next_state_steps_per_pass(b, n) * b;
+            let entries = scored.len() * n;
+            for first in (0..entries).step_by(per_pass.max(1)) {
+                let pass = first..(first + per_pass).min(entries);
+                let frames = pass.len();
+                // Entry e is step e % n of the (e / n)-th scored item.
+                for (j, e) in pass.clone().enumerate() {
+                    let src = (scored[e / n] * n + e % n) * frame;
+                    buf.gather[j * frame..(j + 1) * frame]
+                        .copy_from_slice(&batch.next_obs[src..src + frame]);
                 }
                 let next = &buf.gather[..frames * frame];
                 let feats = match &mut self.disc_features {
@@ -848,17 +857,13 @@ impl Learner {
                     }
                 };
                 let logits = self.disc.infer(feats);
-                for (j, k) in steps.clone().enumerate() {
-                    for s in 0..b {
-                        buf.d_next[s * n + k] = sigmoid(logits.data[j * b + s]);
-                    }
+                for (j, e) in pass.clone().enumerate() {
+                    buf.d_next[scored[e / n] * n + e % n] = sigmoid(logits.data[j]);
                 }
                 if use_goal {
                     let logits = self.goal_disc.infer(feats);
-                    for (j, k) in steps.clone().enumerate() {
-                        for s in 0..b {
-                            buf.goal_next[s * n + k] = sigmoid(logits.data[j * b + s]);
-                        }
+                    for (j, e) in pass.clone().enumerate() {
+                        buf.goal_next[scored[e / n] * n + e % n] = sigmoid(logits.data[j]);
                     }
                 }
             }

@@ -861,47 +861,67 @@ fn a_reward_without_a_discriminator_runs_no_discriminator() {
 }
 
 /// `imitation.reward_from_actor_scores` (a deviation, off by default): the
-/// imitation reward is the actors' own D(s') when every step has one, and
-/// is recomputed as without the option when one is missing (NaN).
+/// imitation reward of an item is the actors' own D(s') when each of its
+/// steps has one, and is recomputed as without the option, for that item
+/// alone, when one is missing (NaN).
 #[test]
-fn actor_scores_replace_the_recomputed_reward_only_when_all_are_there() {
+fn actor_scores_replace_the_recomputed_reward_of_the_items_that_have_them() {
     let mut c = tiny_config();
     c.imitation.reward = RewardKind::Imitation;
     let mut batch = random_batch(&c, 5);
     let expert = random_frames(&c, 6);
-    let n = c.d4pg.n_step;
+    let (b, n) = (c.d4pg.batch_size, c.d4pg.n_step);
     for (i, s) in batch.actor_scores.iter_mut().enumerate() {
         // Around 0.2, far from an untrained D's 0.5.
         *s = 0.05 + 0.3 * ((i * 7) % 11) as f32 / 10.0;
     }
-    let recomputed = Learner::new(&c)
-        .unwrap()
+    let mut learner = Learner::new(&c).unwrap();
+    let recomputed = learner
         .gradients(&batch.as_batch(), &expert, &[])
         .unwrap()
         .mean_imitation_reward;
+    let recomputed_rows = learner.imitation_rewards().to_vec();
     c.imitation.reward_from_actor_scores = true;
+    let mean_over_steps = |scores: &[f32]| {
+        let (mut sum, mut count) = (0.0f64, 0usize);
+        for s in 0..b {
+            for k in 0..batch.steps[s] as usize {
+                sum += f64::from(scores[s * n + k]);
+                count += 1;
+            }
+        }
+        sum / count as f64
+    };
     let from_actors = Learner::new(&c)
         .unwrap()
         .gradients(&batch.as_batch(), &expert, &[])
         .unwrap()
         .mean_imitation_reward;
-    let (mut sum, mut count) = (0.0f64, 0usize);
-    for s in 0..c.d4pg.batch_size {
-        for k in 0..batch.steps[s] as usize {
-            sum += f64::from(batch.actor_scores[s * n + k]);
-            count += 1;
-        }
-    }
-    assert!((f64::from(from_actors) - sum / count as f64).abs() < 1e-5);
+    assert!((f64::from(from_actors) - mean_over_steps(&batch.actor_scores)).abs() < 1e-5);
     assert!((from_actors - recomputed).abs() > 1e-3);
-    // One valid step unscored: the whole batch is recomputed.
+
+    // One valid step of item 0 unscored: item 0 alone is recomputed.
+    assert!(b >= 2 && batch.steps[0] >= 1);
     batch.actor_scores[0] = f32::NAN;
-    let fallback = Learner::new(&c)
-        .unwrap()
+    let mut learner = Learner::new(&c).unwrap();
+    let mixed = learner
         .gradients(&batch.as_batch(), &expert, &[])
         .unwrap()
         .mean_imitation_reward;
-    assert_eq!(fallback, recomputed);
+    let rows = learner.imitation_rewards();
+    for k in 0..batch.steps[0] as usize {
+        assert!(
+            (rows[k] - recomputed_rows[k]).abs() < 1e-5,
+            "item 0 step {k}: {} against {}",
+            rows[k],
+            recomputed_rows[k]
+        );
+    }
+    assert_eq!(rows[n..], batch.actor_scores[n..]);
+    let mut expected = batch.actor_scores.clone();
+    expected[..n].copy_from_slice(&recomputed_rows[..n]);
+    assert!((f64::from(mixed) - mean_over_steps(&expected)).abs() < 1e-5);
+    assert!((mixed - from_actors).abs() > 1e-6);
 }
 
 /// k-step conditioning (`imitation.cpc_condition_k`): the heads read the

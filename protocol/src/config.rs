@@ -356,9 +356,11 @@ pub struct ImitationConfig {
     /// step's age in replay), instead of `D(s')` recomputed with the
     /// learner's current D. Saves the learner's N-step D(s') pass, about
     /// half of an update at N = 5. The actors then score every step (with
-    /// or without `early_termination`); a batch with a step no actor scored (NaN)
-    /// is recomputed as without the option; `goal-imitation` always
-    /// recomputes (D_goal is not scored by actors).
+    /// or without `early_termination`); an item of a batch with a step no
+    /// actor scored (NaN: collected before the actor's first parameters)
+    /// has its `D(s')` recomputed as without the option, the other items
+    /// keep their actors' scores; `goal-imitation` always recomputes (D_goal
+    /// is not scored by actors).
     pub reward_from_actor_scores: bool,
     /// D_goal positives come from the last 1/M of each demonstration.
     pub goal_fraction_m: u32,

@@ -5,8 +5,8 @@
 //! agent takes `s_t` of every item in one array and the next states in
 //! another. [`fill`] copies the shared-memory sample into preallocated
 //! [`BatchBuffers`] (one memcpy per frame, no allocation; of the next
-//! states only the bootstrap frame when the update reads no other,
-//! `agent::learning::scores_next_states`) and computes the bootstrap
+//! states of an item only its bootstrap frame when the update reads no other,
+//! `agent::learning::scores_item`) and computes the bootstrap
 //! discount `gamma^k * prod_{i<k} d_i` of every item.
 
 use super::TrainError;
@@ -46,10 +46,9 @@ pub fn check_shape(view: &BatchView<'_>, config: &Config) -> Result<(), TrainErr
 }
 
 /// Copies `view` into `out` (shaped by `BatchBuffers::zeros` for `config`;
-/// [`check_shape`] first). Of the next states, only each item's bootstrap
-/// frame is copied when the update will read no other
-/// (`agent::learning::scores_next_states`); the other slots keep what they
-/// held.
+/// [`check_shape`] first). Of an item's next states, only the bootstrap
+/// frame is copied when the update will read no other of it
+/// (`agent::learning::scores_item`); its other slots keep what they held.
 pub fn fill(view: &BatchView<'_>, config: &Config, out: &mut BatchBuffers) {
     let l = &view.layout;
     let (b, n, f) = (l.batch_size, l.n_step, l.frame_bytes);
@@ -71,10 +70,11 @@ pub fn fill(view: &BatchView<'_>, config: &Config, out: &mut BatchBuffers) {
     out.actor_scores.copy_from_slice(&view.d_scores[..b * n]);
     out.conditions
         .copy_from_slice(&view.conditions[..b * (n + 1) * l.condition_len]);
-    let every_next = agent::learning::scores_next_states(config, &out.steps, &out.actor_scores);
     for item in 0..b {
         out.obs[item * f..(item + 1) * f].copy_from_slice(view.frame(item, 0));
         let k = out.steps[item] as usize;
+        let scores = &out.actor_scores[item * n..(item + 1) * n];
+        let every_next = agent::learning::scores_item(config, k as u32, scores);
         // Past the item's k steps the replay server sends zeros; the agent
         // ignores those entries, but repeat the bootstrap frame as its docs
         // suggest.
@@ -153,6 +153,23 @@ mod tests {
         assert_eq!([next(1, 0), next(1, 1), next(1, 2)], [0, 12, 0]);
         assert!(out.obs[f..].iter().all(|&p| p == 10));
         assert!((out.bootstrap_discount[0] - 0.729).abs() < 1e-6);
+
+        // The actors' scores: item 0 scored at each of its steps reads its
+        // bootstrap frame alone; item 1, with an unscored step, all of them.
+        config.imitation.reward = protocol::config::RewardKind::Imitation;
+        config.imitation.reward_from_actor_scores = true;
+        {
+            let v = BatchViewMut::new(layout, buf.as_bytes_mut()).unwrap();
+            v.d_scores
+                .copy_from_slice(&[0.2, 0.3, 0.4, 0.5, f32::NAN, f32::NAN]);
+        }
+        let view = BatchView::new(&header, buf.as_bytes()).unwrap();
+        let mut out = BatchBuffers::zeros(&config);
+        fill(&view, &config, &mut out);
+        let next = |item: usize, j: usize| out.next_obs[(item * 3 + j) * f];
+        assert_eq!([next(0, 0), next(0, 1), next(0, 2)], [0, 0, 3]);
+        assert_eq!([next(1, 0), next(1, 1), next(1, 2)], [11, 12, 12]);
+        assert_eq!(out.actor_scores[..4], [0.2, 0.3, 0.4, 0.5]);
     }
 
     #[test]
