@@ -154,10 +154,22 @@ mod tests {
         assert!(out.obs[f..].iter().all(|&p| p == 10));
         assert!((out.bootstrap_discount[0] - 0.729).abs() < 1e-6);
 
-        // The actors' scores: item 0 scored at each of its steps reads its
-        // bootstrap frame alone; item 1, with an unscored step, all of them.
+        // The actors' scores: an item scored at each of its steps reads its
+        // bootstrap frame alone, whatever lies past its steps (item 1 has 2).
         config.imitation.reward = protocol::config::RewardKind::Imitation;
         config.imitation.reward_from_actor_scores = true;
+        {
+            let v = BatchViewMut::new(layout, buf.as_bytes_mut()).unwrap();
+            v.d_scores
+                .copy_from_slice(&[0.2, 0.3, 0.4, 0.5, 0.6, f32::NAN]);
+        }
+        let view = BatchView::new(&header, buf.as_bytes()).unwrap();
+        let mut out = BatchBuffers::zeros(&config);
+        fill(&view, &config, &mut out);
+        let next = |item: usize, j: usize| out.next_obs[(item * 3 + j) * f];
+        assert_eq!([next(0, 0), next(0, 1), next(0, 2)], [0, 0, 3]);
+        assert_eq!([next(1, 0), next(1, 1), next(1, 2)], [0, 12, 0]);
+        // An unscored step within item 1's steps: all of its frames.
         {
             let v = BatchViewMut::new(layout, buf.as_bytes_mut()).unwrap();
             v.d_scores
