@@ -5,7 +5,8 @@
 #      nn/tests/onednn.rs, every oneDNN layer against it; the binaries
 #      (learner, actor) on learner.backend = "auto", i.e. oneDNN bf16 where
 #      libdnnl.so.2 loads;
-#   3. the binaries' tests again with NN_BACKEND=faer: the faer path alone;
+#   3. the binaries' tests again with NN_BACKEND=faer: the faer path alone
+#      (and the bridge's, which cost nothing and keep the build shared);
 #   4. scripts on real short runs: launch/soak.sh (memory flat after a
 #      warm-up, no file left after teardown; 2 minutes of configs/smoke.toml),
 #      launch/many-actors.sh (16 actor processes connect, publish, apply
@@ -19,7 +20,14 @@ cd "$(dirname "$0")/.."
 bash launch/setup.sh
 cargo test --release --workspace
 echo "test.sh: the binaries' tests again on the faer backend (NN_BACKEND=faer)" >&2
-NN_BACKEND=faer cargo test --release -p system-tests -p learner -p actor
+# -p bridge is here for Cargo's feature resolution, not for its tests (they
+# take 0.00 s): without it the selection leaves out zenoh, whose tree turns
+# on features of shared crates (bitflags, rand, rustix...), so 42 crates
+# (faer, gemm, naga, wgpu...) resolve differently and are compiled again:
+# 3 min 55 s on a 2-core machine. With it, every artifact of this pass is one
+# the workspace pass above built (`cargo test --no-run --message-format=json`
+# lists a subset of the workspace's file names).
+NN_BACKEND=faer cargo test --release -p system-tests -p learner -p actor -p bridge
 cargo build --release -q -p actor -p learner -p replay-server -p bridge
 echo "test.sh: launch/soak.sh on a 2-minute run of configs/smoke.toml" >&2
 soak_dir=$(mktemp -d /tmp/vima-soak.XXXXXX)
