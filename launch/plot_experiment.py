@@ -35,6 +35,22 @@ def final_text(final, walker):
     return str(Decimal(repr(final)).quantize(Decimal("0.001"), rounding=ROUND_HALF_UP))
 
 
+def commits_text(res):
+    """The commits the runs ran on (each run's `commits`, one per sitting),
+    in order of first use; results.json's own provenance commit (the one
+    that wrote it) only when no run names one. At most 4, then a count."""
+    commits = []
+    for arm in res.get("arms", []):
+        for run in arm.get("runs", []):
+            for c in run.get("commits", []):
+                if c not in commits:
+                    commits.append(c)
+    if not commits:
+        return f"commit {res.get('provenance', {}).get('commit')}"
+    shown = ", ".join(commits[:4]) + (f" and {len(commits) - 4} more" if len(commits) > 4 else "")
+    return f"{'commit' if len(commits) == 1 else 'commits'} {shown}"
+
+
 def band(runs, x_key, y_key):
     curves = []
     for r in runs:
@@ -115,7 +131,7 @@ def main():
     fig.suptitle(
         f"{res['experiment']}: {res.get('base', '')}, {budget.get('learner_steps')} learner steps or "
         f"{budget.get('max_minutes')} min per run; mean over seeds, band min-max\n"
-        f"commit {prov.get('commit')}, {prov.get('cpu_model')} ({prov.get('cores')} cores)",
+        f"runs on {commits_text(res)}, {prov.get('cpu_model')} ({prov.get('cores')} cores)",
         fontsize=10,
     )
     fig.tight_layout()
