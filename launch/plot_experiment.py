@@ -131,7 +131,7 @@ def main():
     fig.suptitle(
         f"{res['experiment']}: {res.get('base', '')}, {budget.get('learner_steps')} learner steps or "
         f"{budget.get('max_minutes')} min per run; mean over seeds, band min-max\n"
-        f"runs on {commits_text(res)}, {prov.get('cpu_model')} ({prov.get('cores')} cores)",
+        f"runs on {commits_text(res)}; written on {prov.get('cpu_model')} ({prov.get('cores')} cores)",
         fontsize=10,
     )
     fig.tight_layout()
