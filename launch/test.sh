@@ -6,7 +6,7 @@
 #      (learner, actor) on learner.backend = "auto", i.e. oneDNN bf16 where
 #      libdnnl.so.2 loads;
 #   3. the binaries' tests again with NN_BACKEND=faer: the faer path alone
-#      (and the bridge's, which cost nothing and keep the build shared);
+#      (and the bridge's, 3 s, which keep the build shared);
 #   4. scripts on real short runs: launch/soak.sh (memory flat after a
 #      warm-up, no file left after teardown; 2 minutes of configs/smoke.toml),
 #      launch/many-actors.sh (16 actor processes connect, publish, apply
@@ -21,7 +21,7 @@ bash launch/setup.sh
 cargo test --release --workspace
 echo "test.sh: the binaries' tests again on the faer backend (NN_BACKEND=faer)" >&2
 # -p bridge is here for Cargo's feature resolution, not for its tests (they
-# take 0.00 s): without it the selection leaves out zenoh, whose tree turns
+# take about 3 s): without it the selection leaves out zenoh, whose tree turns
 # on features of shared crates (bitflags, rand, rustix...), so 42 crates
 # (faer, gemm, naga, wgpu...) resolve differently and are compiled again:
 # 3 min 55 s on a 2-core machine. With it, every artifact of this pass is one
