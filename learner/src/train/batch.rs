@@ -158,29 +158,25 @@ mod tests {
         // bootstrap frame alone, whatever lies past its steps (item 1 has 2).
         config.imitation.reward = protocol::config::RewardKind::Imitation;
         config.imitation.reward_from_actor_scores = true;
-        {
-            let v = BatchViewMut::new(layout, buf.as_bytes_mut()).unwrap();
-            v.d_scores
-                .copy_from_slice(&[0.2, 0.3, 0.4, 0.5, 0.6, f32::NAN]);
-        }
-        let view = BatchView::new(&header, buf.as_bytes()).unwrap();
-        let mut out = BatchBuffers::zeros(&config);
-        fill(&view, &config, &mut out);
-        let next = |item: usize, j: usize| out.next_obs[(item * 3 + j) * f];
-        assert_eq!([next(0, 0), next(0, 1), next(0, 2)], [0, 0, 3]);
-        assert_eq!([next(1, 0), next(1, 1), next(1, 2)], [0, 12, 0]);
+        let mut fill_scored = |scores: [f32; 6]| {
+            BatchViewMut::new(layout, buf.as_bytes_mut())
+                .unwrap()
+                .d_scores
+                .copy_from_slice(&scores);
+            let view = BatchView::new(&header, buf.as_bytes()).unwrap();
+            let mut out = BatchBuffers::zeros(&config);
+            fill(&view, &config, &mut out);
+            out
+        };
+        let next =
+            |out: &BatchBuffers, item: usize| [0, 1, 2].map(|j| out.next_obs[(item * 3 + j) * f]);
+        let out = fill_scored([0.2, 0.3, 0.4, 0.5, 0.6, f32::NAN]);
+        assert_eq!(next(&out, 0), [0, 0, 3]);
+        assert_eq!(next(&out, 1), [0, 12, 0]);
         // An unscored step within item 1's steps: all of its frames.
-        {
-            let v = BatchViewMut::new(layout, buf.as_bytes_mut()).unwrap();
-            v.d_scores
-                .copy_from_slice(&[0.2, 0.3, 0.4, 0.5, f32::NAN, f32::NAN]);
-        }
-        let view = BatchView::new(&header, buf.as_bytes()).unwrap();
-        let mut out = BatchBuffers::zeros(&config);
-        fill(&view, &config, &mut out);
-        let next = |item: usize, j: usize| out.next_obs[(item * 3 + j) * f];
-        assert_eq!([next(0, 0), next(0, 1), next(0, 2)], [0, 0, 3]);
-        assert_eq!([next(1, 0), next(1, 1), next(1, 2)], [11, 12, 12]);
+        let out = fill_scored([0.2, 0.3, 0.4, 0.5, f32::NAN, f32::NAN]);
+        assert_eq!(next(&out, 0), [0, 0, 3]);
+        assert_eq!(next(&out, 1), [11, 12, 12]);
         assert_eq!(out.actor_scores[..4], [0.2, 0.3, 0.4, 0.5]);
     }
 
