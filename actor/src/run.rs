@@ -125,6 +125,13 @@ pub struct RunArgs {
     /// Stop after this many episodes (0 = never).
     #[arg(long, default_value_t = 0)]
     pub max_episodes: u64,
+    /// Seconds to wait at start for the run's replay server before acting
+    /// (0 = don't wait). A resumed run's replay server restores its table
+    /// before it opens; transitions published before then are dropped
+    /// (counted as `dropped_no_receiver`). After the wait the actor acts
+    /// anyway, with a warning.
+    #[arg(long, default_value_t = 120)]
+    pub wait_for_replay_s: u64,
 }
 
 /// Errors of the actor process.
@@ -285,6 +292,11 @@ pub trait Sink {
     fn publishes(&self) -> bool {
         true
     }
+    /// Waits up to `timeout` for whoever receives the transitions; `true`
+    /// when it is there (or when nothing is sent to it).
+    fn wait_for_receiver(&mut self, _timeout: Duration) -> Result<bool, RunError> {
+        Ok(true)
+    }
 }
 
 /// The production sink: iceoryx2 shared memory to the replay server.
@@ -388,6 +400,13 @@ impl<S: Service> Sink for ShmSink<S> {
 
     fn publishes(&self) -> bool {
         self.private_frame.is_none()
+    }
+
+    fn wait_for_receiver(&mut self, timeout: Duration) -> Result<bool, RunError> {
+        if !self.publishes() {
+            return Ok(true);
+        }
+        Ok(self.link.wait_for_replay_server(timeout)?)
     }
 }
 
@@ -685,6 +704,12 @@ impl<K: Sink> Actor<K> {
     /// `true` once SIGTERM or SIGINT arrived.
     pub fn termination_requested(&self) -> bool {
         self.sink.termination_requested()
+    }
+
+    /// Waits up to `timeout` for the sink's receiver (the replay server);
+    /// `true` when it is there.
+    pub fn wait_for_receiver(&mut self, timeout: Duration) -> Result<bool, RunError> {
+        self.sink.wait_for_receiver(timeout)
     }
 
     /// Takes the newest parameter blob from the sink if a newer one
@@ -1120,6 +1145,30 @@ pub fn run(args: &RunArgs) -> Result<(), RunError> {
     result
 }
 
+/// Before the first step: waits up to `seconds` for the replay server (a
+/// resumed run's restores its table before it opens), so that no
+/// transition is published to nobody.
+fn wait_for_replay<K: Sink>(actor: &mut Actor<K>, seconds: u64) -> Result<(), RunError> {
+    if seconds == 0 {
+        return Ok(());
+    }
+    let started = Instant::now();
+    let there = actor.wait_for_receiver(Duration::from_secs(seconds))?;
+    let waited_s = started.elapsed().as_secs_f64();
+    if there {
+        if waited_s >= 0.1 {
+            tracing::info!(waited_s, "replay server up; acting");
+        }
+    } else if !actor.termination_requested() {
+        tracing::warn!(
+            waited_s,
+            "no replay server after --wait-for-replay-s {seconds}; acting anyway: \
+             transitions are dropped (dropped_no_receiver) until one opens"
+        );
+    }
+    Ok(())
+}
+
 fn train_loop(
     actor: &mut Actor<ShmSink<ipc::Service>>,
     config: &Config,
@@ -1130,6 +1179,7 @@ fn train_loop(
         Some(path) => Some(JsonLines::append(path)?),
         None => None,
     };
+    wait_for_replay(actor, args.wait_for_replay_s)?;
     actor.pull_params()?;
     let mut last_log = Instant::now();
     while !actor.termination_requested() {

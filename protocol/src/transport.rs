@@ -30,7 +30,7 @@ use std::fmt::Display;
 use std::mem::MaybeUninit;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 mod relay;
 pub use relay::{ActorHostLink, RemoteActorsLink};
@@ -486,7 +486,7 @@ fn open_then_create<F, O, C>(
     mut create: impl FnMut() -> Result<F, C>,
     raced: impl Fn(&C) -> bool,
 ) -> Result<F, Result<O, C>> {
-    let start = std::time::Instant::now();
+    let start = Instant::now();
     loop {
         let e = match open() {
             Ok(f) => return Ok(f),
@@ -970,7 +970,10 @@ impl<S: Service> ParamsSample<S> {
 /// until the replay server connects to it; transitions that find that queue
 /// full before the connection count as [`Delivery::NoReceiver`]. To make
 /// that practically impossible, `open` wakes a running replay server and
-/// gives it 50 ms to connect.
+/// gives it 50 ms to connect. With no replay server open yet, every
+/// transition counts as [`Delivery::NoReceiver`], so an actor that may
+/// start first calls [`ActorLink::wait_for_replay_server`] before it
+/// publishes.
 pub struct ActorLink<S: Service> {
     transitions: Publisher<S, [u8], TransitionHeader>,
     replay_wake: Notifier<S>,
@@ -988,7 +991,7 @@ pub struct ActorLink<S: Service> {
     counters: ActorLinkCounters,
     gave_up: Arc<AtomicU64>,
     termination: Termination,
-    _factories: ActorFactories<S>,
+    factories: ActorFactories<S>,
     node: Node<S>,
 }
 
@@ -1119,7 +1122,7 @@ impl<S: Service> ActorLink<S> {
             counters: ActorLinkCounters::default(),
             gave_up,
             termination: Termination::default(),
-            _factories: (t.factory, p.factory, w.factory),
+            factories: (t.factory, p.factory, w.factory),
             node,
         })
     }
@@ -1170,6 +1173,38 @@ impl<S: Service> ActorLink<S> {
             Delivery::Backpressure => self.counters.dropped_backpressure += 1,
         }
         Ok(delivery)
+    }
+
+    /// Waits up to `timeout` for the run's replay server to open its side
+    /// of the transitions, then wakes it and gives it the same grace to
+    /// connect as [`ActorLink::open`] gives one already up. Returns whether
+    /// one is there: `false` after `timeout`, or once the process was asked
+    /// to stop. Transitions published before a replay server opens are
+    /// lost (counted as [`Delivery::NoReceiver`]); a resumed run's replay
+    /// server restores its table before it opens, so an actor started
+    /// beside it waits here first.
+    pub fn wait_for_replay_server(&self, timeout: Duration) -> Result<bool, TransportError> {
+        let present = || self.factories.0.dynamic_config().number_of_subscribers() > 0;
+        if present() {
+            return Ok(true);
+        }
+        let deadline = Instant::now() + timeout;
+        while !present() {
+            if Instant::now() >= deadline || self.termination_requested() {
+                return Ok(false);
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        // This side of the connection now, the server's on its wake-up.
+        self.transitions
+            .update_connections()
+            .map_err(|e| TransportError::Send {
+                service: self.transitions_service.clone(),
+                source: e.into(),
+            })?;
+        let _ = self.replay_wake.notify();
+        std::thread::sleep(CONNECT_GRACE);
+        Ok(true)
     }
 
     /// The newest parameters published since the last call, if any (older

@@ -1,5 +1,6 @@
 //! Crashes: a killed actor, a killed learner (restarted), a killed run's
-//! leftovers, a learner that fails (the run stops).
+//! leftovers, a learner that fails (the run stops); an actor that starts
+//! before its replay server.
 
 use crate::runs::checked_summary;
 use std::process::{Command, Stdio};
@@ -230,4 +231,79 @@ fn a_dead_learner_stops_the_run_with_a_message() {
     let log = std::fs::read_to_string(dir.join("learner.log")).unwrap();
     assert!(log.contains("not an MCAP file"), "{log}");
     assert_nothing_left(&dir, &id);
+}
+
+/// An actor started before its replay server (as beside a resumed run's,
+/// which restores its table before it opens) waits for it and hands over
+/// every transition; with a short wait and no replay server it acts
+/// anyway, says so, and counts every transition as dropped.
+#[test]
+fn an_actor_started_before_its_replay_server_waits_and_loses_nothing() {
+    let f = fixture();
+    let id = run_id("early");
+    let dir = f.dir.join(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    let actor = |stats: &std::path::Path, wait_s: &str| {
+        let mut c = Command::new(bin("actor"));
+        c.arg("run")
+            .arg("--config")
+            .arg(&f.config)
+            .args(["--run-id", &id, "--actor-id", "0", "--max-steps", "40"])
+            .args(["--wait-for-replay-s", wait_s, "--stats"])
+            .arg(stats);
+        c
+    };
+    // No replay server: after 1 s the actor acts, and all of it is lost.
+    let alone = dir.join("alone.stats.json");
+    let out = run_bounded(&mut actor(&alone, "1"), Duration::from_secs(60));
+    assert!(out.status.success(), "{}", text(&out));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        stderr.contains("no replay server after --wait-for-replay-s 1"),
+        "{}",
+        text(&out)
+    );
+    let a = read_json(&alone).unwrap();
+    assert!(field(&a, "published") > 40, "{a}");
+    assert_eq!(field(&a, "dropped_no_receiver"), field(&a, "published"), "{a}");
+    // The replay server starts 2 s after the actor: nothing is lost.
+    let stats = dir.join("actor.stats.json");
+    let early = actor(&stats, "60")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(2));
+    if let Some(v) = read_json(&stats) {
+        assert_eq!(field(&v, "published"), 0, "acted before the replay server: {v}");
+    }
+    let replay_stats = dir.join("replay.stats.json");
+    let mut replay = Command::new(bin("replay-server"))
+        .arg("--config")
+        .arg(&f.config)
+        .args(["--run-id", &id, "--max-seconds", "120"])
+        .arg("--stats")
+        .arg(&replay_stats)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let out = wait_output(early, Duration::from_secs(90), "actor");
+    let received = wait_until(Duration::from_secs(30), || {
+        read_json(&replay_stats).is_some_and(|v| field(&v, "transitions_received") > 40)
+    });
+    signal(replay.id(), "TERM");
+    let _ = replay.wait();
+    assert!(out.status.success(), "{}", text(&out));
+    let a = read_json(&stats).unwrap();
+    assert!(field(&a, "published") > 40, "{a}");
+    assert_eq!(field(&a, "dropped_no_receiver"), 0, "{a}");
+    assert_eq!(field(&a, "delivered"), field(&a, "published"), "{a}");
+    assert!(received, "the replay server never received them");
+    let r = read_json(&replay_stats).unwrap();
+    assert_eq!(
+        field(&r, "transitions_received"),
+        field(&a, "published"),
+        "{r}"
+    );
 }
