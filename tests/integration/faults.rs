@@ -265,7 +265,11 @@ fn an_actor_started_before_its_replay_server_waits_and_loses_nothing() {
     );
     let a = read_json(&alone).unwrap();
     assert!(field(&a, "published") > 40, "{a}");
-    assert_eq!(field(&a, "dropped_no_receiver"), field(&a, "published"), "{a}");
+    assert_eq!(
+        field(&a, "dropped_no_receiver"),
+        field(&a, "published"),
+        "{a}"
+    );
     // The replay server starts 2 s after the actor: nothing is lost.
     let stats = dir.join("actor.stats.json");
     let early = actor(&stats, "60")
@@ -275,7 +279,11 @@ fn an_actor_started_before_its_replay_server_waits_and_loses_nothing() {
         .unwrap();
     std::thread::sleep(Duration::from_secs(2));
     if let Some(v) = read_json(&stats) {
-        assert_eq!(field(&v, "published"), 0, "acted before the replay server: {v}");
+        assert_eq!(
+            field(&v, "published"),
+            0,
+            "acted before the replay server: {v}"
+        );
     }
     let replay_stats = dir.join("replay.stats.json");
     let mut replay = Command::new(bin("replay-server"))
