@@ -3,7 +3,8 @@
 //! before its replay server.
 
 use crate::runs::checked_summary;
-use std::process::{Command, Stdio};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 use system_tests::*;
 
@@ -143,16 +144,7 @@ fn shared_memory_of_a_killed_run_is_cleaned_at_start() {
     std::fs::create_dir_all(&dir).unwrap();
     // A run whose processes all die with SIGKILL.
     let replay_stats = dir.join("crashed-replay.json");
-    let mut replay = Command::new(bin("replay-server"))
-        .arg("--config")
-        .arg(&f.config)
-        .args(["--run-id", &id, "--max-seconds", "120"])
-        .arg("--stats")
-        .arg(&replay_stats)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut replay = spawn_replay_server(&f.config, &id, &replay_stats);
     let mut actor = Command::new(bin("actor"))
         .arg("run")
         .arg("--config")
@@ -243,7 +235,7 @@ fn an_actor_started_before_its_replay_server_waits_and_loses_nothing() {
     let id = run_id("early");
     let dir = f.dir.join(&id);
     std::fs::create_dir_all(&dir).unwrap();
-    let actor = |stats: &std::path::Path, wait_s: &str| {
+    let actor = |stats: &Path, wait_s: &str| {
         let mut c = Command::new(bin("actor"));
         c.arg("run")
             .arg("--config")
@@ -286,16 +278,7 @@ fn an_actor_started_before_its_replay_server_waits_and_loses_nothing() {
         );
     }
     let replay_stats = dir.join("replay.stats.json");
-    let mut replay = Command::new(bin("replay-server"))
-        .arg("--config")
-        .arg(&f.config)
-        .args(["--run-id", &id, "--max-seconds", "120"])
-        .arg("--stats")
-        .arg(&replay_stats)
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let mut replay = spawn_replay_server(&f.config, &id, &replay_stats);
     let out = wait_output(early, Duration::from_secs(90), "actor");
     let received = wait_until(Duration::from_secs(30), || {
         read_json(&replay_stats).is_some_and(|v| field(&v, "transitions_received") > 40)
@@ -314,4 +297,18 @@ fn an_actor_started_before_its_replay_server_waits_and_loses_nothing() {
         field(&a, "published"),
         "{r}"
     );
+}
+
+/// A replay server of run `id` for at most 120 s, its counters in `stats`.
+fn spawn_replay_server(config: &Path, id: &str, stats: &Path) -> Child {
+    Command::new(bin("replay-server"))
+        .arg("--config")
+        .arg(config)
+        .args(["--run-id", id, "--max-seconds", "120"])
+        .arg("--stats")
+        .arg(stats)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
 }
