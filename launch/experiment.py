@@ -516,6 +516,7 @@ class Runner:
                                  "learner_steps": learner_steps(d) if d.exists() else 0})
                     continue
                 res["status"] = "finished"
+                res["machines"] = machines(d)
                 res["curve"] = curve(d)
                 runs.append(res)
             done = [r for r in runs if r["status"] == "finished"]
@@ -555,15 +556,12 @@ class Runner:
         if plot.returncode != 0:
             log(f"  no PNG: {plot.stderr.strip().splitlines()[-1] if plot.stderr.strip() else 'plot failed'}")
 
-    def adopt_published(self, dest: Path) -> None:
-        """A fresh checkout has the published results but not the run directories
-        (runs/ is not committed): a run published in DEST whose run directory is
-        missing here is copied back. A finished one is then skipped and the
-        results and the PNG keep it, rather than a new publish dropping it; an
-        unfinished one resumes from its published checkpoint, with an empty
-        replay table (the snapshot is not published). A published run whose
-        config is not what the experiment file now gives for its arm, or an
-        unfinished one without a checkpoint, is left alone (it runs again)."""
+    def adoptable(self, dest: Path, quiet: bool = False) -> list[tuple[dict, int, Path, str | None]]:
+        """The runs published in DEST that `adopt_published` would copy back: those whose run
+        directory is missing here, finished (result.json) or resumable (a checkpoint), with the
+        config the experiment file now gives for their arm. Each is (arm, seed, published
+        directory, None if finished else its checkpoint's step)."""
+        found = []
         for arm in self.exp["arms"]:
             for seed in arm["seeds"]:
                 d = self.run_dir(arm, seed)
@@ -577,16 +575,30 @@ class Runner:
                 same = self.same_config(src / "config.toml", fresh)
                 fresh.unlink(missing_ok=True)
                 if not same:
-                    log(f"{arm['name']} seed {seed}: the run published in {src} has another config than "
-                        f"{self.exp['file']} now gives; not adopted (it runs again and its publish replaces it)")
+                    if not quiet:
+                        log(f"{arm['name']} seed {seed}: the run published in {src} has another config than "
+                            f"{self.exp['file']} now gives; not adopted (it runs again and its publish replaces it)")
                     continue
-                shutil.copytree(src, d)
-                if finished:
-                    log(f"{arm['name']} seed {seed}: adopted the finished run published in {src}")
-                else:
-                    step = (src / "checkpoint" / "LATEST").read_text().strip()
-                    log(f"{arm['name']} seed {seed}: adopted the unfinished run published in {src} "
-                        f"(checkpoint {step}; it resumes there without its replay table)")
+                step = None if finished else (src / "checkpoint" / "LATEST").read_text().strip()
+                found.append((arm, seed, src, step))
+        return found
+
+    def adopt_published(self, dest: Path) -> None:
+        """A fresh checkout has the published results but not the run directories
+        (runs/ is not committed): a run published in DEST whose run directory is
+        missing here is copied back. A finished one is then skipped and the
+        results and the PNG keep it, rather than a new publish dropping it; an
+        unfinished one resumes from its published checkpoint, with an empty
+        replay table (the snapshot is not published). A published run whose
+        config is not what the experiment file now gives for its arm, or an
+        unfinished one without a checkpoint, is left alone (it runs again)."""
+        for arm, seed, src, step in self.adoptable(dest):
+            shutil.copytree(src, self.run_dir(arm, seed))
+            if step is None:
+                log(f"{arm['name']} seed {seed}: adopted the finished run published in {src}")
+            else:
+                log(f"{arm['name']} seed {seed}: adopted the unfinished run published in {src} "
+                    f"(checkpoint {step}; it resumes there without its replay table)")
 
     def publish(self, dest: Path) -> None:
         """Copy what is worth committing: results.json, results.png, per finished
@@ -639,6 +651,26 @@ class Runner:
         if self.child is not None and self.child.poll() is None:
             log(f"signal {signum}: stopping the run (the learner checkpoints; start again to resume)")
             self.child.send_signal(signal.SIGTERM)
+
+
+def machines(d: Path) -> list[str]:
+    """The CPU and math backend each sitting of the run in D ran on, in order of first use
+    (`AMD EPYC (family 25, model 1), onednn f32`): a run resumed in a fresh checkout may have
+    changed machines, and the learner's speed (and precision) with them. Sittings recorded
+    before these fields existed are left out."""
+    seen: list[str] = []
+    for s in read_json(d / "sittings.json") or []:
+        if s.get("cpu_model"):
+            m = s["cpu_model"] + (f", {s['math_backend']}" if s.get("math_backend") else "")
+            if m not in seen:
+                seen.append(m)
+    return seen
+
+
+def step_of(checkpoint: str) -> str:
+    """`step-000000015074` (a checkpoint's name, as LATEST gives it) as `15074`; any other name as it is."""
+    digits = checkpoint.rsplit("-", 1)[-1]
+    return str(int(digits)) if digits.isdigit() else checkpoint
 
 
 def learner_steps(d: Path) -> int:
@@ -808,11 +840,20 @@ def main() -> int:
         runner = Runner(exp, out, bin_dir, a.publish.resolve() if a.publish else None)
         runner.validate()
         if a.dry_run:
+            # What a run would adopt from --publish is listed as such; nothing is copied.
+            published = {}
+            if runner.publish_to is not None:
+                published = {(arm["name"], seed): (src, step) for arm, seed, src, step in runner.adoptable(runner.publish_to, quiet=True)}
             for arm in exp["arms"]:
                 if only is None or arm["name"] in only:
                     for seed in [s for s in arm["seeds"] if seeds is None or s in seeds]:
                         d = runner.run_dir(arm, seed)
                         state = "finished" if (d / "result.json").exists() else f"at step {learner_steps(d)}" if d.exists() else "pending"
+                        if (arm["name"], seed) in published:
+                            src, step = published[(arm["name"], seed)]
+                            rel = os.path.relpath(src, REPO) if src.is_relative_to(REPO) else str(src)
+                            state = (f"finished (published in {rel}; adopted when run)" if step is None else
+                                     f"at step {step_of(step)} (published checkpoint in {rel}; resumes without its replay table)")
                         print(f"{arm['name']}\tseed {seed}\t{state}\t{' '.join(exp['overrides'] + arm['overrides'])}")
             lock.unlink(missing_ok=True)
             return 0

@@ -35,6 +35,21 @@ def final_text(final, walker):
     return str(Decimal(repr(final)).quantize(Decimal("0.001"), rounding=ROUND_HALF_UP))
 
 
+def machines_text(res):
+    """The machines (CPU and math backend) the runs' sittings ran on, in order of
+    first use (each run's `machines`); results.json's own CPU when no run names one."""
+    seen = []
+    for arm in res.get("arms", []):
+        for run in arm.get("runs", []):
+            for m in run.get("machines", []):
+                if m not in seen:
+                    seen.append(m)
+    prov = res.get("provenance", {})
+    if not seen:
+        return f"written on {prov.get('cpu_model')} ({prov.get('cores')} cores)"
+    return f"sittings on {'; '.join(seen)} (written on {prov.get('cores')} cores)"
+
+
 def commits_text(res):
     """The commits the runs ran on (each run's `commits`, one per sitting),
     in order of first use; results.json's own provenance commit (the one
@@ -131,7 +146,7 @@ def main():
     fig.suptitle(
         f"{res['experiment']}: {res.get('base', '')}, {budget.get('learner_steps')} learner steps or "
         f"{budget.get('max_minutes')} min per run; mean over seeds, band min-max\n"
-        f"runs on {commits_text(res)}; written on {prov.get('cpu_model')} ({prov.get('cores')} cores)",
+        f"runs on {commits_text(res)}\n{machines_text(res)}",
         fontsize=10,
     )
     fig.tight_layout()

@@ -111,6 +111,45 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let checkout = f.dir.join("experiment-smoke-checkout");
     copy_dir(&published, &checkout);
     let checkout_out = f.dir.join("experiment-smoke-checkout-out");
+    // --dry-run lists the run as the published checkpoint's and copies nothing.
+    let dry = wait_output(
+        runner(&[
+            file.to_str().unwrap(),
+            "--out",
+            checkout_out.to_str().unwrap(),
+            "--set",
+            &demos,
+            "--only",
+            "sparse",
+            "--seeds",
+            "0",
+            "--publish",
+            checkout.to_str().unwrap(),
+            "--dry-run",
+        ])
+        .spawn()
+        .expect("start experiment.sh --dry-run in a fresh checkout"),
+        Duration::from_secs(60),
+        "experiment.sh --dry-run (fresh checkout, unfinished run)",
+    );
+    assert!(dry.status.success(), "{}", text(&dry));
+    let listed = String::from_utf8_lossy(&dry.stdout);
+    let step: u64 = step
+        .trim()
+        .rsplit('-')
+        .next()
+        .and_then(|n| n.parse().ok())
+        .expect("LATEST names step-<n>");
+    assert!(
+        listed.contains(&format!(
+            "sparse\tseed 0\tat step {step} (published checkpoint in "
+        )),
+        "{listed}"
+    );
+    assert!(
+        !checkout_out.join("sparse/seed-0").exists(),
+        "--dry-run copied the published run"
+    );
     let resumed = wait_output(
         runner(&[
             file.to_str().unwrap(),
@@ -195,6 +234,27 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     }
     assert!(results["provenance"]["commit"].is_string());
     assert!(results["provenance"]["cpu_model"].is_string());
+    // Each finished run names the machines its sittings ran on (CPU and the
+    // learner's math backend), read from its sittings.json.
+    for arm in results["arms"].as_array().unwrap() {
+        for run in arm["runs"].as_array().unwrap() {
+            let machines = run["machines"].as_array().expect("machines");
+            assert!(!machines.is_empty(), "{run}");
+            let sittings = read_json(
+                &out.join(arm["name"].as_str().unwrap())
+                    .join(format!("seed-{}", run["seed"]))
+                    .join("sittings.json"),
+            )
+            .unwrap();
+            let first = &sittings[0];
+            let cpu = first["cpu_model"].as_str().unwrap();
+            let expected = match first["math_backend"].as_str() {
+                Some(backend) => format!("{cpu}, {backend}"),
+                None => cpu.to_owned(),
+            };
+            assert_eq!(machines[0].as_str().unwrap(), expected, "{run}");
+        }
+    }
     // The experiment file's baseline, read from its `actor eval` result.
     let bc_file = "docs/experiments/bc-jaco/final_eval.json";
     let bc = read_json(&repo_root().join(bc_file)).unwrap();
@@ -252,6 +312,27 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let fresh_out = f.dir.join("experiment-smoke-fresh-checkout");
     let mut third_args = second_args.clone();
     third_args[2] = fresh_out.to_str().unwrap();
+    let mut dry_args = third_args.clone();
+    dry_args.push("--dry-run");
+    let dry = wait_output(
+        runner(&dry_args)
+            .spawn()
+            .expect("start experiment.sh --dry-run in a fresh checkout"),
+        Duration::from_secs(60),
+        "experiment.sh --dry-run (fresh checkout)",
+    );
+    assert!(dry.status.success(), "{}", text(&dry));
+    let listed = String::from_utf8_lossy(&dry.stdout);
+    for (arm, seed) in &expected {
+        assert!(
+            listed.contains(&format!("{arm}\tseed {seed}\tfinished (published in ")),
+            "{listed}"
+        );
+    }
+    assert!(
+        !fresh_out.join("imitation").exists(),
+        "--dry-run copied a published run"
+    );
     let third = wait_output(
         runner(&third_args)
             .spawn()
