@@ -35,15 +35,21 @@ def final_text(final, walker):
     return str(Decimal(repr(final)).quantize(Decimal("0.001"), rounding=ROUND_HALF_UP))
 
 
-def machines_text(res):
-    """The machines (CPU and math backend) the runs' sittings ran on, in order of
-    first use (each run's `machines`); results.json's own CPU when no run names one."""
+def run_values(res, key):
+    """The values of every run's list `key` (`commits`, `machines`), each once, in order of first use."""
     seen = []
     for arm in res.get("arms", []):
         for run in arm.get("runs", []):
-            for m in run.get("machines", []):
-                if m not in seen:
-                    seen.append(m)
+            for v in run.get(key, []):
+                if v not in seen:
+                    seen.append(v)
+    return seen
+
+
+def machines_text(res):
+    """The machines (CPU and math backend) the runs' sittings ran on, in order of
+    first use (each run's `machines`); results.json's own CPU when no run names one."""
+    seen = run_values(res, "machines")
     prov = res.get("provenance", {})
     if not seen:
         return f"written on {prov.get('cpu_model')} ({prov.get('cores')} cores)"
@@ -54,12 +60,7 @@ def commits_text(res):
     """The commits the runs ran on (each run's `commits`, one per sitting),
     in order of first use; results.json's own provenance commit (the one
     that wrote it) only when no run names one. At most 4, then a count."""
-    commits = []
-    for arm in res.get("arms", []):
-        for run in arm.get("runs", []):
-            for c in run.get("commits", []):
-                if c not in commits:
-                    commits.append(c)
+    commits = run_values(res, "commits")
     if not commits:
         return f"commit {res.get('provenance', {}).get('commit')}"
     shown = ", ".join(commits[:4]) + (f" and {len(commits) - 4} more" if len(commits) > 4 else "")

@@ -69,7 +69,10 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let started = wait_until(Duration::from_secs(240), || {
         read_json(&second)
             .and_then(|v| v["learner_steps"].as_u64())
-            .is_some_and(|n| n > 0 && n < BUDGET / 2)
+            // Short of the budget, not of half of it: the learner writes its
+            // stats every 2 s, and on a fast quiet machine (1,250 steps/s
+            // on a Zen 5 VM) the first write comes after half the budget.
+            .is_some_and(|n| n > 0 && n < BUDGET)
     });
     if started {
         signal(pid, "TERM");
@@ -81,7 +84,7 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     );
     assert!(
         started,
-        "the second run's learner never reported its first half: {}",
+        "the second run's learner never reported a step short of its budget: {}",
         text(&first)
     );
     assert_eq!(first.status.code(), Some(130), "{}", text(&first));
@@ -111,29 +114,21 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let checkout = f.dir.join("experiment-smoke-checkout");
     copy_dir(&published, &checkout);
     let checkout_out = f.dir.join("experiment-smoke-checkout-out");
+    let checkout_args = [
+        file.to_str().unwrap(),
+        "--out",
+        checkout_out.to_str().unwrap(),
+        "--set",
+        &demos,
+        "--only",
+        "sparse",
+        "--seeds",
+        "0",
+        "--publish",
+        checkout.to_str().unwrap(),
+    ];
     // --dry-run lists the run as the published checkpoint's and copies nothing.
-    let dry = wait_output(
-        runner(&[
-            file.to_str().unwrap(),
-            "--out",
-            checkout_out.to_str().unwrap(),
-            "--set",
-            &demos,
-            "--only",
-            "sparse",
-            "--seeds",
-            "0",
-            "--publish",
-            checkout.to_str().unwrap(),
-            "--dry-run",
-        ])
-        .spawn()
-        .expect("start experiment.sh --dry-run in a fresh checkout"),
-        Duration::from_secs(60),
-        "experiment.sh --dry-run (fresh checkout, unfinished run)",
-    );
-    assert!(dry.status.success(), "{}", text(&dry));
-    let listed = String::from_utf8_lossy(&dry.stdout);
+    let listed = dry_run(&checkout_args, "fresh checkout, unfinished run");
     let step: u64 = step
         .trim()
         .rsplit('-')
@@ -151,21 +146,9 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
         "--dry-run copied the published run"
     );
     let resumed = wait_output(
-        runner(&[
-            file.to_str().unwrap(),
-            "--out",
-            checkout_out.to_str().unwrap(),
-            "--set",
-            &demos,
-            "--only",
-            "sparse",
-            "--seeds",
-            "0",
-            "--publish",
-            checkout.to_str().unwrap(),
-        ])
-        .spawn()
-        .expect("start experiment.sh in a fresh checkout"),
+        runner(&checkout_args)
+            .spawn()
+            .expect("start experiment.sh in a fresh checkout"),
         Duration::from_secs(240),
         "experiment.sh (fresh checkout, unfinished run)",
     );
@@ -312,17 +295,7 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let fresh_out = f.dir.join("experiment-smoke-fresh-checkout");
     let mut third_args = second_args.clone();
     third_args[2] = fresh_out.to_str().unwrap();
-    let mut dry_args = third_args.clone();
-    dry_args.push("--dry-run");
-    let dry = wait_output(
-        runner(&dry_args)
-            .spawn()
-            .expect("start experiment.sh --dry-run in a fresh checkout"),
-        Duration::from_secs(60),
-        "experiment.sh --dry-run (fresh checkout)",
-    );
-    assert!(dry.status.success(), "{}", text(&dry));
-    let listed = String::from_utf8_lossy(&dry.stdout);
+    let listed = dry_run(&third_args, "fresh checkout");
     for (arm, seed) in &expected {
         assert!(
             listed.contains(&format!("{arm}\tseed {seed}\tfinished (published in ")),
@@ -475,4 +448,19 @@ fn copy_dir(from: &Path, to: &Path) {
             std::fs::copy(entry.path(), target).unwrap();
         }
     }
+}
+
+/// `experiment.sh ARGS --dry-run`, which must succeed: what it lists (stdout).
+fn dry_run(args: &[&str], what: &str) -> String {
+    let mut args = args.to_vec();
+    args.push("--dry-run");
+    let dry = wait_output(
+        runner(&args)
+            .spawn()
+            .expect("start experiment.sh --dry-run"),
+        Duration::from_secs(60),
+        &format!("experiment.sh --dry-run ({what})"),
+    );
+    assert!(dry.status.success(), "{}", text(&dry));
+    String::from_utf8_lossy(&dry.stdout).into_owned()
 }
