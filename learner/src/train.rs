@@ -527,6 +527,11 @@ impl<S: iceoryx2::prelude::Service> LearnerProcess<S> {
         {
             self.trainer.learner.save_checkpoint(dir)?;
             self.stats.checkpoints_written += 1;
+            // The stats record follows each checkpoint, so a killed
+            // learner's last record is never behind the step its successor
+            // resumes from (summary.json's `learner_steps_lost`).
+            self.last_stats = Instant::now();
+            self.write_stats()?;
         }
         if self.last_log.elapsed() >= Duration::from_secs(10) {
             self.last_log = Instant::now();

@@ -155,7 +155,9 @@ pub struct Summary {
     pub learner_restarts: u64,
     /// Learner steps done by a killed learner after its last checkpoint
     /// (each incarnation's last recorded step minus the step its successor
-    /// resumed from): the work a restart redid.
+    /// resumed from): the work a restart redid. The learner records its
+    /// step every 2 s and after each checkpoint, so this misses at most
+    /// the steps of the 2 s before the kill.
     pub learner_steps_lost: u64,
     /// Incarnations whose stats file was not final (killed).
     pub actor_incarnations_killed: u64,
