@@ -518,12 +518,16 @@ class Runner:
                 res["status"] = "finished"
                 res["machines"] = machines(d)
                 res["curve"] = curve(d)
+                res["last_tenth"] = last_tenth(res["curve"], res["learner_steps"])
                 runs.append(res)
             done = [r for r in runs if r["status"] == "finished"]
             entry = {"name": arm["name"], "description": arm["description"], "overrides": arm["overrides"], "runs": runs}
             for key in ("final_success_rate", "final_mean_dense_stage", "final_mean_return", "final_mean_velocity"):
                 vals = [r[key] for r in done if r.get(key) is not None]
                 entry["mean_" + key] = sum(vals) / len(vals) if vals else None
+            for key in ("success_rate", "mean_dense_stage", "mean_return", "mean_velocity"):
+                vals = [r["last_tenth"][key] for r in done if r["last_tenth"][key] is not None]
+                entry["mean_last_tenth_" + key] = sum(vals) / len(vals) if vals else None
             entry["seeds_finished"] = len(done)
             arms.append(entry)
         base = REPO / self.exp["base"]
@@ -736,6 +740,31 @@ def curve(d: Path) -> list[dict]:
             }
         )
     return rounds
+
+
+def last_tenth(rounds: list[dict], steps: int) -> dict:
+    """The evaluation rounds of a run's last tenth of learner steps, pooled by episode: the
+    level the run ended at over many policies. The final evaluation scores one checkpoint, and
+    a pixel walker's policy can swing between checkpoints 2,000 steps apart (1.30 against
+    0.53 m/s in fig7a-walker-60k's value seed 0)."""
+    start = 0.9 * steps
+    late = [r for r in rounds if r["learner_step"] >= start]
+    n = sum(r["episodes"] for r in late)
+
+    def pooled(key: str):
+        vals = [(r[key], r["episodes"]) for r in late if r.get(key) is not None]
+        w = sum(k for _, k in vals)
+        return sum(v * k for v, k in vals) / w if w else None
+
+    return {
+        "from_learner_step": round(start),
+        "rounds": len(late),
+        "episodes": n,
+        "mean_return": pooled("mean_return"),
+        "success_rate": pooled("success_rate"),
+        "mean_dense_stage": pooled("mean_dense_stage"),
+        "mean_velocity": pooled("mean_velocity"),
+    }
 
 
 def math_backend(log_path: Path) -> str | None:

@@ -106,6 +106,11 @@ def main():
         label = f"{arm['name']} ({len(runs)} seed{'s' if len(runs) > 1 else ''}"
         if final is not None:
             label += f"; final {final_text(final, walker)}"
+        # The curve's last tenth of learner steps (rounds pooled per run, then
+        # the mean over seeds): many policies, where `final` scores one checkpoint.
+        late = arm.get("mean_last_tenth_" + measure)
+        if late is not None:
+            label += f", last tenth {final_text(late, walker)}"
         label += ")"
         color = None
         for row, y_key in enumerate((measure, "mean_return")):

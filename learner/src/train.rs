@@ -379,7 +379,7 @@ pub struct LearnerFiles {
     pub checkpoint_dir: Option<PathBuf>,
     /// One line per update.
     pub metrics: Option<PathBuf>,
-    /// The counters, rewritten every 2 s and at exit.
+    /// The counters, rewritten every 2 s, after each checkpoint and at exit.
     pub stats: Option<PathBuf>,
 }
 
