@@ -69,9 +69,10 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let started = wait_until(Duration::from_secs(240), || {
         read_json(&second)
             .and_then(|v| v["learner_steps"].as_u64())
-            // Short of the budget, not of half of it: the learner writes its
-            // stats every 2 s, and on a fast quiet machine (1,250 steps/s
-            // on a Zen 5 VM) the first write comes after half the budget.
+            // The learner records its step after each checkpoint (every 20
+            // steps in the smoke config) and every 2 s, so a record short of
+            // the budget comes however fast the machine (1,250 steps/s on a
+            // quiet Zen 5 VM).
             .is_some_and(|n| n > 0 && n < BUDGET)
     });
     if started {
@@ -213,6 +214,33 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
                 !run["curve"].as_array().unwrap().is_empty(),
                 "no evaluation rounds: {run}"
             );
+            // The last tenth of the curve, pooled by episode: the rounds from
+            // 90% of the run's learner steps on.
+            let from = 0.9 * run["learner_steps"].as_f64().unwrap();
+            let late: Vec<&Value> = run["curve"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|r| r["learner_step"].as_f64().unwrap() >= from)
+                .collect();
+            let tenth = &run["last_tenth"];
+            let episodes: f64 = late.iter().map(|r| r["episodes"].as_f64().unwrap()).sum();
+            assert_eq!(tenth["rounds"].as_u64(), Some(late.len() as u64), "{run}");
+            assert_eq!(tenth["episodes"].as_f64(), Some(episodes), "{run}");
+            if episodes > 0.0 {
+                let pooled = late
+                    .iter()
+                    .map(|r| r["mean_return"].as_f64().unwrap() * r["episodes"].as_f64().unwrap())
+                    .sum::<f64>()
+                    / episodes;
+                let got = tenth["mean_return"]
+                    .as_f64()
+                    .expect("last_tenth.mean_return");
+                assert!(
+                    (got - pooled).abs() <= 1e-9 * pooled.abs().max(1.0),
+                    "{run}"
+                );
+            }
         }
     }
     assert!(results["provenance"]["commit"].is_string());
