@@ -115,19 +115,16 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
     let checkout = f.dir.join("experiment-smoke-checkout");
     copy_dir(&published, &checkout);
     let checkout_out = f.dir.join("experiment-smoke-checkout-out");
-    let checkout_args = [
-        file.to_str().unwrap(),
-        "--out",
-        checkout_out.to_str().unwrap(),
-        "--set",
-        &demos,
+    let mut checkout_args = args.to_vec();
+    checkout_args[2] = checkout_out.to_str().unwrap();
+    checkout_args.extend([
         "--only",
         "sparse",
         "--seeds",
         "0",
         "--publish",
         checkout.to_str().unwrap(),
-    ];
+    ]);
     // --dry-run lists the run as the published checkpoint's and copies nothing.
     let listed = dry_run(&checkout_args, "fresh checkout, unfinished run");
     let step: u64 = step
