@@ -298,6 +298,13 @@ class Runner:
             d = self.run_dir(arm, seed)
             if (d / "result.json").exists():
                 log(f"[{i + 1}/{len(todo)}] {arm['name']} seed {seed}: finished before, skipped")
+                res = read_json(d / "result.json")
+                if res is not None and "kept" not in res and kept_checkpoints(d / "checkpoint"):
+                    # Finished by a runner older than the kept-checkpoint scoring:
+                    # score them now, once (the checkpoints are still here).
+                    kept = self.score_kept(d)
+                    if kept:
+                        write_json(d / "result.json", {**res, **kept})
                 continue
             log(f"[{i + 1}/{len(todo)}] {arm['name']} seed {seed}: {d}")
             status = self.run_one(arm, seed, d)
@@ -440,29 +447,9 @@ class Runner:
         n = self.exp["eval_episodes"]
         log(f"  final evaluation: actor eval, {n} episodes, seed {self.exp['eval_seed']}")
         t0 = time.time()
-        r = subprocess.run(
-            [
-                str(self.bin / "actor"),
-                "eval",
-                "--config",
-                str(d / "config.toml"),
-                "--checkpoint",
-                str(ckpt),
-                "--episodes",
-                str(n),
-                "--seed",
-                str(self.exp["eval_seed"]),
-                "--json",
-            ],
-            capture_output=True,
-            text=True,
-            cwd=REPO,
-        )
-        (d / "final_eval.log").write_text(r.stderr)
-        if r.returncode != 0:
-            log(f"  actor eval failed (status {r.returncode}): see {d / 'final_eval.log'}")
+        final = self.eval_checkpoint(d, ckpt, "final_eval.log")
+        if final is None:
             return 1
-        final = json.loads(r.stdout.strip().splitlines()[-1])
         write_json(d / "final_eval.json", final)
         # The policy-only checkpoint (encoder and policy, a few MB): what
         # `actor eval` needs, small enough to commit.
@@ -493,6 +480,7 @@ class Runner:
             "commits": sorted({s["commit"] for s in sittings}),
             "load": [s.get("load_start") for s in sittings] + [sittings[-1].get("load_end")] if sittings else [],
         }
+        result.update(self.score_kept(d))
         write_json(d / "result.json", result)
         # The replay snapshot serves a resume only (and may be hundreds of MB).
         (d / "replay.snapshot").unlink(missing_ok=True)
@@ -502,6 +490,46 @@ class Runner:
             + f", success {result['final_success_rate']}"
         )
         return 0
+
+    def eval_checkpoint(self, d: Path, ckpt: Path, log_name: str) -> dict | None:
+        """`actor eval` of one checkpoint over the experiment's evaluation episodes and seed."""
+        r = subprocess.run(
+            [str(self.bin / "actor"), "eval", "--config", str(d / "config.toml"), "--checkpoint", str(ckpt),
+             "--episodes", str(self.exp["eval_episodes"]), "--seed", str(self.exp["eval_seed"]), "--json"],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+        )
+        (d / log_name).write_text(r.stderr)
+        if r.returncode != 0:
+            log(f"  actor eval of {ckpt.name} failed (status {r.returncode}): see {d / log_name}")
+            return None
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    def score_kept(self, d: Path) -> dict:
+        """Every checkpoint the run's learner kept (its last two, `checkpoint_every` steps apart),
+        evaluated like the final one and pooled: a steadier end-of-run figure than one checkpoint.
+        Empty where the checkpoints are gone (a run adopted from a published copy has its policy only)."""
+        kept = []
+        try:
+            latest = (d / "checkpoint" / "LATEST").read_text().strip()
+        except OSError:
+            latest = None
+        for ckpt in kept_checkpoints(d / "checkpoint"):
+            # The newest is the one the final evaluation scored, on the same episodes.
+            ev = read_json(d / "final_eval.json") if ckpt.name == latest else None
+            if ev is None:
+                log(f"  kept checkpoint {ckpt.name}: actor eval, {self.exp['eval_episodes']} episodes")
+                ev = self.eval_checkpoint(d, ckpt, f"kept_eval_{step_of(ckpt.name)}.log")
+            if ev is None:
+                return {}
+            kept.append({"learner_step": int(step_of(ckpt.name)), "episodes": ev.get("episodes"),
+                         **{k: ev.get(k) for k in POOLED}})
+        if not kept:
+            return {}
+        pooled = pool(kept)
+        log("  kept checkpoints: " + ", ".join(f"step {k['learner_step']} {headline(k)}" for k in kept) + f"; pooled {headline(pooled)}")
+        return {"kept": kept, **{"kept_" + k: v for k, v in pooled.items()}}
 
     # ------------------------------------------------------------ results
     def write_results(self) -> None:
@@ -528,6 +556,10 @@ class Runner:
             for key in ("success_rate", "mean_dense_stage", "mean_return", "mean_velocity"):
                 vals = [r["last_tenth"][key] for r in done if r["last_tenth"][key] is not None]
                 entry["mean_last_tenth_" + key] = sum(vals) / len(vals) if vals else None
+                # Over the seeds whose kept checkpoints were scored (see score_kept).
+                vals = [r["kept_" + key] for r in done if r.get("kept_" + key) is not None]
+                entry["mean_kept_" + key] = sum(vals) / len(vals) if vals else None
+                entry["seeds_kept_scored"] = sum("kept" in r for r in done)
             entry["seeds_finished"] = len(done)
             arms.append(entry)
         base = REPO / self.exp["base"]
@@ -742,6 +774,28 @@ def curve(d: Path) -> list[dict]:
     return rounds
 
 
+# The evaluation figures pooled over rounds or checkpoints, each weighted by its episodes.
+POOLED = ("mean_return", "success_rate", "mean_dense_stage", "mean_velocity")
+
+
+def pool(items: list[dict]) -> dict:
+    """Episode-weighted means of POOLED over `items` (each with `episodes`); a key no item has is None."""
+    out = {}
+    for key in POOLED:
+        vals = [(it[key], it["episodes"]) for it in items if it.get(key) is not None]
+        w = sum(k for _, k in vals)
+        out[key] = sum(v * k for v, k in vals) / w if w else None
+    return out
+
+
+def headline(ev: dict) -> str:
+    """An evaluation's main figure for a log line: velocity on the walker, dense stage on Jaco."""
+    if ev.get("mean_velocity") is not None:
+        return f"{ev['mean_velocity']:.2f} m/s"
+    stage = ev.get("mean_dense_stage")
+    return f"dense stage {stage:.3f}" if stage is not None else "no figure"
+
+
 def last_tenth(rounds: list[dict], steps: int) -> dict:
     """The evaluation rounds of a run's last tenth of learner steps, pooled by episode: the
     level the run ended at over many policies. The final evaluation scores one checkpoint, and
@@ -749,22 +803,18 @@ def last_tenth(rounds: list[dict], steps: int) -> dict:
     0.53 m/s in fig7a-walker-60k's value seed 0)."""
     start = 0.9 * steps
     late = [r for r in rounds if r["learner_step"] >= start]
-    n = sum(r["episodes"] for r in late)
-
-    def pooled(key: str):
-        vals = [(r[key], r["episodes"]) for r in late if r.get(key) is not None]
-        w = sum(k for _, k in vals)
-        return sum(v * k for v, k in vals) / w if w else None
-
     return {
         "from_learner_step": round(start),
         "rounds": len(late),
-        "episodes": n,
-        "mean_return": pooled("mean_return"),
-        "success_rate": pooled("success_rate"),
-        "mean_dense_stage": pooled("mean_dense_stage"),
-        "mean_velocity": pooled("mean_velocity"),
+        "episodes": sum(r["episodes"] for r in late),
+        **pool(late),
     }
+
+
+def kept_checkpoints(ckpt: Path) -> list[Path]:
+    """The complete checkpoints a learner's checkpoint directory keeps (its two newest), oldest
+    first. A checkpoint being written lives in a hidden `.tmp-step-...` directory until renamed."""
+    return sorted(p for p in ckpt.glob("step-*") if p.is_dir() and (p / "manifest.json").is_file())
 
 
 def math_backend(log_path: Path) -> str | None:

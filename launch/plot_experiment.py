@@ -111,6 +111,10 @@ def main():
         late = arm.get("mean_last_tenth_" + measure)
         if late is not None:
             label += f", last tenth {final_text(late, walker)}"
+        # The run's kept checkpoints (its last two), each scored like the final one, pooled.
+        kept = arm.get("mean_kept_" + measure)
+        if kept is not None:
+            label += f", last 2 checkpoints {final_text(kept, walker)}"
         label += ")"
         color = None
         for row, y_key in enumerate((measure, "mean_return")):

@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
 # The test suite, as CI runs it (README.md, "Run the tests"):
 #   1. launch/setup.sh (installs what a fresh machine lacks, oneDNN included);
-#   2. the whole workspace: library tests on faer (the reference) and, in
+#   2. the experiment runner's pure functions (launch/test_experiment.py,
+#      Python unittest, under a second);
+#   3. the whole workspace: library tests on faer (the reference) and, in
 #      nn/tests/onednn.rs, every oneDNN layer against it; the binaries
 #      (learner, actor) on learner.backend = "auto", i.e. oneDNN bf16 where
 #      libdnnl.so.2 loads;
-#   3. the binaries' tests again with NN_BACKEND=faer: the faer path alone
+#   4. the binaries' tests again with NN_BACKEND=faer: the faer path alone
 #      (and the bridge's, 3 s, which keep the build shared);
-#   4. scripts on real short runs: launch/soak.sh (memory flat after a
+#   5. scripts on real short runs: launch/soak.sh (memory flat after a
 #      warm-up, no file left after teardown; 2 minutes of configs/smoke.toml),
 #      launch/many-actors.sh (16 actor processes connect, publish, apply
 #      parameters and reconcile) and, as root, launch/other-user-test.sh (a second Unix user can
@@ -18,6 +20,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash launch/setup.sh
+echo "test.sh: the experiment runner's unit tests (launch/test_experiment.py)" >&2
+python3 -m unittest discover -s launch -p 'test_*.py'
 cargo test --release --workspace
 echo "test.sh: the binaries' tests again on the faer backend (NN_BACKEND=faer)" >&2
 # -p bridge is here for Cargo's feature resolution, not for its tests (they

@@ -238,6 +238,42 @@ fn the_runner_completes_every_arm_and_seed_over_two_sittings() {
                     "{run}"
                 );
             }
+            // The learner's two kept checkpoints, each scored on the final
+            // evaluation's episodes: the newest is the final checkpoint itself,
+            // and the pooled figure is their episode-weighted mean.
+            let kept = run["kept"].as_array().expect("kept");
+            assert_eq!(kept.len(), 2, "{run}");
+            let (older, newest) = (&kept[0], &kept[1]);
+            assert!(
+                older["learner_step"].as_u64() < newest["learner_step"].as_u64(),
+                "{run}"
+            );
+            let latest = std::fs::read_to_string(
+                out.join(arm["name"].as_str().unwrap())
+                    .join(format!("seed-{}", run["seed"]))
+                    .join("checkpoint/LATEST"),
+            )
+            .expect("the run's checkpoint/LATEST");
+            assert_eq!(
+                newest["learner_step"].as_u64(),
+                latest
+                    .trim()
+                    .rsplit('-')
+                    .next()
+                    .and_then(|n| n.parse().ok()),
+                "{run}"
+            );
+            assert_eq!(
+                newest["mean_dense_stage"], run["final_mean_dense_stage"],
+                "{run}"
+            );
+            assert_eq!(older["episodes"], 50, "{run}");
+            let stage = |k: &Value| k["mean_dense_stage"].as_f64().unwrap();
+            let pooled = (stage(older) + stage(newest)) / 2.0;
+            let got = run["kept_mean_dense_stage"]
+                .as_f64()
+                .expect("kept_mean_dense_stage");
+            assert!((got - pooled).abs() <= 1e-12, "{run}");
         }
     }
     assert!(results["provenance"]["commit"].is_string());
