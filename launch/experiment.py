@@ -9,7 +9,9 @@ ordinary run directory), and are resumable across sittings: a finished run
 checkpoint (the learner does that by itself when RUN_DIR/checkpoint holds
 one) with what is left of its wall-time cap. A finished run's final
 checkpoint is evaluated by `actor eval` over `eval_episodes` episodes on
-evaluation seeds (never a training seed). After every run DIR/results.json
+evaluation seeds (never a training seed), and so is the other checkpoint
+the learner kept (`kept`, pooled with the final one: one checkpoint alone
+is a noisy score of where a run ended). After every run DIR/results.json
 and DIR/results.png are rewritten, so results can be committed as they come.
 """
 
