@@ -561,7 +561,7 @@ class Runner:
                 # Over the seeds whose kept checkpoints were scored (see score_kept).
                 vals = [r["kept_" + key] for r in done if r.get("kept_" + key) is not None]
                 entry["mean_kept_" + key] = sum(vals) / len(vals) if vals else None
-                entry["seeds_kept_scored"] = sum("kept" in r for r in done)
+            entry["seeds_kept_scored"] = sum("kept" in r for r in done)
             entry["seeds_finished"] = len(done)
             arms.append(entry)
         base = REPO / self.exp["base"]
