@@ -657,9 +657,15 @@ class Runner:
                 # An unfinished run (to resume in a later sitting) publishes
                 # where it stands: its sittings and evaluation rounds.
                 names = ("result.json", "final_eval.json", "sittings.json", "eval.jsonl", "config.toml", "summary.json")
-                for name in names if finished else ("sittings.json", "eval.jsonl", "config.toml", "learner.stats.json"):
+                partial = ("sittings.json", "eval.jsonl", "config.toml", "learner.stats.json")
+                for name in names if finished else partial:
                     if (d / name).exists():
                         shutil.copy2(d / name, t / name)
+                if finished:
+                    # What an earlier sitting's publish left that a finished run does not
+                    # keep (its learner.stats.json would still give that sitting's steps).
+                    for name in set(partial) - set(names):
+                        (t / name).unlink(missing_ok=True)
                 # ... and its newest learner checkpoint (networks and Adam
                 # state, not the replay snapshot), so that a fresh checkout
                 # resumes it (adopt_published); a finished run drops it.

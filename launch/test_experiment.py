@@ -62,3 +62,26 @@ class KeptCheckpoints(unittest.TestCase):
 
 if __name__ == "__main__":
     unittest.main()
+
+
+class Publish(unittest.TestCase):
+    def test_a_finished_run_drops_what_its_unfinished_publish_left(self):
+        with tempfile.TemporaryDirectory() as tmp:
+            out, dest = Path(tmp) / "out", Path(tmp) / "pub"
+            runner = ex.Runner({"arms": [{"name": "a", "seeds": [0]}]}, out, Path(tmp) / "bin")
+            d = out / "a" / "seed-0"
+            (d / "checkpoint" / "step-000000000010").mkdir(parents=True)
+            (d / "checkpoint" / "step-000000000010" / "params.safetensors").write_text("p")
+            (d / "checkpoint" / "LATEST").write_text("step-000000000010")
+            (d / "learner.stats.json").write_text(json.dumps({"learner_steps": 10}))
+            (d / "sittings.json").write_text("[]")
+            runner.publish(dest)
+            t = dest / "a" / "seed-0"
+            self.assertTrue((t / "learner.stats.json").is_file())
+            self.assertTrue((t / "checkpoint" / "LATEST").is_file())
+            (d / "result.json").write_text(json.dumps({"learner_steps": 20}))
+            (d / "learner.stats.json").write_text(json.dumps({"learner_steps": 20}))
+            runner.publish(dest)
+            self.assertTrue((t / "result.json").is_file())
+            self.assertFalse((t / "checkpoint").exists())
+            self.assertFalse((t / "learner.stats.json").exists())
