@@ -60,9 +60,6 @@ class KeptCheckpoints(unittest.TestCase):
             self.assertEqual(ex.kept_checkpoints(d / "absent"), [])
 
 
-if __name__ == "__main__":
-    unittest.main()
-
 
 class Publish(unittest.TestCase):
     def test_a_finished_run_drops_what_its_unfinished_publish_left(self):
@@ -85,3 +82,7 @@ class Publish(unittest.TestCase):
             self.assertTrue((t / "result.json").is_file())
             self.assertFalse((t / "checkpoint").exists())
             self.assertFalse((t / "learner.stats.json").exists())
+
+
+if __name__ == "__main__":
+    unittest.main()
